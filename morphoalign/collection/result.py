@@ -1,0 +1,83 @@
+"""Typed results of aligning a collection, as read back from a results store."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from morphoalign.registration.result import PairAlignment
+
+
+@dataclass
+class SyncResult:
+    """One consistent frame for a collection.
+
+    Attributes
+    ----------
+    method : str
+        ``"spectral"`` or ``"mst"``.
+    reference : str
+        Specimen whose frame everything is expressed in.
+    transforms : dict of str -> ndarray, shape (3, 3)
+        Orthogonal matrix taking specimen ``i``'s normalised cloud into the
+        reference frame: ``x_ref = transforms[i] @ x_i``.
+    mirrored : dict of str -> bool
+        True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
+    residuals : dict of str -> float
+        Mean over edges ``(i, j)`` of ``||R_i - R_j R_ij||_F`` with the
+        pairwise ``R_ij`` (taking ``i`` onto ``j``) and synchronised ``R_i``.
+    outliers : list of str
+        Specimens whose residual is unusually large.
+    """
+
+    method: str
+    reference: str
+    transforms: dict[str, np.ndarray]
+    mirrored: dict[str, bool]
+    residuals: dict[str, float]
+    outliers: list[str] = field(default_factory=list)
+
+
+@dataclass
+class CollectionResult:
+    """Everything a finished ``align`` run produced.
+
+    Attributes
+    ----------
+    specimens : list of str
+        Specimen IDs in a fixed (sorted) order; matrices use this order.
+    parameters : dict
+        The run's parameters (points, method, rtol, reflection, ...).
+    clouds : dict of str -> ndarray, shape (k, 3)
+        Normalised (centred, unit centroid size) sampled clouds.
+    centroids : dict of str -> ndarray, shape (3,)
+    scales : dict of str -> float
+        Centroid size of the raw sample: ``raw = cloud * scale + centroid``.
+    mesh_paths : dict of str -> str
+    pairs : dict of (str, str) -> PairAlignment
+        One entry per unordered pair, keyed ``(a, b)`` with ``a`` before ``b``
+        in ``specimens``; the alignment takes ``clouds[a]`` onto ``clouds[b]``.
+    energies, distances : ndarray, shape (N, N)
+        Symmetric matrices of optimal energies and ``sqrt(energy)``.
+    sync : SyncResult
+    landmarks : dict of str -> ndarray, shape (k, 3)
+        Pseudo-landmarks in the common frame (normalised units), all in the
+        reference's landmark order.
+    mst_edges : list of (str, str)
+        Edges of the minimum spanning tree on ``distances``.
+    """
+
+    specimens: list[str]
+    parameters: dict[str, Any]
+    clouds: dict[str, np.ndarray]
+    centroids: dict[str, np.ndarray]
+    scales: dict[str, float]
+    mesh_paths: dict[str, str]
+    pairs: dict[tuple[str, str], PairAlignment]
+    energies: np.ndarray
+    distances: np.ndarray
+    sync: SyncResult
+    landmarks: dict[str, np.ndarray]
+    mst_edges: list[tuple[str, str]]

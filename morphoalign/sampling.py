@@ -1,0 +1,243 @@
+"""Farthest-point sampling of specimen surfaces into point clouds, and normalisation.
+
+Surface sampling draws a dense, area-weighted random sample of the triangles
+(seeded, so it is reproducible) and then runs Euclidean farthest-point
+sampling (FPS) on it, so that unevenly meshed specimens are sampled evenly
+over their area. Vertex sampling runs FPS on the mesh vertices directly.
+
+FPS is greedy: each new point is the one farthest from those already chosen.
+Two consequences used by the rest of the package:
+
+* **Nested resolutions.** The first ``k1`` points of a ``k2``-point sample are
+  exactly the ``k1``-point sample (the dense sample does not depend on ``k``).
+* **Covering guarantee.** The covering radius of a ``k``-point FPS sample is at
+  most twice the best possible over all ``k``-subsets (Gonzalez, 1985).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from morphoalign.io import Specimen
+
+#: Size of the dense area-weighted surface sample FPS runs on. It does not
+#: depend on the number of points requested, which keeps samples nested.
+DENSE_SURFACE_POINTS = 20000
+
+
+@dataclass
+class SampledCloud:
+    """A normalised point cloud and the map back to the original coordinates.
+
+    ``raw = points * scale + centroid`` recovers the sample in the mesh's units.
+
+    Attributes
+    ----------
+    points : ndarray, shape (k, 3)
+        Centred, unit centroid size (Frobenius norm 1).
+    centroid : ndarray, shape (3,)
+        Mean of the raw sample.
+    scale : float
+        Centroid size of the raw sample, ``||raw - centroid||_F``.
+    """
+
+    points: np.ndarray
+    centroid: np.ndarray
+    scale: float
+
+    @property
+    def raw(self) -> np.ndarray:
+        """The sample in the original coordinates, shape (k, 3)."""
+        return self.points * self.scale + self.centroid
+
+
+@njit(cache=True)
+def _fps_kernel(points, k, start):
+    m = points.shape[0]
+    chosen = np.empty(k, dtype=np.int64)
+    nearest = np.empty(m, dtype=np.float64)
+    chosen[0] = start
+    sx, sy, sz = points[start, 0], points[start, 1], points[start, 2]
+    for j in range(m):
+        dx = points[j, 0] - sx
+        dy = points[j, 1] - sy
+        dz = points[j, 2] - sz
+        nearest[j] = dx * dx + dy * dy + dz * dz
+    for i in range(1, k):
+        best = 0
+        best_d = -1.0
+        for j in range(m):
+            if nearest[j] > best_d:
+                best_d = nearest[j]
+                best = j
+        chosen[i] = best
+        sx, sy, sz = points[best, 0], points[best, 1], points[best, 2]
+        for j in range(m):
+            dx = points[j, 0] - sx
+            dy = points[j, 1] - sy
+            dz = points[j, 2] - sz
+            d = dx * dx + dy * dy + dz * dz
+            if d < nearest[j]:
+                nearest[j] = d
+    return chosen
+
+
+def farthest_point_sampling(points, k: int, *, start: int | None = None) -> np.ndarray:
+    """Indices of a ``k``-point farthest-point sample of ``points``.
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 3)
+    k : int
+        Number of points, ``1 <= k <= m``.
+    start : int, optional
+        Index of the first point. Default: the point farthest from the
+        centroid (lowest index on ties), which does not depend on the order
+        of the rotation or the orientation of the input.
+
+    Returns
+    -------
+    ndarray of int64, shape (k,)
+        Indices into ``points``, in the order chosen.
+
+    Notes
+    -----
+    ``O(m k)`` time, ``O(m)`` memory. Ties are broken by the lowest index, so
+    the result is deterministic.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must have shape (m, 3), got {points.shape}")
+    m = points.shape[0]
+    if not 1 <= k <= m:
+        raise ValueError(f"cannot sample {k} points from {m}")
+    if start is None:
+        d = np.sum((points - points.mean(axis=0)) ** 2, axis=1)
+        start = int(np.argmax(d))
+    if not 0 <= start < m:
+        raise ValueError(f"start index {start} outside 0..{m - 1}")
+    return _fps_kernel(points, int(k), int(start))
+
+
+def dense_surface_sample(vertices, faces, count: int = DENSE_SURFACE_POINTS, *, seed: int = 0) -> np.ndarray:
+    """Area-weighted uniform random points on a triangle mesh.
+
+    Each point picks a triangle with probability proportional to its area and
+    a uniform position in it (``sqrt`` trick on barycentric coordinates).
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (V, 3)
+    faces : ndarray of int, shape (F, 3)
+    count : int
+    seed : int
+        Seed of ``numpy.random.default_rng``; the same seed gives the same points.
+
+    Returns
+    -------
+    ndarray, shape (count, 3)
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces, dtype=np.int64)
+    a, b, c = vertices[faces[:, 0]], vertices[faces[:, 1]], vertices[faces[:, 2]]
+    areas = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    total = areas.sum()
+    if not np.isfinite(total) or total <= 0:
+        raise ValueError("mesh has zero surface area")
+    rng = np.random.default_rng(seed)
+    cdf = np.cumsum(areas)
+    cdf /= cdf[-1]
+    tri = np.searchsorted(cdf, rng.random(count), side="right")
+    tri = np.minimum(tri, len(faces) - 1)
+    r1 = np.sqrt(rng.random(count))
+    r2 = rng.random(count)
+    w_a = 1.0 - r1
+    w_b = r1 * (1.0 - r2)
+    w_c = r1 * r2
+    return w_a[:, None] * a[tri] + w_b[:, None] * b[tri] + w_c[:, None] * c[tri]
+
+
+def sample_surface(vertices, faces, k: int, *, seed: int = 0, dense: int = DENSE_SURFACE_POINTS) -> np.ndarray:
+    """``k`` evenly spread points on the surface: FPS over a dense area-weighted sample.
+
+    Parameters
+    ----------
+    vertices : ndarray, shape (V, 3)
+    faces : ndarray of int, shape (F, 3)
+    k : int
+        Number of points, at most ``dense``.
+    seed : int
+        Seed of the dense sample.
+    dense : int
+        Size of the dense sample; keep it fixed across ``k`` for nested samples.
+
+    Returns
+    -------
+    ndarray, shape (k, 3)
+
+    Notes
+    -----
+    ``O(F + dense * k)`` time.
+    """
+    if k > dense:
+        raise ValueError(f"cannot take {k} points from a dense sample of {dense}")
+    cloud = dense_surface_sample(vertices, faces, dense, seed=seed)
+    return cloud[farthest_point_sampling(cloud, k)]
+
+
+def sample_vertices(vertices, k: int) -> np.ndarray:
+    """``k`` mesh vertices chosen by FPS, shape (k, 3)."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    return vertices[farthest_point_sampling(vertices, k)]
+
+
+def normalise(points) -> SampledCloud:
+    """Centre ``points`` and scale them to unit centroid size.
+
+    Parameters
+    ----------
+    points : array_like, shape (k, 3)
+
+    Returns
+    -------
+    SampledCloud
+        ``points`` with mean 0 and Frobenius norm 1, the centroid and the
+        centroid size (scale).
+    """
+    points = np.asarray(points, dtype=np.float64)
+    centroid = points.mean(axis=0)
+    centred = points - centroid
+    scale = float(np.linalg.norm(centred))
+    if scale == 0.0:
+        raise ValueError("cannot normalise a cloud of coincident points")
+    return SampledCloud(points=centred / scale, centroid=centroid, scale=scale)
+
+
+def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: int = 0) -> SampledCloud:
+    """Sample a specimen into a normalised ``k``-point cloud.
+
+    Parameters
+    ----------
+    specimen : Specimen
+    k : int
+    mode : {"surface", "vertices"}
+        Surface FPS (even over the area) or FPS over the vertices.
+    seed : int
+        Seed of the dense surface sample (unused for ``"vertices"``).
+
+    Returns
+    -------
+    SampledCloud
+    """
+    if mode == "surface":
+        if specimen.n_faces == 0:
+            raise ValueError(f"{specimen.path}: surface sampling needs faces")
+        raw = sample_surface(specimen.vertices, specimen.faces, k, seed=seed)
+    elif mode == "vertices":
+        raw = sample_vertices(specimen.vertices, k)
+    else:
+        raise ValueError(f"unknown sampling mode {mode!r} (expected 'surface' or 'vertices')")
+    return normalise(raw)
