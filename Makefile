@@ -19,9 +19,8 @@ gl:
 	@bash scripts/ensure-offscreen-gl.sh
 
 demo: $(STAMP) gl
-	@echo "The alignment pipeline is not wired into the demo yet: running the sampling step."
-	@mkdir -p $(DEMO_OUT)
-	$(VENV)/bin/morphoalign sample sample_meshes --points 200 --out $(DEMO_OUT)/clouds.npz --csv $(DEMO_OUT)/clouds.csv
+	$(VENV)/bin/morphoalign align sample_meshes --out $(DEMO_OUT) --points 100
+	@echo "Open $(DEMO_OUT)/report/index.html in a browser."
 
 test: $(STAMP) gl
 	$(PY) -m pytest -q

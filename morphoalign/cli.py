@@ -103,6 +103,284 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
         echo_skipped(report)
 
 
+@cli.command("align")
+@click.argument("directory", type=click.Path(path_type=str))
+@click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
+              help="Output folder: results store and exports (resumed when it exists).")
+@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
+              help="Points per specimen.")
+@click.option("--method", type=click.Choice(["qbnb", "local"]), default="qbnb", show_default=True,
+              help="Certified global alignment (quasi branch and bound) or auto3dgm-style local alignment.")
+@click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
+              help="Relative optimality gap at which a pair counts as certified.")
+@click.option("--no-reflection", "no_reflection", is_flag=True,
+              help="Rotations only (SO(3)); by default mirror images are allowed (O(3)).")
+@click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid].")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
+@click.option("--sampling", type=click.Choice(["surface", "vertices"]), default="surface", show_default=True,
+              help="FPS over an area-weighted surface sample, or over the mesh vertices.")
+@click.option("--recursive", is_flag=True, help="Also read meshes in sub-folders.")
+@click.option("--strict", is_flag=True, help="Stop at the first bad file instead of skipping it.")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="Local worker processes [default: all cores].")
+@click.option("--scheduler", default=None, metavar="ADDRESS",
+              help="Run the pairs on this Dask distributed scheduler (needs morphoalign[dask]).")
+@click.option("--sync", type=click.Choice(["spectral", "mst"]), default="spectral", show_default=True,
+              help="Synchronisation of the pairwise transforms into one frame.")
+@click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Seconds per pair; a pair that runs out is kept uncertified (its result then "
+                   "depends on machine speed).")
+@click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh.")
+@click.option("--report/--no-report", "with_report", default=True, show_default=True,
+              help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`).")
+@click.option("--quiet", "-q", is_flag=True,
+              help="No progress or summary; only errors and skipped-file warnings.")
+def align_command(directory, out, points, method, rtol, no_reflection, reference, seed, sampling, recursive,
+                  strict, workers, scheduler, sync, time_limit, overwrite, with_report, quiet):
+    """Align every pair of specimens in DIRECTORY and write the results to OUT.
+
+    Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
+    pairs are aligned over O(3) with a certificate; the pairwise transforms
+    are synchronised into the reference specimen's frame. OUT receives
+    distances.csv / energies.csv / distances.npy (+ specimens.txt), pairs.csv,
+    transforms.json, aligned/ID.ply and pseudo-landmarks (morphologika, TPS,
+    CSV, Slicer markups). Results are stored as each pair finishes in
+    OUT/results.sqlite: running the same command again resumes.
+
+    Example:
+
+        morphoalign align teeth/ --out teeth_aligned --points 200 --workers 4
+    """
+    from morphoalign.collection.run import align_collection
+
+    summary = align_collection(
+        directory, out, points=points, method=method, rtol=rtol, reflection=not no_reflection,
+        reference=reference, seed=seed, sampling=sampling, recursive=recursive, strict=strict,
+        workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
+        time_limit=time_limit,
+    )
+    for problem in summary.skipped:
+        click.echo(f"warning: skipped {problem}", err=True)
+    report = None
+    if with_report:
+        from morphoalign.collection.run import read_results
+        from morphoalign.report.build import build_report
+
+        report = build_report(read_results(out), out)
+        for problem in report.not_rendered:
+            click.echo(f"warning: {problem.title} not rendered: {problem.reason}", err=True)
+    if quiet:
+        return
+    click.echo(f"aligned {len(summary.specimens)} specimens, {summary.pairs_total} pairs "
+               f"({summary.pairs_computed} computed, {summary.pairs_resumed} already stored) "
+               f"in {summary.seconds:.1f} s -> {summary.out}")
+    click.echo(f"reference: {summary.reference}")
+    if summary.mirrored:
+        click.echo(f"mirrored relative to the reference: {', '.join(summary.mirrored)}")
+    if summary.outliers:
+        click.echo(f"inconsistent alignments (check these): {', '.join(summary.outliers)}")
+    if method == "qbnb" and summary.uncertified:
+        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol (see pairs.csv)")
+    if report is not None:
+        click.echo(f"report: {report.index}")
+    if summary.skipped:
+        click.echo(f"skipped {len(summary.skipped)} file(s):")
+        for problem in summary.skipped:
+            click.echo(f"  {problem}")
+
+
+@cli.command("export")
+@click.argument("out", type=click.Path(file_okay=False, path_type=str))
+@click.option("--format", "formats", type=click.Choice(["all", "csv", "transforms", "aligned", "landmarks"]),
+              multiple=True, default=("all",), show_default=True,
+              help="Which exports to regenerate (repeatable).")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def export_command(out, formats, quiet):
+    """Regenerate the exports in OUT from its results store, without recomputing.
+
+    Example:
+
+        morphoalign export teeth_aligned --format landmarks
+    """
+    from morphoalign.collection.export import FORMATS
+    from morphoalign.collection.run import export_results
+
+    chosen = FORMATS if "all" in formats else tuple(f for f in FORMATS if f in formats)
+    written = export_results(out, chosen)
+    if not quiet:
+        click.echo(f"wrote {len(written)} file(s) in {out} ({', '.join(chosen)})")
+
+
+@cli.command("report")
+@click.argument("out", type=click.Path(file_okay=False, path_type=str))
+@click.option("--pair", nargs=2, type=str, default=None, metavar="A B",
+              help="Pair for the correspondence and convergence figures [default: largest gap].")
+@click.option("--dpi", type=click.IntRange(20, 1200), default=150, show_default=True,
+              help="Pixels per inch of the PNG figures.")
+@click.option("--size", "size_text", default="8x6", show_default=True, metavar="WxH",
+              help="Figure width x height in inches (the gallery grows in height).")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors and warnings.")
+def report_command(out, pair, dpi, size_text, quiet):
+    """Re-render the report of OUT from its results store, without recomputing.
+
+    Writes OUT/report/index.html (open it in a browser, no network needed)
+    with the alignment gallery, the clouds overlay, one pair's
+    correspondences, the clustered distance matrix, the MDS with the minimum
+    spanning tree and the certificates of every pair, plus pairs.csv and
+    specimens.csv. Works without a display; figures that need OpenGL are
+    listed with the reason when no off-screen backend is available.
+
+    Example:
+
+        morphoalign report teeth_aligned --pair 001 007 --dpi 200 --size 10x7
+    """
+    from morphoalign.collection.run import read_results
+    from morphoalign.report.build import build_report, parse_size
+
+    size = parse_size(size_text)
+    summary = build_report(read_results(out), out, dpi=dpi, size=size, pair=tuple(pair) if pair else None)
+    for problem in summary.not_rendered:
+        click.echo(f"warning: {problem.title} not rendered: {problem.reason}", err=True)
+    if not quiet:
+        click.echo(f"wrote {len(summary.figures)} figure(s) in {summary.seconds:.1f} s -> {summary.index}")
+
+
+def _parse_per_species(ctx, param, value):
+    try:
+        return tuple(int(part) for part in value.split(","))
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated integers such as 4,3,3, got {value!r}") from None
+
+
+@cli.command("make-samples")
+@click.argument("out", type=click.Path(file_okay=False, path_type=str))
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of the individual variation, noise and placements.")
+@click.option("--per-species", "per_species", default="4,3,3", show_default=True, metavar="N,N,N",
+              callback=_parse_per_species, help="Specimens of species alpha, beta, gamma.")
+@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+def make_samples_command(out, seed, per_species, quiet):
+    """Write a synthetic collection of tooth-like crowns with known alignments to OUT.
+
+    Three species of molar-like crowns with cusps (alpha: broad and low, four
+    cusps; beta: long and narrow, five; gamma: short and tall, three), each
+    specimen with small individual variation and vertex noise, randomly
+    rotated (about a third also mirrored), scaled and translated, as binary
+    PLY files, plus OUT/truth.json with every specimen's species and exact
+    placement: vertex_on_disk = scale * (orthogonal @ vertex_template) +
+    translation. The same seed gives byte-identical files.
+
+    Example:
+
+        morphoalign make-samples sample_meshes --seed 0
+    """
+    from morphoalign.synthetic import TRUTH_FILE, make_collection
+
+    specimens = make_collection(out, n_per_species=per_species, seed=seed)
+    if not quiet:
+        reflected = sum(sp.truth.reflected for sp in specimens)
+        click.echo(f"wrote {len(specimens)} specimens ({reflected} reflected) and {TRUTH_FILE} in {out}")
+
+
+@cli.command("pair")
+@click.argument("mesh_a", metavar="A", type=click.Path(dir_okay=False, path_type=str))
+@click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
+@click.option("--points", "-k", "points", type=click.IntRange(min=3), default=200, show_default=True,
+              help="Points sampled from each surface.")
+@click.option("--method", type=click.Choice(["qbnb", "local"]), default="qbnb", show_default=True,
+              help="qbnb: certified global optimum; local: auto3dgm's principal-axis starts (fast, "
+                   "no certificate).")
+@click.option("--bound", type=click.Choice(["tight", "paper", "lipschitz"]), default="tight",
+              show_default=True, help="Cube bound of the qBnB search.")
+@click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
+              help="Stop when energy - lower bound <= max(atol, rtol * energy).")
+@click.option("--atol", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+              help="Absolute tolerance on the gap (units of the normalised energy, in [0, 4]).")
+@click.option("--no-reflection", "no_reflection", is_flag=True,
+              help="Rotations only (det +1); by default mirror images are allowed.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+              help="Also write the full result (rotation, permutation, bounds, history) to this file.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
+@click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Give up after this many seconds and report the gap reached (not certified).")
+def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
+                 time_limit):
+    """Align two meshes A and B and print the certified Procrustes distance.
+
+    Each mesh is sampled into POINTS points spread evenly over its surface
+    (farthest-point sampling), centred and scaled to unit centroid size. The
+    orthogonal map R (a rotation, or a reflection unless --no-reflection)
+    and the one-to-one correspondence pi minimising
+
+        energy = sum_i |R a_i - b_pi(i)|^2     (between 0 and 4)
+
+    are found by quasi branch and bound over all rotations, which also proves
+    a lower bound: the result is certified when energy - lower bound is
+    within the tolerance. distance = sqrt(energy) is the Procrustes distance.
+
+    The summary lists energy, distance, gap, certified, reflection,
+    evaluations (assignment problems solved) and seconds; --json writes the
+    same keys plus the input names, rotation, permutation and convergence
+    history.
+
+    Example:
+
+    \b
+        morphoalign pair teeth/001.off teeth/002.off --points 200 --json 001_002.json
+    """
+    import json
+    from pathlib import Path
+
+    from morphoalign.io import atomic_write_text, load_mesh
+    from morphoalign.registration.pair import align_pair
+    from morphoalign.sampling import sample_specimen
+
+    clouds = []
+    for path in (mesh_a, mesh_b):
+        specimen = load_mesh(path)
+        if specimen.vertices.shape[0] < points:
+            raise MorphoalignError(f"{path}: has {specimen.vertices.shape[0]} vertices, fewer than "
+                                   f"--points {points}")
+        try:
+            clouds.append(sample_specimen(specimen, points, mode="surface", seed=seed))
+        except ValueError as exc:
+            raise MorphoalignError(f"{path}: cannot be sampled: {exc}") from None
+    result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
+                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=2)
+    summary = {
+        "a": str(mesh_a),
+        "b": str(mesh_b),
+        "points": points,
+        "method": result.method,
+        "bound": result.bound,
+        "energy": result.energy,
+        "distance": result.distance,
+        "lower_bound": result.lower_bound,
+        "gap": result.gap,
+        "certified": result.certified,
+        "reflection": result.reflection,
+        "evaluations": result.evaluations,
+        "seconds": result.seconds,
+    }
+    click.echo(f"{Path(mesh_a).name} vs {Path(mesh_b).name} ({points} points, {result.method}"
+               + (f", {result.bound} bound)" if result.method == "qbnb" else ")"))
+    click.echo(f"  energy      {result.energy:.6g}")
+    click.echo(f"  distance    {result.distance:.6g}")
+    click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
+    click.echo(f"  certified   {'yes' if result.certified else 'no'}")
+    click.echo(f"  reflection  {'yes' if result.reflection else 'no'}")
+    click.echo(f"  evaluations {result.evaluations}")
+    click.echo(f"  seconds     {result.seconds:.3f}")
+    if json_path:
+        document = dict(summary, alignment=result.to_dict(), rtol=rtol, atol=atol, seed=seed,
+                        reflection_allowed=not no_reflection)
+        try:
+            atomic_write_text(json_path, json.dumps(document, indent=2))
+        except OSError as exc:
+            raise MorphoalignError(f"--json {json_path}: cannot write: {exc.strerror}") from None
+        click.echo(f"  wrote {json_path}")
+
+
 def main() -> None:
     """Console-script entry point."""
     cli()

@@ -42,6 +42,17 @@ def test_ascii_and_binary_ply(tmp_path):
     np.testing.assert_array_equal(a.faces, b.faces)
 
 
+def test_written_files_have_ordinary_permissions(tmp_path):
+    import os
+    import stat
+
+    write_ply(tmp_path / "x.ply", np.eye(3))
+    mode = stat.S_IMODE(os.stat(tmp_path / "x.ply").st_mode)
+    umask = os.umask(0)
+    os.umask(umask)
+    assert mode == 0o666 & ~umask
+
+
 def test_write_ply_round_trip(tmp_path):
     rng = np.random.default_rng(1)
     v = rng.normal(size=(10, 3))

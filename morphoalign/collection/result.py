@@ -67,6 +67,9 @@ class CollectionResult:
         reference's landmark order.
     mst_edges : list of (str, str)
         Edges of the minimum spanning tree on ``distances``.
+    correspondences : dict of str -> ndarray of int, shape (k,)
+        ``correspondences[i][l]`` is the index in ``clouds[i]`` of landmark
+        ``l`` (the identity for the reference), composed along the tree.
     """
 
     specimens: list[str]
@@ -81,3 +84,4 @@ class CollectionResult:
     sync: SyncResult
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
+    correspondences: dict[str, np.ndarray] = field(default_factory=dict)

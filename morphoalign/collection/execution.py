@@ -1,0 +1,298 @@
+"""Running the pairwise alignments: in-process, on local worker processes, or on a Dask cluster.
+
+Every back end sends the clouds to each worker once (a process-pool
+initializer, or one broadcast scatter on Dask) and then only pair names per
+task, and hands each finished pair to a callback in the calling process, which
+commits it to the results store. Results do not depend on the back end: each
+pair is solved by the same deterministic :func:`align_pair` call on the same
+arrays.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass
+from typing import Any, Callable, Iterable, Mapping, TextIO
+
+import numpy as np
+
+from morphoalign.errors import MorphoalignError
+from morphoalign.registration.result import PairAlignment
+
+ResultCallback = Callable[[str, str, PairAlignment], None]
+
+
+@dataclass(frozen=True)
+class PairOptions:
+    """Keyword arguments of :func:`morphoalign.registration.pair.align_pair` for every pair."""
+
+    method: str = "qbnb"
+    bound: str = "tight"
+    rtol: float = 1e-4
+    atol: float = 0.0
+    reflection: bool = True
+    time_limit: float | None = None
+
+    def kwargs(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def solve_pair(clouds: Mapping[str, np.ndarray], a: str, b: str, options: PairOptions) -> PairAlignment:
+    """Align ``clouds[a]`` onto ``clouds[b]`` single-threaded."""
+    from morphoalign.registration.pair import align_pair
+
+    return align_pair(clouds[a], clouds[b], workers=1, **options.kwargs())
+
+
+def default_workers() -> int:
+    """All cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# -- progress -----------------------------------------------------------------
+
+
+class Progress:
+    """Pairs done, rate and ETA on a stream (standard error by default).
+
+    On a terminal the line is redrawn in place; otherwise a plain line is
+    written at every tenth of the work and at least every 30 s, so logs stay
+    short. ``quiet`` silences it.
+    """
+
+    def __init__(
+        self, total: int, done: int = 0, *, quiet: bool = False, stream: TextIO | None = None, label: str = "pairs"
+    ):
+        self.total = int(total)
+        self.done = int(done)
+        self.quiet = quiet
+        self.stream = stream if stream is not None else sys.stderr
+        self.label = label
+        self._start_done = self.done
+        self._start = time.monotonic()
+        self._last_draw = 0.0
+        self._last_decile = self._decile()
+        try:
+            self._tty = bool(self.stream.isatty())
+        except (AttributeError, ValueError):
+            self._tty = False
+
+    def _decile(self) -> int:
+        return (10 * self.done) // self.total if self.total else 10
+
+    def _line(self) -> str:
+        elapsed = time.monotonic() - self._start
+        fresh = self.done - self._start_done
+        rate = fresh / elapsed if elapsed > 0 and fresh > 0 else 0.0
+        if rate > 0:
+            eta = _format_seconds((self.total - self.done) / rate)
+        else:
+            eta = "--:--"
+        text = f"{self.done}/{self.total} {self.label}  {rate:.2f} {self.label}/s  ETA {eta}"
+        if self._tty:
+            width = 24
+            filled = width * self.done // self.total if self.total else width
+            text = "[" + "#" * filled + "-" * (width - filled) + "] " + text
+        return text
+
+    def start(self) -> None:
+        if not self.quiet and not self._tty:
+            self.stream.write(f"aligning {self.total - self.done} of {self.total} {self.label}\n")
+            self.stream.flush()
+        self._draw(force=True)
+
+    def advance(self, n: int = 1) -> None:
+        self.done += n
+        self._draw(force=self.done >= self.total)
+
+    def _draw(self, force: bool = False) -> None:
+        if self.quiet:
+            return
+        now = time.monotonic()
+        if self._tty:
+            if force or now - self._last_draw >= 0.1:
+                self.stream.write("\r" + self._line())
+                self.stream.flush()
+                self._last_draw = now
+            return
+        decile = self._decile()
+        if force or decile > self._last_decile or now - self._last_draw >= 30.0:
+            self.stream.write(self._line() + "\n")
+            self.stream.flush()
+            self._last_draw = now
+            self._last_decile = decile
+
+    def close(self) -> None:
+        if not self.quiet and self._tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+def _format_seconds(seconds: float) -> str:
+    seconds = int(round(seconds))
+    h, rest = divmod(seconds, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h}:{m:02d}:{s:02d}" if h else f"{m:02d}:{s:02d}"
+
+
+# -- back ends ----------------------------------------------------------------
+
+
+def run_pairs(
+    clouds: Mapping[str, np.ndarray],
+    pairs: Iterable[tuple[str, str]],
+    options: PairOptions,
+    on_result: ResultCallback,
+    *,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    progress: Progress | None = None,
+) -> None:
+    """Solve every pair and hand each result to ``on_result(a, b, alignment)``.
+
+    Parameters
+    ----------
+    clouds : mapping of str -> ndarray, shape (k, 3)
+        Normalised clouds; sent to each worker once.
+    pairs : iterable of (str, str)
+        Pairs ``(a, b)`` to align (``clouds[a]`` onto ``clouds[b]``).
+    options : PairOptions
+    on_result : callable
+        Called in this process, once per pair, in completion order.
+    workers : int, optional
+        Local worker processes (default: all cores). ``1`` solves in this
+        process. Ignored with ``scheduler``.
+    scheduler : str, optional
+        Address of a running Dask distributed scheduler (``tcp://host:port``).
+    progress : Progress, optional
+        Advanced once per finished pair.
+
+    Notes
+    -----
+    At most a few tasks per worker are in flight at once, so memory stays
+    ``O(workers)`` whatever the number of pairs (``O(N^2)``).
+    """
+    pairs = list(pairs)
+    if not pairs:
+        return
+
+    def deliver(a: str, b: str, alignment: PairAlignment) -> None:
+        on_result(a, b, alignment)
+        if progress is not None:
+            progress.advance()
+
+    if scheduler is not None:
+        _run_dask(clouds, pairs, options, deliver, scheduler)
+        return
+    if workers is None:
+        workers = default_workers()
+    if workers < 1:
+        raise MorphoalignError(f"--workers must be at least 1, not {workers}")
+    workers = min(workers, len(pairs))
+    if workers == 1:
+        for a, b in pairs:
+            deliver(a, b, solve_pair(clouds, a, b, options))
+        return
+    _run_process_pool(clouds, pairs, options, deliver, workers)
+
+
+# State of a pool worker, set once by the initializer.
+_WORKER_CLOUDS: dict[str, np.ndarray] = {}
+_WORKER_OPTIONS: PairOptions | None = None
+
+
+def _initialise_worker(clouds: dict[str, np.ndarray], options: PairOptions) -> None:
+    global _WORKER_CLOUDS, _WORKER_OPTIONS
+    _WORKER_CLOUDS = clouds
+    _WORKER_OPTIONS = options
+
+
+def _solve_in_worker(a: str, b: str) -> tuple[str, str, PairAlignment]:
+    assert _WORKER_OPTIONS is not None, "worker not initialised"
+    return a, b, solve_pair(_WORKER_CLOUDS, a, b, _WORKER_OPTIONS)
+
+
+def _run_process_pool(
+    clouds: Mapping[str, np.ndarray],
+    pairs: list[tuple[str, str]],
+    options: PairOptions,
+    deliver: ResultCallback,
+    workers: int,
+) -> None:
+    # "spawn" starts clean interpreters: forking a parent that already runs
+    # numba or BLAS threads can deadlock the child.
+    context = multiprocessing.get_context("spawn")
+    window = 2 * workers
+    todo = iter(pairs)
+    executor = ProcessPoolExecutor(
+        max_workers=workers,
+        mp_context=context,
+        initializer=_initialise_worker,
+        initargs=(dict(clouds), options),
+    )
+    try:
+        in_flight = set()
+        for a, b in todo:
+            in_flight.add(executor.submit(_solve_in_worker, a, b))
+            if len(in_flight) >= window:
+                break
+        while in_flight:
+            finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            for future in finished:
+                deliver(*future.result())
+                nxt = next(todo, None)
+                if nxt is not None:
+                    in_flight.add(executor.submit(_solve_in_worker, *nxt))
+    finally:
+        executor.shutdown(wait=True, cancel_futures=True)
+
+
+def _solve_on_dask(payload: dict[str, Any], a: str, b: str) -> tuple[str, str, PairAlignment]:
+    return a, b, solve_pair(payload["clouds"], a, b, payload["options"])
+
+
+def _run_dask(
+    clouds: Mapping[str, np.ndarray],
+    pairs: list[tuple[str, str]],
+    options: PairOptions,
+    deliver: ResultCallback,
+    address: str,
+) -> None:
+    try:
+        from dask.distributed import Client, as_completed
+    except ImportError:
+        raise MorphoalignError(
+            "--scheduler needs dask.distributed, which is not installed; pip install 'morphoalign[dask]'"
+        ) from None
+    try:
+        client = Client(address, timeout=30, set_as_default=False)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise MorphoalignError(f"--scheduler {address}: cannot connect ({exc})") from None
+    try:
+        n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+        # One broadcast puts the clouds in every worker's memory once; tasks
+        # then carry only the pair's names.
+        [payload] = client.scatter([{"clouds": dict(clouds), "options": options}], broadcast=True, hash=False)
+        window = 2 * n_workers
+        todo = iter(pairs)
+        first = []
+        for a, b in todo:
+            first.append(client.submit(_solve_on_dask, payload, a, b, pure=False))
+            if len(first) >= window:
+                break
+        running = as_completed(first, loop=client.loop)
+        for future in running:
+            deliver(*future.result())
+            future.release()
+            nxt = next(todo, None)
+            if nxt is not None:
+                running.add(client.submit(_solve_on_dask, payload, *nxt, pure=False))
+    finally:
+        client.close()

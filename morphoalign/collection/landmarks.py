@@ -1,0 +1,60 @@
+"""Pseudo-landmarks: one shared point order for every specimen.
+
+As in auto3dgm, correspondences to the reference are composed along the
+minimum spanning tree: landmark ``l`` is point ``l`` of the reference's
+cloud, and for a tree edge from parent ``p`` to child ``c``
+``sigma_c = pi_pc[sigma_p]`` where ``pi_pc`` is the pairwise bijection from
+``p``'s points to ``c``'s. Composition along the tree (rather than a direct
+pair to the reference) follows each specimen's chain of nearest neighbours,
+where bijections are most reliable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Mapping
+
+import networkx as nx
+import numpy as np
+
+from morphoalign.collection.sync import edge_permutation, minimum_spanning_tree, tree_parents
+
+
+@dataclass
+class Correspondences:
+    """Landmark orders and the tree they were composed along.
+
+    Attributes
+    ----------
+    order : dict of str -> ndarray of int, shape (k,)
+        ``order[i][l]`` is the index of the point of specimen ``i``'s cloud
+        that is landmark ``l`` (identity for the reference).
+    tree_edges : list of (str, str)
+        Edges of the minimum spanning tree, each sorted, in sorted order.
+    """
+
+    order: dict[str, np.ndarray]
+    tree_edges: list[tuple[str, str]]
+
+
+def tree_correspondences(graph: nx.Graph, reference: str) -> Correspondences:
+    """Compose pairwise bijections along the minimum spanning tree from ``reference``.
+
+    Cost ``O(N k)`` after the tree.
+    """
+    tree = minimum_spanning_tree(graph)
+    k = len(next(iter(graph.edges(data="permutation")))[2])
+    order = {reference: np.arange(k, dtype=np.int64)}
+    for child, parent in tree_parents(tree, reference):
+        order[child] = edge_permutation(graph, parent, child)[order[parent]]
+    edges = sorted(tuple(sorted(e)) for e in tree.edges)
+    return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges)
+
+
+def landmarks_in_common_frame(
+    clouds: Mapping[str, np.ndarray],
+    transforms: Mapping[str, np.ndarray],
+    order: Mapping[str, np.ndarray],
+) -> dict[str, np.ndarray]:
+    """``T_i @ cloud_i[order_i]`` for every specimen: shape (k, 3), normalised units."""
+    return {i: clouds[i][order[i]] @ np.asarray(transforms[i]).T for i in sorted(order)}

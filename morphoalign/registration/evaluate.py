@@ -1,0 +1,289 @@
+"""Evaluation of ``F(R) = min_pi E(R, pi)``: the one place that calls a linear-assignment solver.
+
+For centred clouds ``P`` and ``Q`` (``n`` points each) and an orthogonal ``R``,
+
+.. math::
+
+    E(R, \\pi) = \\|P\\|_F^2 + \\|Q\\|_F^2 - 2 \\sum_i \\langle R p_i, q_{\\pi(i)} \\rangle ,
+
+so minimising ``E`` over permutations is maximising the benefit
+``sum_i <x_i, y_pi(i)>`` with ``x_i = R p_i`` and ``y_j = q_j``: a linear
+assignment problem on the ``n x n`` benefit matrix ``X Y^T``.
+
+Every solver in :mod:`morphoalign.registration` goes through this module
+(:func:`max_inner_assignment` for single solves, :func:`evaluate_cubes` for
+the cubes of one qBnB depth), so the choice of assignment kernel is made here
+only: the integer auction of :mod:`morphoalign.assignment`, with
+``scipy.optimize.linear_sum_assignment`` kept as an independent reference.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+from scipy.optimize import linear_sum_assignment
+
+from morphoalign.assignment import (
+    STOP_DISCARD,
+    assign_inner_product,
+    assign_inner_product_nb,
+    dual_upper_bound_nb,
+)
+
+
+@dataclass
+class InnerMatch:
+    """A feasible assignment maximising ``sum_i <x_i, y_pi(i)>``, with a certified upper bound.
+
+    Attributes
+    ----------
+    permutation : ndarray of int64, shape (n,)
+        ``permutation[i]`` is the index of the ``y`` matched to ``x_i``.
+    value : float
+        Benefit ``sum_i <x_i, y_pi(i)>`` of ``permutation`` (a lower bound on the maximum).
+    upper : float
+        Certified upper bound on the maximum benefit (``== value`` for an exact solve).
+    prices : ndarray of float64, shape (n,) or None
+        Dual prices on ``y`` for warm starts, when the kernel provides them.
+    """
+
+    permutation: np.ndarray
+    value: float
+    upper: float
+    prices: np.ndarray | None = None
+
+
+def _scipy_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
+    benefit = X @ Y.T
+    rows, cols = linear_sum_assignment(benefit, maximize=True)
+    permutation = np.empty(len(rows), dtype=np.int64)
+    permutation[rows] = cols
+    value = float(benefit[rows, cols].sum())
+    return InnerMatch(permutation=permutation, value=value, upper=value, prices=None)
+
+
+def scipy_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
+    """Reference solve with ``scipy.optimize.linear_sum_assignment`` (dense benefit matrix)."""
+    return _scipy_inner_assignment(np.ascontiguousarray(X, dtype=np.float64),
+                                   np.ascontiguousarray(Y, dtype=np.float64))
+
+
+def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
+    """Exact maximum-benefit assignment of the rows of ``X`` to the rows of ``Y``.
+
+    Parameters
+    ----------
+    X, Y : ndarray, shape (n, 3)
+        Point sets (``X`` typically the rotated ``P``).
+
+    Returns
+    -------
+    InnerMatch
+        Optimal permutation; ``value == upper`` is the maximum benefit.
+
+    Notes
+    -----
+    Integer auction with epsilon scaling; the permutation is optimal to
+    about ``1e-9 (max B - min B)`` in benefit (see :mod:`morphoalign.assignment`),
+    and ``upper`` is a certified upper bound.  ``O(n^2)`` per scaling phase.
+    """
+    match = assign_inner_product(X, Y)
+    return InnerMatch(permutation=match.permutation, value=match.value, upper=match.upper,
+                      prices=match.prices)
+
+
+# ---------------------------------------------------------------------------
+# batch evaluation of the cubes of one qBnB depth
+# ---------------------------------------------------------------------------
+
+#: Status of a cube after :func:`evaluate_cubes`.
+SCREENED = 0  #: discarded by the dual bound of the parent's prices, no solve
+DISCARDED = 1  #: discarded by an early-stopped solve (upper bound decided it)
+SOLVED = 2  #: solved (exactly, to the target gap, or until it could not be discarded)
+
+#: Bit flags of :func:`evaluate_cubes` (what a cube evaluation may use).
+SCREEN = 1  #: try the parent's dual bound before solving
+WARM = 2  #: warm-start the auction from the parent's prices and permutation
+DECIDE = 4  #: stop a solve as soon as its bounds decide the discard test
+STOP_WHEN_KEPT = 8  #: also stop once the feasible value shows the cube is kept
+ALL_SPEEDUPS = SCREEN | WARM | DECIDE
+
+
+@njit(cache=True, nogil=True)
+def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
+                   sum_sq, delta, incumbent, target_gap, flags,
+                   status, lower, value, prices, perms, phases):
+    n = P.shape[0]
+    R = rotations[i]
+    s = signs[i]
+    X = np.empty((n, 3))
+    for a in range(n):
+        for b in range(3):
+            X[a, b] = s * (R[b, 0] * P[a, 0] + R[b, 1] * P[a, 1] + R[b, 2] * P[a, 2])
+    # Discard iff F(c) - delta > incumbent, i.e. max benefit < decide_below.
+    decide_below = 0.5 * (sum_sq - delta - incumbent)
+    k = parent_of[i]
+    if k >= 0 and flags & SCREEN:
+        upper = dual_upper_bound_nb(X, Q, parent_prices[k])
+        if upper < decide_below:
+            status[i] = SCREENED
+            lower[i] = sum_sq - 2.0 * upper
+            value[i] = np.inf
+            phases[i] = 0
+            return
+    if k >= 0 and flags & WARM:
+        warm_prices = parent_prices[k]
+        warm_perm = parent_perms[k]
+    else:
+        warm_prices = np.zeros(0)
+        warm_perm = np.zeros(0, dtype=np.int64)
+    if not flags & DECIDE:
+        decide_below = -np.inf
+    decide_above = decide_below if flags & STOP_WHEN_KEPT else np.inf
+    rec = assign_inner_product_nb(X, Q, warm_prices, warm_perm, target_gap,
+                                  decide_below, decide_above)
+    status[i] = DISCARDED if rec.stop == STOP_DISCARD else SOLVED
+    lower[i] = sum_sq - 2.0 * rec.upper
+    value[i] = max(sum_sq - 2.0 * rec.value, 0.0)
+    prices[i] = rec.prices
+    perms[i] = rec.permutation
+    phases[i] = rec.phases
+
+
+@njit(cache=True, nogil=True)
+def _evaluate_cubes_serial(P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
+                           sum_sq, delta, incumbent, target_gap, flags,
+                           status, lower, value, prices, perms, phases):
+    for i in range(rotations.shape[0]):
+        _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
+                       sum_sq, delta, incumbent, target_gap, flags,
+                       status, lower, value, prices, perms, phases)
+
+
+_POOLS: dict[int, ThreadPoolExecutor] = {}
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """A process-wide thread pool per worker count (the kernels release the GIL)."""
+    if workers not in _POOLS:
+        _POOLS[workers] = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="morphoalign-cubes")
+    return _POOLS[workers]
+
+
+@dataclass
+class CubeEvaluations:
+    """What :func:`evaluate_cubes` learnt about ``m`` cubes.
+
+    Attributes
+    ----------
+    status : ndarray of int8, shape (m,)
+        :data:`SCREENED`, :data:`DISCARDED` or :data:`SOLVED`.
+    lower : ndarray, shape (m,)
+        Certified lower bound on ``F`` at each centre (energy units).
+    value : ndarray, shape (m,)
+        ``E`` of the feasible permutation found (``inf`` when screened).
+    prices : ndarray, shape (m, n)
+        Dual prices (warm starts for the children; zeros when screened).
+    permutations : ndarray of int64, shape (m, n)
+        Feasible permutations (undefined when screened).
+    phases : ndarray of int64, shape (m,)
+        Auction phases run per cube.
+    """
+
+    status: np.ndarray
+    lower: np.ndarray
+    value: np.ndarray
+    prices: np.ndarray
+    permutations: np.ndarray
+    phases: np.ndarray
+
+
+def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: np.ndarray,
+                   parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
+                   *, delta: float, incumbent: float, target_gap: float,
+                   flags: int = ALL_SPEEDUPS, workers: int = 1) -> CubeEvaluations:
+    """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
+
+    For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
+    for the reflected component), ``X = s_i P R_i^T`` and
+    ``F = ||P||^2 + ||Q||^2 - 2 max_pi sum <x_k, q_pi(k)>``.  The cube is
+    discarded when ``F - delta > incumbent`` is certain:
+
+    1. first (flag :data:`SCREEN`), without solving, from the dual bound of
+       the parent's prices (``O(n^2)``; :func:`morphoalign.assignment.dual_upper_bound`);
+    2. otherwise by an auction, warm-started (flag :data:`WARM`) from the
+       parent's prices and permutation, stopped as soon as its gap is at most
+       ``target_gap`` (benefit units), its certified upper bound decides the
+       cube (flag :data:`DECIDE`), or (flag :data:`STOP_WHEN_KEPT`) its
+       feasible value shows that the cube cannot be discarded.
+
+    Parameters
+    ----------
+    P, Q : ndarray, shape (n, 3)
+    rotations : ndarray, shape (m, 3, 3)
+    signs : ndarray, shape (m,)
+        ``+1`` or ``-1`` per cube.
+    parent_of : ndarray of int64, shape (m,)
+        Row of ``parent_prices`` / ``parent_perms`` to warm-start from, or ``-1``.
+    parent_prices : ndarray, shape (k, n)
+    parent_perms : ndarray of int64, shape (k, n)
+    delta : float
+        The cube bound ``Delta(h)`` (energy units).
+    incumbent : float
+        Current upper bound on ``min F`` (energy units).
+    flags : int
+        Bitwise or of :data:`SCREEN`, :data:`WARM`, :data:`DECIDE`,
+        :data:`STOP_WHEN_KEPT`; without them every cube is solved cold to
+        ``target_gap``.
+    workers : int
+        Threads, each running the GIL-free kernel on a contiguous block of cubes.
+
+    Returns
+    -------
+    CubeEvaluations
+        Independent of ``workers``: every cube is decided from the same inputs.
+    """
+    m, n = rotations.shape[0], P.shape[0]
+    status = np.zeros(m, dtype=np.int8)
+    lower = np.empty(m)
+    value = np.empty(m)
+    prices = np.zeros((m, n))
+    perms = np.zeros((m, n), dtype=np.int64)
+    phases = np.zeros(m, dtype=np.int64)
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    Q = np.ascontiguousarray(Q, dtype=np.float64)
+    rotations = np.ascontiguousarray(rotations, dtype=np.float64)
+    signs = np.ascontiguousarray(signs, dtype=np.float64)
+    parent_of = np.ascontiguousarray(parent_of, dtype=np.int64)
+    parent_prices = np.ascontiguousarray(parent_prices, dtype=np.float64)
+    parent_perms = np.ascontiguousarray(parent_perms, dtype=np.int64)
+    scalars = (float(sum_sq_of(P, Q)), float(delta), float(incumbent), float(target_gap), int(flags))
+
+    def run(block: slice) -> None:
+        # Row slices of C-contiguous arrays are contiguous views: the kernel
+        # writes each cube's results in place.
+        _evaluate_cubes_serial(P, Q, rotations[block], signs[block], parent_of[block],
+                               parent_prices, parent_perms, *scalars,
+                               status[block], lower[block], value[block], prices[block],
+                               perms[block], phases[block])
+
+    workers = max(1, min(workers, m))
+    if workers == 1:
+        run(slice(0, m))
+    else:
+        # Threads over the GIL-free serial kernel rather than an OpenMP
+        # prange: no spinning threads on a machine shared with other work.
+        edges = np.linspace(0, m, workers + 1).astype(int)
+        blocks = [slice(edges[k], edges[k + 1]) for k in range(workers)]
+        for future in [_pool(workers).submit(run, b) for b in blocks]:
+            future.result()
+    return CubeEvaluations(status=status, lower=lower, value=value, prices=prices,
+                           permutations=perms, phases=phases)
+
+
+def sum_sq_of(P: np.ndarray, Q: np.ndarray) -> float:
+    """``||P||_F^2 + ||Q||_F^2``: the constant part of ``E`` (energy units)."""
+    return float(np.sum(np.square(P)) + np.sum(np.square(Q)))

@@ -1,0 +1,95 @@
+"""Closed-form orthogonal Procrustes (Kabsch) with a prescribed determinant.
+
+For corresponded point sets ``P`` and ``Q`` (rows ``p_i``, ``q_i``; ``n x 3``)
+the rotation minimising ``sum_i ||R p_i - q_i||^2`` over ``{R : R^T R = I,
+det R = s}`` (``s = +1`` rotations, ``s = -1`` reflections) maximises
+``tr(R^T K)`` with ``K = Q^T P = sum_i q_i p_i^T``.  With the SVD
+``K = U diag(k_1, k_2, k_3) V^T`` (``k_1 >= k_2 >= k_3 >= 0``) the optimum is
+
+.. math:: R = U \\, \\mathrm{diag}(1, 1, d) \\, V^T, \\qquad d = s \\det(U V^T),
+
+(von Neumann's trace inequality; the smallest singular direction absorbs the
+sign) and the maximum is ``k_1 + k_2 + d k_3``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class ProcrustesFit:
+    """Best orthogonal map with a given determinant for fixed correspondences.
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (3, 3)
+        Orthogonal matrix with ``det == determinant`` taking ``p_i`` towards ``q_i``.
+    energy : float
+        ``sum_i ||R p_i - q_i||^2`` at that matrix (squared length units).
+    determinant : int
+        ``+1`` or ``-1``.
+    """
+
+    rotation: np.ndarray
+    energy: float
+    determinant: int
+
+
+def procrustes_rotation(P: np.ndarray, Q: np.ndarray, determinant: int = 1) -> np.ndarray:
+    """Orthogonal ``R`` with ``det R = determinant`` minimising ``sum_i ||R p_i - q_i||^2``.
+
+    Parameters
+    ----------
+    P, Q : ndarray, shape (n, 3)
+        Corresponded points (row ``i`` of ``P`` matches row ``i`` of ``Q``);
+        not re-centred here.
+    determinant : {1, -1}
+        Component of ``O(3)`` to search.
+
+    Returns
+    -------
+    ndarray, shape (3, 3)
+
+    Notes
+    -----
+    ``O(n)`` for the 3 x 3 cross-covariance plus a constant-size SVD.
+    """
+    if determinant not in (1, -1):
+        raise ValueError(f"determinant must be +1 or -1, got {determinant!r}")
+    K = np.asarray(Q, dtype=np.float64).T @ np.asarray(P, dtype=np.float64)
+    U, _, Vt = np.linalg.svd(K)
+    d = determinant * (1.0 if np.linalg.det(U @ Vt) > 0 else -1.0)
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def alignment_energy(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray,
+                     permutation: np.ndarray | None = None) -> float:
+    """``E(R, pi) = sum_i ||R p_i - q_pi(i)||^2`` (squared length units).
+
+    ``permutation=None`` means the identity correspondence.
+    """
+    Qm = Q if permutation is None else Q[np.asarray(permutation)]
+    diff = P @ np.asarray(rotation).T - Qm
+    return float(np.sum(diff * diff))
+
+
+def procrustes_fit(P: np.ndarray, Q: np.ndarray, determinant: int = 1) -> ProcrustesFit:
+    """:func:`procrustes_rotation` together with its energy."""
+    R = procrustes_rotation(P, Q, determinant)
+    return ProcrustesFit(rotation=R, energy=alignment_energy(P, Q, R), determinant=determinant)
+
+
+def best_orthogonal_fit(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True) -> ProcrustesFit:
+    """The better of the ``det = +1`` and (if ``reflection``) ``det = -1`` fits.
+
+    Ties go to the rotation (``det = +1``), so the result is deterministic.
+    """
+    best = procrustes_fit(P, Q, 1)
+    if reflection:
+        other = procrustes_fit(P, Q, -1)
+        if other.energy < best.energy:
+            best = other
+    return best

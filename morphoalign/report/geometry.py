@@ -1,0 +1,274 @@
+"""Array geometry behind the report's figures: frames, views, MDS, orderings.
+
+Everything here is plain numpy/scipy on arrays, independent of any plotting
+library, so that it can be tested against exact answers.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.cluster import hierarchy
+from scipy.sparse.csgraph import minimum_spanning_tree
+from scipy.spatial.distance import squareform
+
+
+@dataclass(frozen=True)
+class View:
+    """An orthographic camera looking at the origin.
+
+    Attributes
+    ----------
+    name : str
+        Short label, e.g. ``"axis 3"`` (looking down the reference's third
+        principal axis).
+    direction : ndarray, shape (3,)
+        Unit vector from the origin towards the camera.
+    up : ndarray, shape (3,)
+        Unit vector drawn pointing up on screen (orthogonal to ``direction``).
+    right : ndarray, shape (3,)
+        Unit vector drawn pointing right on screen: ``up x direction``, so the
+        screen basis ``(right, up, direction)`` is right-handed and a view
+        never mirrors the scene.
+    """
+
+    name: str
+    direction: np.ndarray
+    up: np.ndarray
+    right: np.ndarray
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Screen coordinates ``(x . right, x . up)`` of ``points`` (m, 3) -> (m, 2)."""
+        points = np.asarray(points, dtype=float)
+        return np.column_stack([points @ self.right, points @ self.up])
+
+
+@dataclass(frozen=True)
+class PrincipalFrame:
+    """Principal axes of a centred point cloud.
+
+    Attributes
+    ----------
+    axes : ndarray, shape (3, 3)
+        Rows ``e_1, e_2, e_3``: orthonormal eigenvectors of the second-moment
+        matrix ``X^T X`` in decreasing order of eigenvalue, with
+        ``e_3 = e_1 x e_2`` (a rotation, never a reflection).
+    variances : ndarray, shape (3,)
+        The eigenvalues ``sum_i (x_i . e_k)^2``, decreasing.
+    """
+
+    axes: np.ndarray
+    variances: np.ndarray
+
+
+def principal_frame(points: np.ndarray, toward: np.ndarray | None = None) -> PrincipalFrame:
+    """Principal axes of ``points`` (m, 3) about the origin, with fixed signs.
+
+    The eigenvector signs are not defined by the eigenproblem; they are fixed
+    so that the third moment ``sum_i (x_i . e_k)^3`` is non-negative along
+    ``e_1`` and ``e_2`` (the heavier tail points the positive way), falling
+    back to the largest coordinate being positive for symmetric clouds, and
+    ``e_3 = e_1 x e_2``. When ``toward`` (3,) is given and not orthogonal to
+    ``e_3``, ``e_2`` and ``e_3`` are both negated if needed so that
+    ``toward . e_3 > 0`` (still a rotation). The same cloud therefore always
+    gives the same views. Cost: O(m).
+    """
+    x = np.asarray(points, dtype=float)
+    if x.ndim != 2 or x.shape[1] != 3 or len(x) < 3:
+        raise ValueError(f"expected an (m, 3) array with m >= 3, got shape {x.shape}")
+    values, vectors = np.linalg.eigh(x.T @ x)
+    order = np.argsort(values)[::-1]
+    values = values[order]
+    axes = vectors[:, order].T.copy()
+    scale = max(float(np.abs(x).max()), 1e-300)
+    for k in range(2):
+        skew = float(np.sum((x @ axes[k] / scale) ** 3))
+        if abs(skew) > 1e-9 * len(x):
+            sign = np.sign(skew)
+        else:
+            sign = np.sign(axes[k][np.argmax(np.abs(axes[k]))])
+        axes[k] *= sign
+    axes[2] = np.cross(axes[0], axes[1])
+    if toward is not None:
+        toward = np.asarray(toward, dtype=float)
+        along = float(toward @ axes[2])
+        if abs(along) > 1e-9 * max(float(np.linalg.norm(toward)), 1e-300) and along < 0:
+            axes[1] *= -1.0
+            axes[2] *= -1.0
+    return PrincipalFrame(axes=axes, variances=values)
+
+
+def open_side(vertices: np.ndarray, faces: np.ndarray, threshold: float = 0.05) -> np.ndarray | None:
+    """Direction the outer side of an open surface faces, or None.
+
+    The area-weighted sum of the oriented triangle normals,
+    ``n = sum_f (v1 - v0) x (v2 - v0) / 2``, vanishes for a closed surface
+    and, for an open one with outward normals (a scanned tooth crown without
+    its base), points away from the opening (for a crown: occlusally). It is
+    returned when ``|n|`` exceeds ``threshold`` times the total area, else
+    None. Cost: O(F).
+    """
+    v = np.asarray(vertices, dtype=float)
+    f = np.asarray(faces, dtype=np.int64)
+    if f.size == 0:
+        return None
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    total = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    net = 0.5 * cross.sum(axis=0)
+    if total <= 0 or float(np.linalg.norm(net)) < threshold * total:
+        return None
+    return net
+
+
+def standard_views(frame: PrincipalFrame) -> list[View]:
+    """The three standard views along the reference's principal axes.
+
+    * ``axis 3``: looking down ``e_3`` (least spread), ``e_1`` right, ``e_2`` up:
+      the view that shows the largest silhouette (occlusal view of a tooth);
+    * ``axis 2``: looking down ``e_2``, ``e_1`` right, ``e_3`` up;
+    * ``axis 1``: looking down ``e_1``, ``e_2`` right, ``e_3`` up.
+
+    For every view the screen basis is right-handed, so none is a mirror image.
+    """
+    e1, e2, e3 = frame.axes
+    # (camera direction, up); right = up x direction keeps the basis proper.
+    specs = [("axis 3", e3, e2), ("axis 2", -e2, e3), ("axis 1", e1, e3)]
+    views = []
+    for name, direction, up in specs:
+        right = np.cross(up, direction)
+        views.append(View(name=name, direction=direction.copy(), up=up.copy(), right=right))
+    return views
+
+
+def to_common_frame(
+    vertices: np.ndarray, centroid: np.ndarray, scale: float, transform: np.ndarray
+) -> np.ndarray:
+    """Mesh vertices in the collection's common frame.
+
+    ``x = T ((v - c) / s)`` for each raw vertex ``v`` (V, 3), with the
+    specimen's sample centroid ``c`` (3,), centroid size ``s`` (raw units)
+    and synchronised orthogonal ``T`` (3, 3). The result is in normalised
+    units (the sampled cloud has unit centroid size). Cost: O(V).
+    """
+    v = np.asarray(vertices, dtype=float)
+    return ((v - np.asarray(centroid, dtype=float)) / float(scale)) @ np.asarray(transform, dtype=float).T
+
+
+def classical_mds(distances: np.ndarray, dims: int = 2) -> "MDSResult":
+    """Classical (Torgerson) multidimensional scaling of a distance matrix.
+
+    With ``J = I - 11^T / N`` and ``B = -J D^(2) J / 2`` (``D^(2)`` the
+    element-wise squared distances), the coordinates are
+    ``X = V_d diag(sqrt(lambda_d))`` for the ``d`` largest eigenpairs of
+    ``B``; negative eigenvalues (non-Euclidean distances) give zero columns.
+    For distances between points of a ``d``-dimensional Euclidean set the
+    embedding reproduces them exactly (up to an orthogonal transform).
+    Each column's sign is fixed so that its largest-magnitude entry is
+    positive. Cost: O(N^3).
+
+    Parameters
+    ----------
+    distances : ndarray, shape (N, N)
+        Symmetric, zero diagonal.
+    dims : int
+        Embedding dimension ``d``.
+
+    Returns
+    -------
+    MDSResult
+    """
+    d = np.asarray(distances, dtype=float)
+    n = d.shape[0]
+    if d.ndim != 2 or d.shape[1] != n:
+        raise ValueError(f"expected a square matrix, got shape {d.shape}")
+    j = np.eye(n) - 1.0 / n
+    b = -0.5 * j @ (d**2) @ j
+    b = 0.5 * (b + b.T)
+    values, vectors = np.linalg.eigh(b)
+    order = np.argsort(values)[::-1]
+    values, vectors = values[order], vectors[:, order]
+    coords = np.zeros((n, dims))
+    m = min(dims, n)
+    kept = np.clip(values[:m], 0.0, None)
+    coords[:, :m] = vectors[:, :m] * np.sqrt(kept)
+    for k in range(m):
+        col = coords[:, k]
+        if np.any(col != 0) and col[np.argmax(np.abs(col))] < 0:
+            coords[:, k] = -col
+    positive = np.clip(values, 0.0, None).sum()
+    explained = np.zeros(dims)
+    if positive > 0:
+        explained[:m] = kept / positive
+    return MDSResult(coordinates=coords, explained=explained, eigenvalues=values)
+
+
+@dataclass
+class MDSResult:
+    """Classical MDS embedding.
+
+    Attributes
+    ----------
+    coordinates : ndarray, shape (N, d)
+    explained : ndarray, shape (d,)
+        Share of the positive eigenvalue mass carried by each axis.
+    eigenvalues : ndarray, shape (N,)
+        All eigenvalues of the double-centred matrix, decreasing.
+    """
+
+    coordinates: np.ndarray
+    explained: np.ndarray
+    eigenvalues: np.ndarray
+
+
+@dataclass
+class Clustering:
+    """Average-linkage (UPGMA) clustering of a distance matrix.
+
+    Attributes
+    ----------
+    linkage : ndarray, shape (N-1, 4)
+        scipy linkage matrix.
+    order : ndarray of int, shape (N,)
+        Leaf order (optimal leaf ordering: adjacent leaves are similar).
+    """
+
+    linkage: np.ndarray
+    order: np.ndarray
+
+
+def cluster_order(distances: np.ndarray) -> Clustering:
+    """Hierarchical clustering (average linkage) with optimal leaf ordering.
+
+    Uses :func:`scipy.cluster.hierarchy.linkage` on the condensed
+    ``distances`` (N, N), with ``optimal_ordering=True`` so that the leaf
+    order, used to sort the heatmap, puts similar specimens next to each
+    other. Deterministic. Cost: O(N^3) at most.
+    """
+    d = np.asarray(distances, dtype=float)
+    n = d.shape[0]
+    if n < 2:
+        return Clustering(linkage=np.zeros((0, 4)), order=np.arange(n))
+    sym = 0.5 * (d + d.T)
+    np.fill_diagonal(sym, 0.0)
+    condensed = squareform(np.clip(sym, 0.0, None), checks=False)
+    if n == 2:
+        z = np.array([[0.0, 1.0, float(condensed[0]), 2.0]])
+    else:
+        z = hierarchy.linkage(condensed, method="average", optimal_ordering=True)
+    return Clustering(linkage=z, order=np.asarray(hierarchy.leaves_list(z), dtype=int))
+
+
+def spanning_tree_edges(distances: np.ndarray) -> list[tuple[int, int]]:
+    """Edges ``(i, j)``, ``i < j``, of a minimum spanning tree on ``distances`` (N, N).
+
+    Zero off-diagonal distances (identical specimens) are kept as edges by
+    shifting all weights by a tiny constant. Cost: O(N^2 log N).
+    """
+    d = np.asarray(distances, dtype=float)
+    n = d.shape[0]
+    w = 0.5 * (d + d.T) + 1e-12 * max(float(np.abs(d).max()), 1.0)
+    np.fill_diagonal(w, 0.0)
+    tree = minimum_spanning_tree(w).tocoo()
+    edges = sorted((int(min(a, b)), int(max(a, b))) for a, b in zip(tree.row, tree.col))
+    return edges if n > 1 else []

@@ -1,0 +1,195 @@
+"""The `align` and `export` commands through click's CliRunner, exit codes included."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from collection_fixtures import write_family
+from morphoalign.cli import cli
+from morphoalign.collection.export import read_matrix_csv, read_pairs_csv, read_transforms_json
+from morphoalign.collection.run import read_results
+from morphoalign.collection.store import ResultsStore, store_path
+from morphoalign.io import load_mesh, write_ply
+
+FAST = ["--points", "30", "--method", "local", "--workers", "1"]
+
+
+@pytest.fixture
+def folder(tmp_path):
+    write_family(tmp_path / "in", 4, seed=5)
+    return tmp_path / "in"
+
+
+def _align(*args, report=False):
+    flag = [] if report else ["--no-report"]
+    return CliRunner().invoke(cli, ["align", *map(str, args), *flag])
+
+
+def test_align_writes_everything_and_resumes(folder, tmp_path):
+    out = tmp_path / "out"
+    first = _align(folder, "--out", out, *FAST, report=True)
+    assert first.exit_code == 0, first.output
+    assert "aligned 4 specimens, 6 pairs (6 computed, 0 already stored)" in first.stdout
+    # the report is written by default and named in the summary
+    assert (out / "report" / "index.html").is_file()
+    assert f"report: {out / 'report' / 'index.html'}" in first.stdout
+    assert "6/6 pairs" in first.stderr  # plain progress lines: stderr is not a terminal
+    for name in ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv",
+                 "transforms.json", "landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"):
+        assert (out / name).is_file(), name
+    assert sorted(p.name for p in (out / "aligned").iterdir()) == [f"s{k:02d}.ply" for k in range(4)]
+    assert len(list((out / "landmarks").glob("*.mrk.json"))) == 4
+    before = {n: (out / n).read_bytes() for n in ("distances.csv", "pairs.csv", "transforms.json")}
+
+    second = _align(folder, "--out", out, *FAST)
+    assert second.exit_code == 0, second.output
+    assert "(0 computed, 6 already stored)" in second.stdout
+    assert all((out / n).read_bytes() == b for n, b in before.items())
+
+
+def test_reference_and_mst_options(folder, tmp_path):
+    out = tmp_path / "out"
+    result = _align(folder, "--out", out, *FAST, "--reference", "s02", "--sync", "mst")
+    assert result.exit_code == 0, result.output
+    assert "reference: s02" in result.stdout
+    doc = read_transforms_json(out / "transforms.json")
+    assert doc["reference"] == "s02" and doc["sync"] == "mst"
+    assert np.array_equal(doc["specimens"]["s02"]["rotation"], np.eye(3))
+    # Without --reference a later run goes back to the medoid.
+    again = _align(folder, "--out", out, *FAST)
+    assert again.exit_code == 0
+    result = read_results(out)
+    assert result.sync.reference == result.specimens[int(np.argmin(result.distances.sum(axis=1)))]
+
+
+def test_unknown_reference_is_refused(folder, tmp_path):
+    result = _align(folder, "--out", tmp_path / "out", *FAST, "--reference", "s99")
+    assert result.exit_code == 1
+    assert "--reference 's99' is not a specimen" in result.output
+    assert not store_path(tmp_path / "out").exists()
+
+
+def test_unreadable_file_is_skipped_and_named(folder, tmp_path):
+    (folder / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nelement vertex 9\nend_header\n1 2\n")
+    result = _align(folder, "--out", tmp_path / "out", *FAST)
+    assert result.exit_code == 0, result.output
+    assert "skipped 1 file(s):" in result.stdout
+    assert "broken.ply" in result.stdout
+    assert read_results(tmp_path / "out").specimens == ["s00", "s01", "s02", "s03"]
+
+
+def test_strict_stops_at_an_unreadable_file(folder, tmp_path):
+    (folder / "broken.off").write_text("OFF\n3 1 0\n0 0 0\n")
+    result = _align(folder, "--out", tmp_path / "out", *FAST, "--strict")
+    assert result.exit_code == 1
+    assert "broken.off" in result.output
+
+
+@pytest.mark.parametrize("change", [["--points", "31"], ["--method", "qbnb"], ["--no-reflection"],
+                                    ["--seed", "3"], ["--sampling", "vertices"], ["--rtol", "0.01"],
+                                    ["--time-limit", "30"]])
+def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, change):
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST).exit_code == 0
+    args = FAST + change  # the last of a repeated option wins
+    refused = _align(folder, "--out", out, *args)
+    assert refused.exit_code == 1
+    assert refused.output.startswith("Error: ")
+    assert len(refused.output.strip().splitlines()) == 1
+    assert "--overwrite" in refused.output
+    assert change[0].lstrip("-").replace("no-", "").replace("-", "_") in refused.output
+    redone = _align(folder, "--out", out, *args, "--overwrite", "--quiet")
+    assert redone.exit_code == 0, redone.output
+    assert redone.stdout == ""
+
+
+def test_changed_specimens_are_refused(folder, tmp_path):
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST).exit_code == 0
+    (folder / "s03.ply").rename(tmp_path / "s03.ply")
+    result = _align(folder, "--out", out, *FAST)
+    assert result.exit_code == 1 and "missing: s03" in result.output
+    (tmp_path / "s03.ply").rename(folder / "s03.ply")
+    mesh = load_mesh(folder / "s01.ply")
+    write_ply(folder / "s01.ply", mesh.vertices * (1 + 1e-9), mesh.faces)  # same name, new content
+    result = _align(folder, "--out", out, *FAST)
+    assert result.exit_code == 1 and "mesh content changed" in result.output and "s01" in result.output
+
+
+def test_two_workers_give_the_same_results(folder, tmp_path):
+    assert _align(folder, "--out", tmp_path / "one", *FAST).exit_code == 0
+    args = ["--points", "30", "--method", "local", "--workers", "2"]
+    result = _align(folder, "--out", tmp_path / "two", *args)
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "one" / "distances.csv").read_bytes() == (tmp_path / "two" / "distances.csv").read_bytes()
+    assert (tmp_path / "one" / "transforms.json").read_bytes() == (tmp_path / "two" / "transforms.json").read_bytes()
+    one = read_pairs_csv(tmp_path / "one" / "pairs.csv")
+    two = read_pairs_csv(tmp_path / "two" / "pairs.csv")
+    assert [{k: v for k, v in r.items() if k != "seconds"} for r in one] == \
+        [{k: v for k, v in r.items() if k != "seconds"} for r in two]
+
+
+def test_qbnb_is_certified_and_never_worse_than_local(folder, tmp_path):
+    assert _align(folder, "--out", tmp_path / "local", *FAST[:2], "--method", "local", "--workers", "1",
+                  "--points", "12").exit_code == 0
+    result = _align(folder, "--out", tmp_path / "qbnb", "--points", "12", "--method", "qbnb", "--workers", "1")
+    assert result.exit_code == 0, result.output
+    rows = read_pairs_csv(tmp_path / "qbnb" / "pairs.csv")
+    assert all(r["certified"] and r["gap"] <= 1e-4 * r["energy"] + 1e-12 for r in rows)
+    assert all(r["lower_bound"] <= r["energy"] for r in rows)
+    _, global_e = read_matrix_csv(tmp_path / "qbnb" / "energies.csv")
+    _, local_e = read_matrix_csv(tmp_path / "local" / "energies.csv")
+    assert np.all(global_e <= local_e + 1e-12)
+
+
+def test_export_regenerates_without_recomputing(folder, tmp_path):
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST).exit_code == 0
+    original = {n: (out / n).read_bytes() for n in ("distances.csv", "pairs.csv", "landmarks.tps")}
+    aligned = (out / "aligned" / "s00.ply").read_bytes()
+    for n in original:
+        (out / n).unlink()
+    (out / "aligned" / "s00.ply").unlink()
+    with ResultsStore(store_path(out)) as store:
+        pairs_before = store.pairs()
+
+    result = CliRunner().invoke(cli, ["export", str(out), "--format", "csv"])
+    assert result.exit_code == 0, result.output
+    assert (out / "distances.csv").read_bytes() == original["distances.csv"]
+    assert (out / "pairs.csv").read_bytes() == original["pairs.csv"]
+    assert not (out / "landmarks.tps").exists() and not (out / "aligned" / "s00.ply").exists()
+
+    result = CliRunner().invoke(cli, ["export", str(out)])
+    assert result.exit_code == 0, result.output
+    assert (out / "landmarks.tps").read_bytes() == original["landmarks.tps"]
+    assert (out / "aligned" / "s00.ply").read_bytes() == aligned
+    with ResultsStore(store_path(out)) as store:
+        assert {k: v.to_json() for k, v in store.pairs().items()} == {k: v.to_json() for k, v in pairs_before.items()}
+
+
+def test_export_without_results_is_an_error(tmp_path):
+    result = CliRunner().invoke(cli, ["export", str(tmp_path)])
+    assert result.exit_code == 1
+    assert "no results store" in result.output
+    bad = CliRunner().invoke(cli, ["export", str(tmp_path), "--format", "pdf"])
+    assert bad.exit_code == 2  # click usage error
+
+
+def test_bad_options_and_input(tmp_path):
+    result = _align(tmp_path / "missing", "--out", tmp_path / "out")
+    assert result.exit_code == 1 and "no such file or folder" in result.output
+    assert _align(tmp_path, "--out", tmp_path / "out", "--points", "2").exit_code == 2
+    assert _align(tmp_path, "--out", tmp_path / "out", "--workers", "0").exit_code == 2
+    assert CliRunner().invoke(cli, ["align", "--help"]).exit_code == 0
+    assert CliRunner().invoke(cli, ["align", str(tmp_path)]).exit_code == 2  # --out is required
+
+
+def test_out_inside_input_with_recursive_is_refused(folder):
+    result = _align(folder, "--out", folder / "results", *FAST, "--recursive")
+    assert result.exit_code == 1
+    assert "is inside" in result.output and "--recursive" in result.output
+    # Without --recursive sub-folders are not read, so OUT may live there.
+    assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0
+    assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0

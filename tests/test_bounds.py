@@ -1,0 +1,166 @@
+"""Sampling tests: no bound of morphoalign.registration.bounds is ever violated."""
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.transform import Rotation
+
+from morphoalign.registration.bounds import (
+    SQRT3,
+    cube_angle,
+    make_bound,
+    pair_norm_bound,
+    psi2,
+    singular_value_bound,
+    sorted_norm_bound,
+    tight_remainder,
+)
+from morphoalign.registration.procrustes import alignment_energy, procrustes_rotation
+from registration_oracles import brute_force_optimum, normalised, random_rotation
+
+
+def F(P, Q, R):
+    """min over permutations of E(R, pi), by scipy's Hungarian solver (independent oracle)."""
+    rows, cols = linear_sum_assignment(-(P @ R.T) @ Q.T)
+    return alignment_energy(P, Q, R, cols)
+
+
+def expm(r):
+    return Rotation.from_rotvec(r).as_matrix()
+
+
+def angle(R):
+    return np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+
+
+def _clouds(rng, n):
+    return normalised(rng.normal(size=(n, 3)) * [1.5, 1.0, 0.6]), normalised(rng.normal(size=(n, 3)))
+
+
+def test_angle_lemma_by_sampling():
+    rng = np.random.default_rng(0)
+    for _ in range(1000):
+        r1 = rng.uniform(-np.pi, np.pi, 3)
+        r2 = r1 + rng.normal(size=3) * rng.choice([0.01, 0.3, 2.0])
+        assert angle(expm(r1).T @ expm(r2)) <= np.linalg.norm(r1 - r2) + 1e-12
+
+
+@pytest.mark.parametrize("determinant", [1, -1])
+def test_tight_remainder_identity(determinant):
+    """E(R* S) - E(R*) = 2 (1 - cos theta) B_w exactly when R* is optimal for the correspondence."""
+    rng = np.random.default_rng(1)
+    for _ in range(50):
+        P, Q = _clouds(rng, 20)
+        Qp = Q[rng.permutation(20)]
+        R = procrustes_rotation(P, Qp, determinant)
+        w = rng.normal(size=3)
+        w /= np.linalg.norm(w)
+        theta = rng.uniform(0, np.pi)
+        S = expm(theta * w)
+        lhs = alignment_energy(P, Qp, R @ S) - alignment_energy(P, Qp, R)
+        rhs = 2.0 * (1.0 - np.cos(theta)) * tight_remainder(P, Qp, R, w)
+        assert lhs == pytest.approx(rhs, abs=1e-12)
+
+
+def test_identity_fails_away_from_the_optimum():
+    """The first-order term vanishes only at the optimum: the identity is not a tautology."""
+    rng = np.random.default_rng(2)
+    P, Q = _clouds(rng, 20)
+    R = random_rotation(rng)
+    w = np.array([0.0, 0.0, 1.0])
+    lhs = alignment_energy(P, Q, R @ expm(0.3 * w)) - alignment_energy(P, Q, R)
+    assert abs(lhs - 2.0 * (1.0 - np.cos(0.3)) * tight_remainder(P, Q, R, w)) > 1e-6
+
+
+def test_pair_norm_bound_dominates_remainders():
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = rng.integers(4, 40)
+        P, Q = _clouds(rng, n)
+        B = pair_norm_bound(P, Q)
+        assert B <= np.linalg.norm(P) * np.linalg.norm(Q) + 1e-12
+        assert B == min(sorted_norm_bound(P, Q), singular_value_bound(P, Q))
+        Qp = Q[rng.permutation(n)]
+        assert np.sum(np.linalg.norm(P, axis=1) * np.linalg.norm(Qp, axis=1)) <= sorted_norm_bound(P, Q) + 1e-12
+        for R in (random_rotation(rng), procrustes_rotation(P, Qp, 1), procrustes_rotation(P, Qp, -1)):
+            assert tight_remainder(P, Qp, R, rng.normal(size=3)) <= B + 1e-12
+
+
+@pytest.mark.parametrize("name", ["tight", "paper"])
+def test_quasi_bound_at_correspondence_optima_by_sampling(name):
+    """E(R S, pi) - E(R, pi) <= Delta for R optimal for pi, S within the cube angle."""
+    rng = np.random.default_rng(4)
+    worst = 0.0
+    for _ in range(200):
+        n = rng.integers(5, 60)
+        P, Q = _clouds(rng, n)
+        Qp = Q[rng.permutation(n)]
+        bound = make_bound(name, P, Q)
+        R = procrustes_rotation(P, Qp, rng.choice([1, -1]))
+        h = rng.choice([0.01, 0.1, 0.5, 1.0, np.pi])
+        # A rotation of angle up to the cube's reach, biased to the far end.
+        theta = min(SQRT3 * h, np.pi) * rng.uniform(0.7, 1.0)
+        w = rng.normal(size=3)
+        S = expm(theta * w / np.linalg.norm(w))
+        excess = alignment_energy(P, Qp, R @ S) - alignment_energy(P, Qp, R)
+        assert excess <= bound.delta(h) + 1e-12
+        worst = max(worst, excess / bound.delta(h))
+    assert worst > 0.05  # the samples come close enough to the bound to test it
+
+
+@pytest.mark.parametrize("name", ["tight", "paper", "lipschitz"])
+def test_cube_containing_global_minimiser_is_never_cut(name):
+    """F(c) - Delta(h) <= F* for every cube (c, h) holding the global minimiser r*."""
+    rng = np.random.default_rng(5)
+    for _ in range(25):
+        P, Q = _clouds(rng, 6)
+        f_star, perm, determinant = brute_force_optimum(P, Q)
+        R_star = procrustes_rotation(P, Q[perm], determinant)
+        assert F(P, Q, R_star) == pytest.approx(f_star, abs=1e-12)
+        Ps = determinant * P  # the copy of P in whose rotation group R* lies
+        r_star = Rotation.from_matrix(determinant * R_star).as_rotvec()
+        bound = make_bound(name, Ps, Q)
+        for h in (0.02, 0.2, 0.6, 1.5):
+            for _ in range(10):
+                c = r_star + rng.uniform(-h, h, 3)
+                assert F(Ps, Q, expm(c)) - bound.delta(h) <= f_star + 1e-12
+
+
+def test_lipschitz_is_a_true_lower_bound_on_the_whole_cube():
+    rng = np.random.default_rng(6)
+    bound_hits = 0.0
+    for _ in range(150):
+        n = rng.integers(5, 40)
+        P, Q = _clouds(rng, n)
+        bound = make_bound("lipschitz", P, Q)
+        h = rng.choice([0.01, 0.1, 0.5, 1.0])
+        c = rng.uniform(-np.pi, np.pi, 3)
+        fc = F(P, Q, expm(c))
+        for _ in range(5):
+            x = c + rng.uniform(-h, h, 3)
+            drop = fc - F(P, Q, expm(x))
+            assert drop <= bound.delta(h) + 1e-12
+            bound_hits = max(bound_hits, drop / bound.delta(h))
+    assert bound_hits > 0.05
+
+
+def test_tight_is_the_smallest():
+    rng = np.random.default_rng(7)
+    P, Q = _clouds(rng, 30)
+    tight, paper, lipschitz = (make_bound(n, P, Q) for n in ("tight", "paper", "lipschitz"))
+    h = np.geomspace(1e-6, np.pi, 200)
+    assert np.all(tight.delta(h) <= paper.delta(h))
+    assert np.all(tight.delta(h) <= lipschitz.delta(h))
+    assert tight.delta(h)[0] > 0 and not tight.is_true_lower_bound and lipschitz.is_true_lower_bound
+
+
+def test_closed_forms():
+    assert psi2(1.0) == pytest.approx(np.e - 2.0)
+    assert psi2(1e-8) == pytest.approx(0.5e-16, rel=1e-6)
+    assert cube_angle(10.0) == pytest.approx(np.pi)
+    rng = np.random.default_rng(8)
+    P, Q = _clouds(rng, 10)
+    paper = make_bound("paper", P, Q)
+    assert paper.delta(0.1) == pytest.approx(2 * np.linalg.norm(P) * np.linalg.norm(Q) * psi2(SQRT3 * 0.1))
+    with pytest.raises(ValueError, match="unknown bound"):
+        make_bound("loose", P, Q)

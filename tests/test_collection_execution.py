@@ -1,0 +1,130 @@
+"""Pair execution back ends and the progress display."""
+
+from __future__ import annotations
+
+import io
+import sys
+
+import numpy as np
+import pytest
+
+import morphoalign.collection.execution as execution
+from morphoalign.collection.execution import PairOptions, Progress, run_pairs, solve_pair
+from morphoalign.collection.pairs import all_pairs, medoid, pair_matrices, pending_pairs
+from morphoalign.errors import MorphoalignError
+from morphoalign.registration.pair import align_pair
+
+
+def _clouds(n: int = 4, k: int = 10) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(0)
+    clouds = {}
+    for t in range(n):
+        c = rng.normal(size=(k, 3)) * [3, 2, 1]
+        c -= c.mean(axis=0)
+        clouds[f"c{t}"] = c / np.linalg.norm(c)
+    return clouds
+
+
+def test_pairs_are_all_unordered_pairs_once():
+    ids = ["b", "a", "d", "c"]
+    pairs = all_pairs(ids)
+    assert pairs == [("a", "b"), ("a", "c"), ("a", "d"), ("b", "c"), ("b", "d"), ("c", "d")]
+    assert pending_pairs(ids, {("a", "c"), ("b", "d")}) == [("a", "b"), ("a", "d"), ("b", "c"), ("c", "d")]
+
+
+def test_matrices_and_medoid():
+    clouds = _clouds()
+    options = PairOptions(method="local")
+    pairs = {(a, b): solve_pair(clouds, a, b, options) for a, b in all_pairs(clouds)}
+    m = pair_matrices(sorted(clouds), pairs)
+    assert np.array_equal(m.energies, m.energies.T) and np.array_equal(m.distances, np.sqrt(m.energies))
+    brute = min(sorted(clouds), key=lambda i: sum(m.distances[sorted(clouds).index(i)]))
+    assert medoid(m.ids, m.distances) == brute
+    with pytest.raises(MorphoalignError, match="c0-c1"):
+        pair_matrices(sorted(clouds), {k: v for k, v in pairs.items() if k != ("c0", "c1")})
+
+
+def test_serial_run_solves_each_pair_like_align_pair():
+    clouds = _clouds()
+    got = {}
+    run_pairs(clouds, all_pairs(clouds), PairOptions(method="local"), lambda a, b, r: got.setdefault((a, b), r),
+              workers=1)
+    assert sorted(got) == all_pairs(clouds)
+    for (a, b), r in got.items():
+        direct = align_pair(clouds[a], clouds[b], method="local")
+        assert r.energy == direct.energy and np.array_equal(r.permutation, direct.permutation)
+
+
+def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatch):
+    """The pool's initializer carries the clouds; each task carries two IDs only."""
+    recorded = {"init": [], "tasks": []}
+    real = execution.ProcessPoolExecutor
+
+    class Recording(real):
+        def __init__(self, *args, **kwargs):
+            recorded["init"].append(kwargs["initargs"])
+            assert kwargs["mp_context"].get_start_method() == "spawn"
+            super().__init__(*args, **kwargs)
+
+        def submit(self, fn, *args, **kwargs):
+            recorded["tasks"].append(args)
+            return super().submit(fn, *args, **kwargs)
+
+    monkeypatch.setattr(execution, "ProcessPoolExecutor", Recording)
+    clouds = _clouds()
+    got = {}
+    run_pairs(clouds, all_pairs(clouds), PairOptions(method="local"), lambda a, b, r: got.setdefault((a, b), r),
+              workers=2)
+    assert len(recorded["init"]) == 1
+    sent_clouds, _ = recorded["init"][0]
+    assert all(np.array_equal(sent_clouds[i], clouds[i]) for i in clouds)
+    assert sorted(recorded["tasks"]) == all_pairs(clouds)
+    assert all(len(t) == 2 and all(isinstance(x, str) for x in t) for t in recorded["tasks"])
+    for (a, b), r in got.items():
+        assert r.energy == align_pair(clouds[a], clouds[b], method="local").energy
+
+
+def test_missing_dask_is_a_clear_error(monkeypatch):
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)  # import now raises ImportError
+    with pytest.raises(MorphoalignError, match=r"pip install 'morphoalign\[dask\]'"):
+        run_pairs(_clouds(), [("c0", "c1")], PairOptions(method="local"), lambda *a: None, scheduler="tcp://x:1")
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_plain_lines_when_not_a_terminal():
+    stream = io.StringIO()
+    progress = Progress(20, 0, stream=stream)
+    progress.start()
+    for _ in range(20):
+        progress.advance()
+    progress.close()
+    lines = stream.getvalue().splitlines()
+    assert lines[0] == "aligning 20 of 20 pairs"
+    assert lines[-1].startswith("20/20 pairs") and "pairs/s" in lines[-1] and "ETA 00:00" in lines[-1]
+    assert "\r" not in stream.getvalue()
+    assert 10 <= len(lines) <= 13  # one line per tenth, not one per pair
+
+
+def test_progress_redraws_in_place_on_a_terminal_and_resumes_count():
+    stream = _Terminal()
+    progress = Progress(10, 4, stream=stream)
+    progress.start()
+    for _ in range(6):
+        progress.advance()
+    progress.close()
+    text = stream.getvalue()
+    assert text.startswith("\r[") and text.endswith("\n")
+    assert "4/10 pairs" in text and "10/10 pairs" in text and "#" * 24 in text
+
+
+def test_quiet_progress_writes_nothing():
+    stream = _Terminal()
+    progress = Progress(3, quiet=True, stream=stream)
+    progress.start()
+    progress.advance(3)
+    progress.close()
+    assert stream.getvalue() == ""

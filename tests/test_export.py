@@ -1,0 +1,146 @@
+"""Every export is parsed back and compared with the results it was written from."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from collection_fixtures import write_family
+from morphoalign.collection.export import (
+    MARKUPS_SCHEMA,
+    PAIR_COLUMNS,
+    landmark_coordinates,
+    read_landmarks_csv,
+    read_markups,
+    read_matrix_csv,
+    read_morphologika,
+    read_pairs_csv,
+    read_tps,
+    read_transforms_json,
+    to_common_frame,
+    write_exports,
+)
+from morphoalign.collection.run import align_collection, read_results
+from morphoalign.io import load_mesh
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory):
+    root = tmp_path_factory.mktemp("export")
+    write_family(root / "in", 5, seed=11)
+    align_collection(root / "in", root / "out", points=30, method="local", workers=1, quiet=True)
+    return root / "out", read_results(root / "out")
+
+
+def test_distance_matrices(finished):
+    out, result = finished
+    with open(out / "distances.csv", newline="") as fh:
+        header = next(csv.reader(fh))
+    assert header[0] == "" and header[1:] == result.specimens
+    ids, distances = read_matrix_csv(out / "distances.csv")
+    assert ids == result.specimens
+    assert np.array_equal(distances, result.distances)  # repr floats read back exactly
+    assert np.array_equal(distances, distances.T) and np.all(np.diag(distances) == 0)
+    ids, energies = read_matrix_csv(out / "energies.csv")
+    assert np.array_equal(energies, result.energies)
+    assert np.array_equal(np.sqrt(energies), distances)
+    for (a, b), p in result.pairs.items():
+        i, j = ids.index(a), ids.index(b)
+        assert energies[i, j] == p.energy
+    assert np.array_equal(np.load(out / "distances.npy"), distances)
+    assert (out / "specimens.txt").read_text().splitlines() == result.specimens
+
+
+def test_pairs_csv(finished):
+    out, result = finished
+    rows = read_pairs_csv(out / "pairs.csv")
+    assert (out / "pairs.csv").read_text().splitlines()[0] == ",".join(PAIR_COLUMNS)
+    assert len(rows) == len(result.specimens) * (len(result.specimens) - 1) // 2
+    for row in rows:
+        p = result.pairs[(row["a"], row["b"])]
+        assert row["a"] < row["b"]
+        assert (row["energy"], row["lower_bound"], row["gap"], row["seconds"]) == (
+            p.energy, p.lower_bound, p.gap, p.seconds)
+        assert row["distance"] == p.distance
+        assert (row["certified"], row["reflection"], row["evaluations"]) == (p.certified, p.reflection, p.evaluations)
+
+
+def test_transforms_map_original_coordinates_into_the_common_frame(finished):
+    out, result = finished
+    doc = read_transforms_json(out / "transforms.json")
+    assert doc["reference"] == result.sync.reference and doc["sync"] == "spectral"
+    assert "x_common = R @ (x - centroid) / scale" in doc["convention"]
+    assert np.allclose(doc["specimens"][result.sync.reference]["rotation"], np.eye(3))
+    for i in result.specimens:
+        entry = doc["specimens"][i]
+        r = entry["rotation"]
+        assert np.array_equal(r, result.sync.transforms[i])
+        assert np.allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert entry["determinant"] == pytest.approx(-1.0 if entry["mirrored"] else 1.0)
+        assert entry["mirrored"] == result.sync.mirrored[i]
+        raw = result.clouds[i] * result.scales[i] + result.centroids[i]  # original coordinates of the sample
+        common = to_common_frame(raw, r, entry["centroid"], entry["scale"])
+        assert np.allclose(common, result.clouds[i] @ result.sync.transforms[i].T, atol=1e-12)
+
+
+def test_aligned_meshes(finished):
+    out, result = finished
+    for i in result.specimens:
+        original = load_mesh(result.mesh_paths[i])
+        aligned = load_mesh(out / "aligned" / f"{i}.ply")
+        expected = (original.vertices - result.centroids[i]) @ result.sync.transforms[i].T
+        assert np.allclose(aligned.vertices, expected, atol=1e-12)
+        assert np.array_equal(aligned.faces, original.faces)
+
+
+def test_landmark_files_agree(finished):
+    out, result = finished
+    coords = landmark_coordinates(result)
+    stacked = np.stack([coords[i] for i in result.specimens])
+    k = len(result.clouds[result.specimens[0]])
+    assert stacked.shape == (5, k, 3)
+    names, morpho = read_morphologika(out / "landmarks.morphologika.txt")
+    assert names == result.specimens and np.array_equal(morpho, stacked)
+    ids, tps = read_tps(out / "landmarks.tps")
+    assert ids == result.specimens and np.array_equal(tps, stacked)
+    ids, wide = read_landmarks_csv(out / "landmarks.csv")
+    assert ids == result.specimens and np.array_equal(wide, stacked)
+    header = (out / "landmarks.csv").read_text().splitlines()[0].split(",")
+    assert header[:4] == ["id", "x1", "y1", "z1"] and header[-1] == f"z{k}"
+    for i in result.specimens:
+        doc = json.loads((out / "landmarks" / f"{i}.mrk.json").read_text())
+        assert doc["@schema"] == MARKUPS_SCHEMA
+        system, labels, positions = read_markups(out / "landmarks" / f"{i}.mrk.json")
+        assert system == "LPS" and labels[0] == f"{i}-1" and len(labels) == k
+        assert np.array_equal(positions, coords[i])
+
+
+def test_landmarks_lie_on_the_aligned_samples_in_one_order(finished):
+    out, result = finished
+    reference = result.sync.reference
+    assert np.array_equal(result.correspondences[reference], np.arange(len(result.clouds[reference])))
+    for i in result.specimens:
+        order = result.correspondences[i]
+        assert sorted(order.tolist()) == list(range(len(order)))  # a bijection onto the cloud
+        raw = result.clouds[i][order] * result.scales[i]
+        assert np.allclose(landmark_coordinates(result)[i], raw @ result.sync.transforms[i].T, atol=1e-12)
+
+
+def test_exports_are_deterministic(finished, tmp_path):
+    out, result = finished
+    write_exports(tmp_path, read_results(out))
+    for name in ("distances.csv", "energies.csv", "distances.npy", "pairs.csv", "transforms.json",
+                 "landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"):
+        assert (tmp_path / name).read_bytes() == (out / name).read_bytes(), name
+    for i in result.specimens:
+        assert (tmp_path / "aligned" / f"{i}.ply").read_bytes() == (out / "aligned" / f"{i}.ply").read_bytes()
+
+
+def test_morphologika_reader_reads_auto3dgm_output(shared_data):
+    names, points = read_morphologika(shared_data / "teeth15" / "reference_auto3dgm_R_output" / "morphologika_2.txt")
+    assert names == ["a01", "a02", "a03", "a04", "a05"]
+    assert points.shape == (5, 128, 3)
+    assert points[0, 0, 0] == pytest.approx(-5.7106990e-02)

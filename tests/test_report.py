@@ -1,0 +1,608 @@
+"""Tests of the off-screen report: geometry, rendering, figures, index.html, the CLI."""
+
+from __future__ import annotations
+
+import os
+import re
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+import trimesh  # noqa: E402
+from matplotlib.image import imread  # noqa: E402
+from scipy.spatial.distance import cdist  # noqa: E402
+
+from morphoalign.collection.result import CollectionResult, SyncResult  # noqa: E402
+from morphoalign.errors import MorphoalignError  # noqa: E402
+from morphoalign.io import write_ply  # noqa: E402
+from morphoalign.registration.result import PairAlignment  # noqa: E402
+from morphoalign.report import build as build_module  # noqa: E402
+from morphoalign.report import build_report  # noqa: E402
+from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
+from morphoalign.report.figures import gallery_layout  # noqa: E402
+from morphoalign.report.geometry import (  # noqa: E402
+    classical_mds,
+    cluster_order,
+    open_side,
+    principal_frame,
+    spanning_tree_edges,
+    standard_views,
+    to_common_frame,
+)
+from morphoalign.report.style import FigureStyle  # noqa: E402
+
+SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
+
+
+# ------------------------------------------------------------------ fixtures
+
+
+def _orthogonal(rng: np.random.Generator, mirrored: bool) -> np.ndarray:
+    q, r = np.linalg.qr(rng.normal(size=(3, 3)))
+    q = q * np.sign(np.diag(r))
+    if np.linalg.det(q) < 0:
+        q[:, 0] *= -1
+    return q @ np.diag([1.0, 1.0, -1.0]) if mirrored else q
+
+
+def _base_surface() -> tuple[np.ndarray, np.ndarray]:
+    """An asymmetric closed surface: a 3:2:1 ellipsoid with an off-centre bump."""
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v = np.asarray(sphere.vertices, dtype=float)
+    x, y, z = v.T
+    bump = 1.0 + 0.4 * np.exp(-6 * ((x - 0.6) ** 2 + (y - 0.5) ** 2 + (z - 0.4) ** 2))
+    return v * bump[:, None] * np.array([3.0, 2.0, 1.0]), np.asarray(sphere.faces, dtype=np.int64)
+
+
+def make_collection(folder: Path, n: int = 5, k: int = 60, *, mirrored=(2,), uncertified=((1, 3),),
+                    seed: int = 0) -> tuple[CollectionResult, dict[str, np.ndarray]]:
+    """A collection with known ground truth, written as PLY meshes in ``folder``.
+
+    Specimen ``i`` is a slightly stretched copy ``M_i`` of one surface; its
+    cloud is ``k`` fixed vertices, normalised, under a known orthogonal
+    ``G_i`` (a reflection for ``mirrored``) and a random point order; the
+    mesh file holds ``G_i (M_i - c_i) / s_i * scale_i + centroid_i``. The
+    synchronised transforms are ``G_i^T`` (reference: specimen 0, ``G_0 =
+    I``), each pair's rotation is ``G_b G_a^T`` with the true matching, and
+    its history converges geometrically to the energy (except the pairs in
+    ``uncertified``, which stop with a 10 % gap).
+    """
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    base, faces = _base_surface()
+    sample = np.sort(rng.choice(len(base), size=k, replace=False))
+    ids = [f"sp{i:02d}" for i in range(n)]
+    clouds, centroids, scales, paths, truth, order = {}, {}, {}, {}, {}, {}
+    for i, sid in enumerate(ids):
+        m = base * (1.0 + 0.06 * rng.normal(size=3))
+        c = m[sample].mean(axis=0)
+        s = float(np.linalg.norm(m[sample] - c))
+        g = np.eye(3) if i == 0 else _orthogonal(rng, mirrored=i in mirrored)
+        perm = rng.permutation(k)
+        normalised = (m - c) / s @ g.T
+        clouds[sid] = normalised[sample][perm]
+        scales[sid] = float(rng.uniform(0.5, 3.0))
+        centroids[sid] = rng.normal(size=3) * 5.0
+        write_ply(folder / f"{sid}.ply", normalised * scales[sid] + centroids[sid], faces)
+        paths[sid] = str(folder / f"{sid}.ply")
+        truth[sid], order[sid] = g, perm
+    pairs = {}
+    energies = np.zeros((n, n))
+    for ia in range(n):
+        for ib in range(ia + 1, n):
+            a, b = ids[ia], ids[ib]
+            rotation = truth[b] @ truth[a].T
+            inverse_b = np.argsort(order[b])
+            permutation = inverse_b[order[a]]
+            energy = float(np.sum((clouds[a] @ rotation.T - clouds[b][permutation]) ** 2))
+            depths = 4 + (ia + ib) % 4
+            per_depth = [1] + [int(8 * 1.6**d) for d in range(1, depths)]
+            stop = depths - 2 if (ia, ib) in uncertified else depths
+            evals = np.cumsum(per_depth[:stop])
+            upper = [energy * (1 + 0.5 * 0.5**d) for d in range(stop - 1)] + [energy]
+            lower = [energy * (1 - 0.8 * 0.3**d) for d in range(stop)]
+            # the last depth meets the tolerance (rtol = 1e-3) unless uncertified
+            lower[-1] = 0.9 * energy if (ia, ib) in uncertified else (1 - 5e-4) * energy
+            lower_bound = lower[-1]
+            pairs[(a, b)] = PairAlignment(
+                rotation=rotation, translation=np.zeros(3), permutation=permutation, energy=energy,
+                lower_bound=lower_bound, gap=energy - lower_bound, certified=(ia, ib) not in uncertified,
+                reflection=bool(np.linalg.det(rotation) < 0), evaluations=int(evals[-1]),
+                evaluations_per_depth=per_depth[:stop], seconds=0.01 * (ia + ib + 1), method="qbnb",
+                bound="tight", history=[(int(e), float(u), float(lo)) for e, u, lo in zip(evals, upper, lower)],
+            )
+            energies[ia, ib] = energies[ib, ia] = energy
+    distances = np.sqrt(energies)
+    transforms = {sid: truth[sid].T for sid in ids}
+    edges = [(ids[i], ids[j]) for i, j in spanning_tree_edges(distances)]
+    sync = SyncResult(
+        method="spectral", reference=ids[0], transforms=transforms,
+        mirrored={sid: bool(np.linalg.det(t) < 0) for sid, t in transforms.items()},
+        residuals={sid: float(1e-3 * (i + 1)) for i, sid in enumerate(ids)}, outliers=[],
+    )
+    result = CollectionResult(
+        specimens=ids, parameters={"points": k, "method": "qbnb", "rtol": 1e-3, "reflection": True, "seed": 0},
+        clouds=clouds, centroids=centroids, scales=scales, mesh_paths=paths, pairs=pairs, energies=energies,
+        distances=distances, sync=sync,
+        landmarks={sid: clouds[sid][np.argsort(order[sid])] @ transforms[sid].T for sid in ids},
+        mst_edges=edges,
+    )
+    return result, truth
+
+
+@pytest.fixture
+def collection(tmp_path):
+    result, _ = make_collection(tmp_path / "meshes")
+    return result
+
+
+@pytest.fixture(scope="module")
+def backend() -> RenderBackend:
+    found = probe_offscreen()
+    if not found.available:
+        pytest.skip(f"no off-screen rendering here: {found.reason}")
+    return found
+
+
+def _unavailable() -> RenderBackend:
+    return RenderBackend(available=False, window="", reason="no off-screen OpenGL backend: test says so")
+
+
+class _Links(HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.links: set[str] = set()
+
+    def handle_starttag(self, tag, attrs):
+        for key, value in attrs:
+            if key in ("src", "href") and value:
+                self.links.add(value)
+
+
+def _links(index: Path) -> set[str]:
+    parser = _Links()
+    parser.feed(index.read_text(encoding="utf-8"))
+    return parser.links
+
+
+def _foreground(image: np.ndarray) -> np.ndarray:
+    """Pixels that differ visibly from the white background."""
+    rgb = image[..., :3].astype(float)
+    if rgb.max() <= 1.0:
+        rgb = rgb * 255.0
+    return np.any(rgb < 235.0, axis=-1)
+
+
+def _assert_centred(tile: np.ndarray, what: str) -> None:
+    mask = _foreground(tile)
+    h, w = mask.shape
+    assert mask.mean() > 0.03, f"{what}: almost nothing drawn ({mask.mean():.3f} of the tile)"
+    ys, xs = np.nonzero(mask)
+    # The bounding box of the mesh straddles the tile's centre and leaves a margin.
+    assert xs.min() > 0 and ys.min() > 0 and xs.max() < w - 1 and ys.max() < h - 1, f"{what}: clipped at the edge"
+    cx, cy = 0.5 * (xs.min() + xs.max()), 0.5 * (ys.min() + ys.max())
+    assert abs(cx - w / 2) < 0.15 * w and abs(cy - h / 2) < 0.15 * h, f"{what}: off-centre ({cx:.0f}, {cy:.0f})"
+
+
+def _assert_picture(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    image = imread(path)
+    if size is not None:
+        assert (image.shape[1], image.shape[0]) == size, f"{path.name}: {image.shape[1]}x{image.shape[0]}"
+    grey = image[..., :3].mean(axis=-1)
+    assert grey.std() > 0.05, f"{path.name} is blank (pixel std {grey.std():.4f})"
+    return image
+
+
+# ------------------------------------------------------------------ geometry
+
+
+def test_principal_frame_is_a_rotation_sorted_by_variance():
+    rng = np.random.default_rng(1)
+    g = _orthogonal(rng, mirrored=False)
+    x = rng.normal(size=(500, 3)) * np.array([5.0, 2.0, 0.5])
+    x = x - x.mean(axis=0)
+    frame = principal_frame(x @ g.T)
+    assert np.allclose(frame.axes @ frame.axes.T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(frame.axes) == pytest.approx(1.0)
+    assert np.all(np.diff(frame.variances) <= 0)
+    # the axes are the columns of g (the stretch directions), up to sign
+    assert np.allclose(np.abs(frame.axes @ g), np.eye(3), atol=0.05)
+
+
+def test_principal_frame_signs_follow_the_heavy_tail():
+    rng = np.random.default_rng(2)
+    x = rng.exponential(size=(400, 3)) * np.array([4.0, 2.0, 1.0])
+    x = x - x.mean(axis=0)
+    frame = principal_frame(x)
+    for k in range(2):
+        assert np.sum((x @ frame.axes[k]) ** 3) > 0
+    flipped = principal_frame(-x)
+    assert np.allclose(flipped.axes[:2], -frame.axes[:2])
+
+
+def test_standard_views_are_proper_screen_bases():
+    rng = np.random.default_rng(3)
+    frame = principal_frame(rng.normal(size=(200, 3)) * np.array([3.0, 2.0, 1.0]))
+    views = standard_views(frame)
+    assert [v.name for v in views] == ["axis 3", "axis 2", "axis 1"]
+    for view in views:
+        basis = np.array([view.right, view.up, view.direction])
+        assert np.allclose(basis @ basis.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(basis) == pytest.approx(1.0)
+    # the first view shows the two largest axes across and up
+    assert np.allclose(views[0].right, frame.axes[0]) and np.allclose(views[0].up, frame.axes[1])
+    pts = np.array([[1.0, 2.0, 3.0]]) @ frame.axes
+    assert np.allclose(views[0].project(pts), [[1.0, 2.0]])
+
+
+def test_open_side_points_out_of_an_open_surface():
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    v, f = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    assert open_side(v, f) is None  # closed: the normals cancel
+    dome = f[np.all(v[f][:, :, 2] > -0.2, axis=1)]  # the base cut away, normals still outward
+    direction = open_side(v, dome)
+    assert direction is not None and direction[2] > 0.9 * np.linalg.norm(direction)
+    assert open_side(v, dome[:, ::-1])[2] < 0  # inward normals: the other side
+
+
+def test_principal_frame_turns_its_third_axis_toward_a_hint():
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(300, 3)) * np.array([3.0, 2.0, 1.0])
+    frame = principal_frame(x)
+    for toward in (frame.axes[2], -frame.axes[2]):
+        turned = principal_frame(x, toward=toward + 0.1 * frame.axes[0])
+        assert turned.axes[2] @ toward > 0
+        assert np.allclose(turned.axes[0], frame.axes[0])
+        assert np.linalg.det(turned.axes) == pytest.approx(1.0)
+
+
+def test_to_common_frame_inverts_the_raw_placement():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(30, 3))
+    g = _orthogonal(rng, mirrored=True)
+    raw = x @ g.T * 2.5 + np.array([1.0, -2.0, 3.0])
+    assert np.allclose(to_common_frame(raw, [1.0, -2.0, 3.0], 2.5, g.T), x)
+
+
+def test_classical_mds_recovers_euclidean_configurations():
+    rng = np.random.default_rng(5)
+    points = rng.normal(size=(9, 2)) * np.array([3.0, 1.0])
+    d = cdist(points, points)
+    mds = classical_mds(d, 2)
+    assert np.allclose(cdist(mds.coordinates, mds.coordinates), d, atol=1e-9)
+    assert mds.explained.sum() == pytest.approx(1.0)
+    assert mds.explained[0] > mds.explained[1]
+    # planar data have no third dimension
+    assert abs(mds.eigenvalues[2]) < 1e-9
+
+
+def test_classical_mds_of_3d_points_keeps_the_two_main_axes():
+    rng = np.random.default_rng(6)
+    points = rng.normal(size=(12, 3)) * np.array([4.0, 2.0, 0.1])
+    mds = classical_mds(cdist(points, points), 2)
+    centred = points - points.mean(axis=0)
+    planar = centred[:, :2]
+    # the embedding is the projection on the two main axes, up to an orthogonal map
+    assert np.allclose(cdist(mds.coordinates, mds.coordinates), cdist(planar, planar), atol=0.1)
+    assert 0.95 < mds.explained.sum() < 1.0
+
+
+def test_cluster_order_keeps_groups_together():
+    rng = np.random.default_rng(7)
+    points = np.concatenate([rng.normal(size=(4, 2)) * 0.1, rng.normal(size=(5, 2)) * 0.1 + 10.0])
+    permutation = rng.permutation(9)
+    points = points[permutation]
+    group = (permutation >= 4).astype(int)
+    clustering = cluster_order(cdist(points, points))
+    assert sorted(clustering.order) == list(range(9))
+    labels = group[clustering.order]
+    assert np.count_nonzero(np.diff(labels)) == 1
+
+
+def test_spanning_tree_matches_brute_force_minimum():
+    import itertools
+
+    import networkx as nx
+
+    rng = np.random.default_rng(8)
+    points = rng.normal(size=(6, 3))
+    d = cdist(points, points)
+    edges = spanning_tree_edges(d)
+    assert len(edges) == 5
+    weight = sum(d[i, j] for i, j in edges)
+    best = np.inf
+    for subset in itertools.combinations(itertools.combinations(range(6), 2), 5):
+        graph = nx.Graph(subset)
+        if graph.number_of_nodes() == 6 and nx.is_tree(graph):
+            best = min(best, sum(d[i, j] for i, j in subset))
+    assert weight == pytest.approx(best)
+
+
+def test_parse_size_and_bad_options(collection, tmp_path):
+    assert build_module.parse_size("8x6") == (8.0, 6.0)
+    assert build_module.parse_size(" 7.5 X 5 ") == (7.5, 5.0)
+    for bad in ("8", "8x", "x6", "-8x6", "eightxsix"):
+        with pytest.raises(MorphoalignError, match="--size"):
+            build_module.parse_size(bad)
+    with pytest.raises(MorphoalignError, match="--size"):
+        build_report(collection, tmp_path, size=(0.1, 6), probe=_unavailable)
+    with pytest.raises(MorphoalignError, match="--dpi"):
+        build_report(collection, tmp_path, dpi=0, probe=_unavailable)
+    with pytest.raises(MorphoalignError, match="--pair: no specimen 'nope'"):
+        build_report(collection, tmp_path, pair=("sp00", "nope"), probe=_unavailable)
+    with pytest.raises(MorphoalignError, match="--pair: needs two different"):
+        build_report(collection, tmp_path, pair=("sp01", "sp01"), probe=_unavailable)
+
+
+# ------------------------------------------------------------------ rendering
+
+
+def test_render_tiles_centre_every_specimen(collection, backend, tmp_path):
+    from morphoalign.report.render import TileMesh, render_tiles
+
+    frame = build_module._frame(collection, tmp_path)
+    tiles = []
+    for sid in collection.specimens:
+        vertices, faces, note = build_module._load_surface(collection, Path("/nonexistent"), sid)
+        assert note == "" and faces is not None
+        tiles.append(TileMesh(vertices, faces, collection.sync.mirrored[sid]))
+    sizes = [(round(120 * w / frame.half_height), 120) for w in frame.half_widths]
+    rows = list(render_tiles(tiles, frame.views, parallel_scale=frame.half_height, sizes=sizes))
+    assert len(rows) == len(collection.specimens)
+    for sid, row in zip(collection.specimens, rows):
+        assert [tile.shape for tile in row] == [(h, w, 3) for w, h in sizes]
+        for k in range(3):
+            _assert_centred(row[k], f"{sid} view {k}")
+    # every specimen is the same shape up to a small stretch in the same frame,
+    # so the same view of two specimens covers nearly the same pixels
+    first, second = _foreground(rows[0][0]), _foreground(rows[1][0])
+    overlap = np.logical_and(first, second).sum() / np.logical_or(first, second).sum()
+    assert overlap > 0.8
+    # the three views of one specimen differ (different axes of a 3:2:1 shape)
+    areas = [_foreground(rows[0][k]).sum() for k in range(3)]
+    assert areas[0] > areas[1] > areas[2]
+
+
+def test_common_frame_undoes_the_known_poses(tmp_path):
+    result, truth = make_collection(tmp_path / "m", n=3)
+    for sid in result.specimens:
+        vertices, _, _ = build_module._load_surface(result, tmp_path, sid)
+        cloud = result.clouds[sid] @ result.sync.transforms[sid].T
+        # the sampled points are mesh vertices, so they appear in the common-frame mesh
+        assert np.min(cdist(cloud, vertices), axis=1).max() < 1e-9
+
+
+# ------------------------------------------------------------------ the report
+
+
+EXPECTED = {"gallery", "overlay", "pair", "distances", "mds", "convergence_pair", "convergence_summary"}
+
+
+def test_build_report_writes_every_figure_as_a_real_picture(collection, tmp_path, backend):
+    style = FigureStyle(dpi=80, size=(8.0, 6.0))
+    summary = build_report(collection, tmp_path / "out", dpi=80, size=(8.0, 6.0))
+    assert summary.not_rendered == []
+    assert {f.name for f in summary.figures} == EXPECTED
+    assert summary.index == tmp_path / "out" / "report" / "index.html"
+    for figure in summary.figures:
+        assert figure.path.parent == summary.report_dir
+        if figure.name == "gallery":
+            frame = build_module._frame(collection, tmp_path)
+            layout = gallery_layout(len(collection.specimens), frame.half_widths, frame.half_height, style)
+            image = _assert_picture(figure.path, (layout.width_px, layout.height_px))
+            for i, sid in enumerate(collection.specimens):
+                for k in range(3):
+                    x, y, w, h = layout.tile_box(i, k)
+                    tile = image[y: y + h, x: x + w]
+                    _assert_centred(tile, f"gallery tile {sid}/{k}")
+        else:
+            _assert_picture(figure.path, style.pixels)
+    # the default pair is the one with the largest gap (the uncertified one)
+    assert (summary.report_dir / "pair_sp01_sp03.png").exists()
+    assert (summary.report_dir / "convergence_sp01_sp03.png").exists()
+
+
+def test_index_references_exactly_the_files_that_exist(collection, tmp_path, backend):
+    report_dir = tmp_path / "out" / "report"
+    report_dir.mkdir(parents=True)
+    (report_dir / "pair_old_one.png").write_bytes(b"stale")
+    summary = build_report(collection, tmp_path / "out", dpi=60, pair=("sp04", "sp00"))
+    links = _links(summary.index)
+    assert all(not re.match(r"^[a-z]+://", link) for link in links), "no network resources"
+    files = {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    assert links == files
+    assert "pair_old_one.png" not in files
+    assert "pair_sp04_sp00.png" in files
+    text = summary.index.read_text(encoding="utf-8")
+    # uncertified pair and mirrored specimen are flagged in the tables
+    assert '<tr class="flag"><td>sp01</td><td>sp03</td>' in text
+    assert "sp02" in text.split("mirrored specimens")[1].split("</tr>")[0]
+    assert "Some figures could not be rendered" not in text
+
+
+def test_pair_given_in_either_order_uses_the_reversed_alignment(collection):
+    forward = build_module.pair_alignment(collection, "sp00", "sp04")
+    backward = build_module.pair_alignment(collection, "sp04", "sp00")
+    p, q = collection.clouds["sp04"], collection.clouds["sp00"]
+    residual = np.sum((p @ backward.rotation.T - q[backward.permutation]) ** 2)
+    assert residual == pytest.approx(forward.energy)
+
+
+def test_without_rendering_the_numeric_figures_are_still_made(collection, tmp_path):
+    summary = build_report(collection, tmp_path / "out", dpi=60, probe=_unavailable)
+    assert [p.name for p in summary.not_rendered] == ["gallery"]
+    assert "test says so" in summary.not_rendered[0].reason
+    assert {f.name for f in summary.figures} == EXPECTED - {"gallery"}
+    for figure in summary.figures:
+        _assert_picture(figure.path, FigureStyle(dpi=60).pixels)
+    assert not (summary.report_dir / "gallery.png").exists()
+    text = summary.index.read_text(encoding="utf-8")
+    warning = text.split('<div class="warning">')[1].split("</div>")[0]
+    assert "Alignment gallery" in warning and "no off-screen OpenGL backend: test says so" in warning
+    assert "gallery.png" not in _links(summary.index)
+    assert (summary.report_dir / "pairs.csv").read_text().count("\n") == 1 + len(collection.pairs)
+
+
+def test_a_figure_that_fails_is_named_and_the_rest_are_made(collection, tmp_path, monkeypatch):
+    def broken(*args, **kwargs):
+        raise ValueError("cannot draw this")
+
+    monkeypatch.setattr(build_module.fig, "mds_figure", broken)
+    summary = build_report(collection, tmp_path / "out", dpi=60, probe=_unavailable)
+    assert {p.name for p in summary.not_rendered} == {"gallery", "mds"}
+    assert "ValueError: cannot draw this" in summary.index.read_text(encoding="utf-8")
+    assert not (summary.report_dir / "mds.png").exists()
+    assert "distances.png" in _links(summary.index)
+
+
+def test_missing_mesh_is_drawn_as_points_and_noted(collection, tmp_path, backend):
+    Path(collection.mesh_paths["sp03"]).unlink()
+    summary = build_report(collection, tmp_path / "out", dpi=60)
+    assert summary.not_rendered == []
+    assert any(note.startswith("sp03: mesh unreadable") for note in summary.notes)
+    assert "sampled points drawn" in summary.index.read_text(encoding="utf-8")
+
+
+def test_changed_mesh_falls_back_to_the_aligned_export(collection, tmp_path):
+    from morphoalign.io import load_mesh
+
+    out = tmp_path / "out"
+    original = load_mesh(collection.mesh_paths["sp01"])
+    collection.parameters["sha256"] = {s: load_mesh(p).sha256 for s, p in collection.mesh_paths.items()}
+    collection.parameters["sha256"]["sp01"] = "0" * 64
+    vertices, faces, note = build_module._load_surface(collection, out, "sp01")
+    assert faces is None and note.startswith("mesh file changed since alignment")
+    # the aligned export (common frame, original size) is used when present
+    (out / "aligned").mkdir(parents=True)
+    moved = (original.vertices - collection.centroids["sp01"]) @ collection.sync.transforms["sp01"].T
+    write_ply(out / "aligned" / "sp01.ply", moved, original.faces)
+    vertices, faces, note = build_module._load_surface(collection, out, "sp01")
+    expected = to_common_frame(original.vertices, collection.centroids["sp01"], collection.scales["sp01"],
+                               collection.sync.transforms["sp01"])
+    assert np.allclose(vertices, expected, atol=1e-6) and "aligned/sp01.ply" in note
+    _, _, fine = build_module._load_surface(collection, out, "sp00")
+    assert fine == ""
+
+
+def test_probe_survives_a_crashing_gl_stack(monkeypatch):
+    from morphoalign.report import backend as backend_module
+
+    ok, reason = backend_module._try_window("vtkNoSuchRenderWindow", 60.0)
+    assert not ok and reason.startswith("vtkNoSuchRenderWindow: ")
+    # a bad choice in the environment falls back to the standard classes
+    monkeypatch.setenv("VTK_DEFAULT_OPENGL_WINDOW", "vtkNoSuchRenderWindow")
+    monkeypatch.setattr(backend_module, "WINDOW_CLASSES", ("vtkNoSuchRenderWindow", "vtkAlsoMissingWindow"))
+    found = backend_module.probe_offscreen.__wrapped__(60.0)
+    assert not found.available and found.window == ""
+    assert found.reason.startswith("no off-screen OpenGL backend: vtkNoSuchRenderWindow: ")
+    assert "vtkAlsoMissingWindow: " in found.reason
+
+
+def test_report_is_deterministic(collection, tmp_path):
+    # with rendering where the machine has it: the gallery is reproducible too
+    first = build_report(collection, tmp_path / "a", dpi=60)
+    second = build_report(collection, tmp_path / "b", dpi=60)
+    assert [f.name for f in first.figures] == [f.name for f in second.figures]
+    for f, g in zip(first.figures, second.figures):
+        assert f.path.read_bytes() == g.path.read_bytes(), f.name
+    assert first.index.read_text() == second.index.read_text()
+
+
+def test_dpi_and_size_set_the_pixel_size(collection, tmp_path):
+    summary = build_report(collection, tmp_path / "out", dpi=50, size=(6.0, 4.0), probe=_unavailable)
+    for figure in summary.figures:
+        _assert_picture(figure.path, (300, 200))
+
+
+# ------------------------------------------------------------------ command line
+
+
+def test_report_command_rerenders_from_the_store(collection, tmp_path, monkeypatch):
+    from click.testing import CliRunner
+
+    import morphoalign.collection.run as run
+    from morphoalign.cli import cli
+
+    out = tmp_path / "out"
+    seen = []
+
+    def fake_read_results(path, **kwargs):
+        seen.append(Path(path))
+        return collection
+
+    monkeypatch.setattr(run, "read_results", fake_read_results)
+    monkeypatch.setattr(build_module, "probe_offscreen", _unavailable)
+    runner = CliRunner()
+    res = runner.invoke(cli, ["report", str(out), "--pair", "sp02", "sp03", "--dpi", "40", "--size", "5x4"])
+    assert res.exit_code == 0, res.output
+    assert seen == [out]
+    assert (out / "report" / "index.html").exists()
+    _assert_picture(out / "report" / "pair_sp02_sp03.png", (200, 160))
+    assert "Alignment gallery not rendered" in res.output
+    bad = runner.invoke(cli, ["report", str(out), "--size", "big"])
+    assert bad.exit_code == 1 and "--size" in bad.output and len(bad.output.strip().splitlines()) == 1
+    unknown = runner.invoke(cli, ["report", str(out), "--pair", "sp02", "zz"])
+    assert unknown.exit_code == 1 and "--pair: no specimen 'zz'" in unknown.output
+
+
+@pytest.mark.parametrize("method", ["qbnb", "local"])
+def test_report_command_end_to_end_from_a_real_store(tmp_path, method, monkeypatch):
+    from click.testing import CliRunner
+
+    from morphoalign.cli import cli
+    from morphoalign.collection.run import align_collection
+
+    make_collection(tmp_path / "meshes", n=3, k=20)
+    out = tmp_path / "out"
+    align_collection(tmp_path / "meshes", out, points=24, method=method, workers=1, quiet=True)
+    if method == "local":
+        # the numeric figures alone, for a method without a convergence history
+        monkeypatch.setattr(build_module, "probe_offscreen", _unavailable)
+    res = CliRunner().invoke(cli, ["report", str(out), "--dpi", "50", "--size", "6x4"])
+    assert res.exit_code == 0, res.output
+    report_dir = out / "report"
+    links = _links(report_dir / "index.html")
+    assert links == {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    pngs = sorted(report_dir.glob("*.png"))
+    rendering = method == "qbnb" and probe_offscreen().available
+    expected = len(EXPECTED) - (0 if rendering else 1)
+    assert len(pngs) == expected
+    for png in pngs:
+        _assert_picture(png, None if png.name == "gallery.png" else (300, 200))
+    text = (report_dir / "index.html").read_text(encoding="utf-8")
+    assert f"<td><code>{method}</code></td>" in text
+
+
+def test_report_command_without_a_store_fails_in_one_line(tmp_path):
+    from click.testing import CliRunner
+
+    from morphoalign.cli import cli
+
+    res = CliRunner().invoke(cli, ["report", str(tmp_path / "nothing")])
+    assert res.exit_code == 1
+    assert len(res.output.strip().splitlines()) == 1 and res.output.startswith("Error:")
+
+
+# ------------------------------------------------------------------ real data
+
+
+def test_real_molar_is_centred_in_its_tiles(backend):
+    if not SHARED_DATA.is_dir():
+        pytest.skip("../shared/data is not available")
+    from morphoalign.io import load_mesh
+    from morphoalign.report.render import TileMesh, render_tiles
+    from morphoalign.sampling import sample_specimen
+
+    path = sorted((SHARED_DATA / "teeth15" / "meshes").glob("*.off"))[0]
+    specimen = load_mesh(path)
+    cloud = sample_specimen(specimen, 128)
+    views = standard_views(principal_frame(cloud.points))
+    vertices = to_common_frame(specimen.vertices, cloud.centroid, cloud.scale, np.eye(3))
+    half = 1.12 * float(np.abs(cloud.points @ np.array([v.right for v in views] + [v.up for v in views]).T).max())
+    (row,) = render_tiles([TileMesh(vertices, specimen.faces)], views, parallel_scale=half, sizes=[(150, 150)] * 3)
+    for k in range(3):
+        _assert_centred(row[k], f"{path.name} view {k}")

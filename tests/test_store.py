@@ -1,0 +1,133 @@
+"""The SQLite results store: exact round trips, one row per pair, refusal of stale parameters."""
+
+from __future__ import annotations
+
+import sqlite3
+
+import numpy as np
+import pytest
+
+from morphoalign.collection.run import read_results, result_parameters
+from morphoalign.collection.store import (
+    RESULT_PARAMETERS,
+    ResultsStore,
+    StoredSpecimen,
+    check_compatible,
+    store_path,
+)
+from morphoalign.errors import MorphoalignError
+from morphoalign.registration.result import PairAlignment
+
+
+def _specimens(n: int = 3, k: int = 5) -> list[StoredSpecimen]:
+    rng = np.random.default_rng(0)
+    out = []
+    for t in range(n):
+        cloud = rng.normal(size=(k, 3))
+        cloud -= cloud.mean(axis=0)
+        cloud /= np.linalg.norm(cloud)
+        out.append(StoredSpecimen(id=f"sp{t}", mesh_path=f"/data/sp{t}.ply", sha256=f"{t:064x}", cloud=cloud,
+                                  centroid=rng.normal(size=3), scale=float(rng.uniform(1, 2))))
+    return out
+
+
+def _alignment(seed: int, k: int = 5) -> PairAlignment:
+    rng = np.random.default_rng(seed)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    e = float(rng.uniform(0, 1))
+    return PairAlignment(rotation=q, translation=np.zeros(3), permutation=rng.permutation(k), energy=e,
+                         lower_bound=e * 0.9999, gap=e * 1e-4, certified=True, reflection=bool(np.linalg.det(q) < 0),
+                         evaluations=17, evaluations_per_depth=[8, 9], seconds=0.123456789, method="qbnb",
+                         bound="tight", history=[(8, e, 0.0), (17, e, e * 0.9999)])
+
+
+PARAMS = result_parameters(points=5, method="qbnb", rtol=1e-4, reflection=True, seed=0, sampling="surface",
+                           time_limit=None)
+
+
+def test_round_trip_is_exact_and_wal(tmp_path):
+    specimens = _specimens()
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        assert store.journal_mode() == "wal"
+        assert not store.is_initialised()
+        store.initialise({**PARAMS, "sync": "spectral"}, specimens)
+        assert store.add_pair("sp0", "sp1", _alignment(1))
+        assert store.add_pair("sp0", "sp2", _alignment(2))
+    with ResultsStore(tmp_path / "r.sqlite") as store:
+        assert store.parameters() == {**PARAMS, "sync": "spectral"}
+        back = store.specimens()
+        pairs = store.pairs()
+        assert store.finished_pairs() == {("sp0", "sp1"), ("sp0", "sp2")}
+    for a, b in zip(specimens, back):
+        assert (a.id, a.mesh_path, a.sha256, a.scale) == (b.id, b.mesh_path, b.sha256, b.scale)
+        assert np.array_equal(a.cloud, b.cloud) and np.array_equal(a.centroid, b.centroid)
+    for key, seed in ((("sp0", "sp1"), 1), (("sp0", "sp2"), 2)):
+        original = _alignment(seed)
+        assert pairs[key].to_dict() == original.to_dict()
+        assert np.array_equal(pairs[key].rotation, original.rotation)
+
+
+def test_a_pair_is_stored_once_and_ordered(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise(PARAMS, _specimens())
+        assert store.add_pair("sp0", "sp1", _alignment(1))
+        assert not store.add_pair("sp0", "sp1", _alignment(5))  # first result is final
+        assert store.pairs()[("sp0", "sp1")].energy == _alignment(1).energy
+        with pytest.raises(ValueError):
+            store.add_pair("sp1", "sp0", _alignment(1))
+    db = sqlite3.connect(tmp_path / "r.sqlite")
+    with pytest.raises(sqlite3.IntegrityError):
+        db.execute("INSERT INTO pairs VALUES ('sp0','sp1',0,0,0,1,0,1,0,'{}')")
+    assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 1
+
+
+def test_missing_and_empty_store_are_user_errors(tmp_path):
+    with pytest.raises(MorphoalignError, match="no results store"):
+        ResultsStore(tmp_path / "nothing.sqlite")
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        with pytest.raises(MorphoalignError, match="empty"):
+            store.parameters()
+    (tmp_path / "junk.sqlite").write_bytes(b"this is not a database" * 100)
+    with pytest.raises(MorphoalignError, match="not a usable results store"):
+        ResultsStore(tmp_path / "junk.sqlite")
+
+
+def test_unfinished_run_cannot_be_read(tmp_path):
+    with ResultsStore(store_path(tmp_path), create=True) as store:
+        store.initialise(PARAMS, _specimens())
+        store.add_pair("sp0", "sp1", _alignment(1))
+    with pytest.raises(MorphoalignError, match="2 of 3 pairs are not aligned yet"):
+        read_results(tmp_path)
+
+
+@pytest.mark.parametrize("key", RESULT_PARAMETERS)
+def test_each_result_parameter_change_is_refused(key):
+    specimens = _specimens()
+    hashes = {s.id: s.sha256 for s in specimens}
+    changed = dict(PARAMS)
+    changed[key] = {"points": 6, "method": "local", "bound": "paper", "rtol": 1e-3, "atol": 1e-9,
+                    "reflection": False, "seed": 1, "sampling": "vertices", "time_limit": 5.0}[key]
+    check_compatible("OUT", PARAMS, specimens, dict(PARAMS), hashes)  # identical: accepted
+    with pytest.raises(MorphoalignError) as info:
+        check_compatible("OUT", PARAMS, specimens, changed, hashes)
+    message = str(info.value)
+    assert "\n" not in message and message.startswith("OUT:")
+    assert key in message and "--overwrite" in message
+
+
+def test_specimen_set_and_content_changes_are_refused():
+    specimens = _specimens()
+    hashes = {s.id: s.sha256 for s in specimens}
+    with pytest.raises(MorphoalignError, match=r"different set of specimens \(new: sp9; missing: sp2\)"):
+        check_compatible("OUT", PARAMS, specimens, PARAMS, {"sp0": hashes["sp0"], "sp1": hashes["sp1"], "sp9": "x"})
+    with pytest.raises(MorphoalignError, match=r"mesh content changed .*\(sp1\)"):
+        check_compatible("OUT", PARAMS, specimens, PARAMS, {**hashes, "sp1": "f" * 64})
+
+
+def test_update_parameters_rejects_result_parameters(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise(PARAMS, _specimens())
+        store.update_parameters({"reference": "sp1", "sync": "mst"})
+        assert store.parameters()["reference"] == "sp1"
+        with pytest.raises(ValueError):
+            store.update_parameters({"points": 9})

@@ -1,0 +1,189 @@
+"""Synchronisation of pairwise O(3) transforms (mst and spectral) against known ground truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from collection_fixtures import random_orthogonal
+from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
+from morphoalign.collection.sync import (
+    alignment_graph,
+    consistency_residuals,
+    edge_permutation,
+    edge_rotation,
+    flag_outliers,
+    minimum_spanning_tree,
+    project_orthogonal,
+    synchronise,
+)
+from morphoalign.errors import MorphoalignError
+from morphoalign.registration.result import PairAlignment
+
+
+def _alignment(rotation: np.ndarray, permutation: np.ndarray, energy: float) -> PairAlignment:
+    return PairAlignment(
+        rotation=rotation, translation=np.zeros(3), permutation=permutation, energy=energy,
+        lower_bound=energy, gap=0.0, certified=True, reflection=bool(np.linalg.det(rotation) < 0),
+        evaluations=1, evaluations_per_depth=[1], seconds=0.0, method="local", bound="none",
+    )
+
+
+def _noisy(rotation: np.ndarray, rng: np.random.Generator, noise: float) -> np.ndarray:
+    return project_orthogonal(rotation + rng.normal(scale=noise, size=(3, 3)), proper=np.linalg.det(rotation) > 0)
+
+
+def synthetic_pairs(n: int, *, seed: int = 0, noise: float = 0.0, mirrored=(), k: int = 6):
+    """Pairs from known world orientations ``W_i`` (``R_ij = W_j^T W_i``) and point orders.
+
+    Specimen ``i``'s cloud is ``base[order_i]`` in its own pose, so the
+    true bijection from ``i`` to ``j`` is ``inverse(order_j)[order_i]``.
+    """
+    rng = np.random.default_rng(seed)
+    ids = [f"x{t:02d}" for t in range(n)]
+    world = {i: random_orthogonal(rng, mirrored=t in mirrored) for t, i in enumerate(ids)}
+    orders = {i: rng.permutation(k) for i in ids}
+    energies = {}
+    pairs = {}
+    for a_pos, a in enumerate(ids):
+        for b in ids[a_pos + 1:]:
+            inverse_b = np.argsort(orders[b])
+            energy = float(rng.uniform(0.01, 0.05))
+            pairs[(a, b)] = _alignment(_noisy(world[b].T @ world[a], rng, noise), inverse_b[orders[a]], energy)
+            energies[(a, b)] = energy
+    return ids, world, orders, pairs
+
+
+def _frame_errors(transforms, world, reference):
+    """``||T_i - W_ref^T W_i||_F`` for each specimen (the truth expressed in the reference frame)."""
+    return {i: float(np.linalg.norm(transforms[i] - world[reference].T @ world[i])) for i in transforms}
+
+
+@pytest.mark.parametrize("method", ["spectral", "mst"])
+def test_exact_pairs_give_exact_frames(method):
+    ids, world, _, pairs = synthetic_pairs(7, mirrored={2, 5})
+    result = synchronise(alignment_graph(ids, pairs), "x03", method)
+    errors = _frame_errors(result.transforms, world, "x03")
+    assert max(errors.values()) < 1e-9
+    assert np.allclose(result.transforms["x03"], np.eye(3))
+    expected_mirrored = {i: bool(np.linalg.det(world["x03"].T @ world[i]) < 0) for i in ids}
+    assert result.mirrored == expected_mirrored
+    assert sum(result.mirrored.values()) == 2
+    assert max(result.residuals.values()) < 1e-9
+    assert result.outliers == []
+
+
+@pytest.mark.parametrize("method, tolerance", [("spectral", 0.06), ("mst", 0.25)])
+def test_noisy_pairs_stay_close(method, tolerance):
+    """Noise of 0.02 per matrix entry on every edge (about 0.04 Frobenius after projection).
+
+    The tree composes the noise of up to a few edges; the spectral method
+    averages all 45 edges, so its frames are tighter.
+    """
+    ids, world, _, pairs = synthetic_pairs(10, seed=1, noise=0.02, mirrored={4})
+    result = synchronise(alignment_graph(ids, pairs), "x00", method)
+    errors = _frame_errors(result.transforms, world, "x00")
+    assert max(errors.values()) < tolerance
+    for t in result.transforms.values():
+        assert np.allclose(t @ t.T, np.eye(3), atol=1e-12)
+
+
+def test_spectral_survives_corrupted_edges_that_break_the_tree():
+    """Three wrong edges, made the closest pairs so the MST must use them."""
+    ids, world, _, pairs = synthetic_pairs(12, seed=2, noise=0.01, mirrored={3, 8})
+    rng = np.random.default_rng(7)
+    corrupted = [("x01", "x05"), ("x02", "x09"), ("x04", "x10")]
+    for key in corrupted:
+        good = pairs[key]
+        pairs[key] = _alignment(random_orthogonal(rng, mirrored=True) @ good.rotation, good.permutation, 1e-4)
+    graph = alignment_graph(ids, pairs)
+    tree_edges = {tuple(sorted(e)) for e in minimum_spanning_tree(graph).edges}
+    assert set(corrupted) <= tree_edges
+
+    mst = synchronise(graph, "x00", "mst")
+    spectral = synchronise(graph, "x00", "spectral")
+    mst_errors = _frame_errors(mst.transforms, world, "x00")
+    spectral_errors = _frame_errors(spectral.transforms, world, "x00")
+    assert max(mst_errors.values()) > 0.5  # the tree composes the bad edges
+    assert max(spectral_errors.values()) < 0.1
+    truth_mirrored = {i: bool(np.linalg.det(world["x00"].T @ world[i]) < 0) for i in ids}
+    assert spectral.mirrored == truth_mirrored
+    assert mst.mirrored != truth_mirrored
+
+
+def test_residuals_and_outliers_point_at_a_bad_specimen():
+    ids, world, _, pairs = synthetic_pairs(10, seed=3, noise=0.005)
+    rng = np.random.default_rng(0)
+    for key in list(pairs):
+        if "x06" in key:  # every alignment of x06 is wrong
+            pairs[key] = _alignment(random_orthogonal(rng), pairs[key].permutation, 0.03)
+    result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    assert result.outliers == ["x06"]
+    assert result.residuals["x06"] == max(result.residuals.values())
+
+
+def test_flag_outliers_robust_threshold_and_floor():
+    assert flag_outliers({"a": 0.1, "b": 0.11, "c": 0.09, "d": 0.1, "e": 0.9}) == ["e"]
+    # Far above the others in relative terms but under the absolute floor.
+    assert flag_outliers({"a": 0.001, "b": 0.0011, "c": 0.0009, "d": 0.001, "e": 0.01}) == []
+    assert flag_outliers({"a": 0.5, "b": 0.5, "c": 0.5}) == []
+
+
+def test_consistency_residual_formula():
+    ids, world, _, pairs = synthetic_pairs(4, seed=4)
+    graph = alignment_graph(ids, pairs)
+    transforms = {i: world["x00"].T @ world[i] for i in ids}
+    transforms["x02"] = -transforms["x02"]  # off by -I: ||T - (-T)|| = 2 sqrt(3) on its 3 edges
+    residuals = consistency_residuals(graph, transforms)
+    assert residuals["x02"] == pytest.approx(2 * np.sqrt(3))
+    assert residuals["x00"] == pytest.approx(2 * np.sqrt(3) / 3)
+
+
+def test_edge_direction_helpers():
+    ids, world, _, pairs = synthetic_pairs(3, seed=5)
+    graph = alignment_graph(ids, pairs)
+    assert np.array_equal(edge_rotation(graph, "x00", "x01"), pairs[("x00", "x01")].rotation)
+    assert np.array_equal(edge_rotation(graph, "x01", "x00"), pairs[("x00", "x01")].rotation.T)
+    forward = edge_permutation(graph, "x00", "x01")
+    backward = edge_permutation(graph, "x01", "x00")
+    assert np.array_equal(backward[forward], np.arange(len(forward)))
+
+
+def test_tree_correspondences_give_one_landmark_order():
+    ids, world, orders, pairs = synthetic_pairs(6, seed=6, k=9, mirrored={1})
+    base = np.random.default_rng(1).normal(size=(9, 3))
+    clouds = {i: base[orders[i]] @ world[i] for i in ids}  # world[i] maps own pose -> world: own = world^T x
+    graph = alignment_graph(ids, pairs)
+    corr = tree_correspondences(graph, "x02")
+    assert np.array_equal(corr.order["x02"], np.arange(9))
+    for i in ids:
+        # Landmark l of every specimen is the same base point as the reference's landmark l.
+        assert np.array_equal(orders[i][corr.order[i]], orders["x02"])
+    sync = synchronise(graph, "x02", "mst")
+    marks = landmarks_in_common_frame(clouds, sync.transforms, corr.order)
+    for i in ids:
+        assert np.allclose(marks[i], marks["x02"], atol=1e-12)
+    assert len(corr.tree_edges) == len(ids) - 1
+
+
+def test_unknown_reference_and_disconnected_graph_are_user_errors():
+    ids, _, _, pairs = synthetic_pairs(4, seed=7)
+    with pytest.raises(MorphoalignError, match="--reference 'nope'"):
+        synchronise(alignment_graph(ids, pairs), "nope", "spectral")
+    partial = {k: v for k, v in pairs.items() if "x03" not in k}
+    with pytest.raises(MorphoalignError, match="not connected"):
+        synchronise(alignment_graph(ids, partial), "x00", "spectral")
+    with pytest.raises(MorphoalignError, match="--sync"):
+        synchronise(alignment_graph(ids, pairs), "x00", "svd")
+
+
+def test_project_orthogonal_determinants():
+    rng = np.random.default_rng(8)
+    m = rng.normal(size=(3, 3))
+    for proper, det in ((True, 1.0), (False, -1.0)):
+        q = project_orthogonal(m, proper=proper)
+        assert np.allclose(q @ q.T, np.eye(3))
+        assert np.linalg.det(q) == pytest.approx(det)
+    # The projection of an orthogonal matrix is itself.
+    r = random_orthogonal(rng, mirrored=True)
+    assert np.allclose(project_orthogonal(r), r)
