@@ -16,6 +16,12 @@ class _Group(click.Group):
             return super().invoke(ctx)
         except MorphoalignError as exc:
             raise click.ClickException(str(exc)) from None
+        except OSError as exc:
+            # A folder that cannot be created or written (read-only, a file in
+            # the way, full disk) is the user's to fix: name the path, no traceback.
+            if exc.filename is None:
+                raise click.ClickException(str(exc)) from None
+            raise click.ClickException(f"{exc.filename}: {exc.strerror or exc}") from None
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -27,6 +33,8 @@ def cli() -> None:
     specimen into a point cloud, aligns every pair with a certified global
     optimum, synchronises the collection into one frame and writes distance
     matrices, transforms, landmarks and reports.
+
+    Start with `morphoalign align DIR --out OUT`; every command has --help.
     """
 
 
@@ -53,9 +61,9 @@ def echo_skipped(report) -> None:
             click.echo(f"  {problem}")
 
 
-@cli.command("sample")
+@cli.command("sample", short_help="Farthest-point sample every mesh into a normalised cloud.")
 @click.argument("source", type=click.Path(path_type=str))
-@click.option("--points", "-k", "points", type=click.IntRange(min=3), default=200, show_default=True,
+@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
               help="Points per specimen.")
 @click.option("--out", "-o", "out", type=click.Path(dir_okay=False, path_type=str), required=True,
               help="Output .npz file (ids, points, centroids, scales).")
@@ -79,6 +87,7 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
 
     Example:
 
+    \b
         morphoalign sample sample_meshes --points 200 --out clouds.npz --csv clouds.csv
     """
     import numpy as np
@@ -87,7 +96,12 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     from morphoalign.sampling import sample_specimen
 
     report = load_input(source, recursive=recursive, strict=strict, min_vertices=points, quiet=quiet)
-    clouds = [sample_specimen(s, points, mode=sampling, seed=seed) for s in report.specimens]
+    clouds = []
+    for s in report.specimens:
+        try:
+            clouds.append(sample_specimen(s, points, mode=sampling, seed=seed))
+        except ValueError as exc:
+            raise MorphoalignError(f"{s.path}: cannot sample {points} points ({exc})") from None
     ids = report.ids
     stacked = np.stack([c.points for c in clouds])
     centroids = np.stack([c.centroid for c in clouds])
@@ -103,7 +117,7 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
         echo_skipped(report)
 
 
-@cli.command("align")
+@cli.command("align", short_help="Align all pairs of a folder of meshes into one frame.")
 @click.argument("directory", type=click.Path(path_type=str))
 @click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
               help="Output folder: results store and exports (resumed when it exists).")
@@ -149,6 +163,7 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
 
     Example:
 
+    \b
         morphoalign align teeth/ --out teeth_aligned --points 200 --workers 4
     """
     from morphoalign.collection.run import align_collection
@@ -189,7 +204,7 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
             click.echo(f"  {problem}")
 
 
-@cli.command("export")
+@cli.command("export", short_help="Rewrite the exports of an align run from its results store.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
 @click.option("--format", "formats", type=click.Choice(["all", "csv", "transforms", "aligned", "landmarks"]),
               multiple=True, default=("all",), show_default=True,
@@ -198,8 +213,15 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
 def export_command(out, formats, quiet):
     """Regenerate the exports in OUT from its results store, without recomputing.
 
+    OUT is the output folder of `morphoalign align`. The formats are: csv
+    (distances.csv, energies.csv, distances.npy, specimens.txt, pairs.csv),
+    transforms (transforms.json), aligned (aligned/ID.ply, read from the
+    original meshes) and landmarks (landmarks.morphologika.txt,
+    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer).
+
     Example:
 
+    \b
         morphoalign export teeth_aligned --format landmarks
     """
     from morphoalign.collection.export import FORMATS
@@ -211,7 +233,7 @@ def export_command(out, formats, quiet):
         click.echo(f"wrote {len(written)} file(s) in {out} ({', '.join(chosen)})")
 
 
-@cli.command("report")
+@cli.command("report", short_help="Re-render the PNG/HTML report of an align run.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
 @click.option("--pair", nargs=2, type=str, default=None, metavar="A B",
               help="Pair for the correspondence and convergence figures [default: largest gap].")
@@ -232,6 +254,7 @@ def report_command(out, pair, dpi, size_text, quiet):
 
     Example:
 
+    \b
         morphoalign report teeth_aligned --pair 001 007 --dpi 200 --size 10x7
     """
     from morphoalign.collection.run import read_results
@@ -252,7 +275,7 @@ def _parse_per_species(ctx, param, value):
         raise click.BadParameter(f"expected comma-separated integers such as 4,3,3, got {value!r}") from None
 
 
-@cli.command("make-samples")
+@cli.command("make-samples", short_help="Write the synthetic sample collection and its ground truth.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
               help="Seed of the individual variation, noise and placements.")
@@ -272,6 +295,7 @@ def make_samples_command(out, seed, per_species, quiet):
 
     Example:
 
+    \b
         morphoalign make-samples sample_meshes --seed 0
     """
     from morphoalign.synthetic import TRUTH_FILE, make_collection
@@ -282,10 +306,10 @@ def make_samples_command(out, seed, per_species, quiet):
         click.echo(f"wrote {len(specimens)} specimens ({reflected} reflected) and {TRUTH_FILE} in {out}")
 
 
-@cli.command("pair")
+@cli.command("pair", short_help="Align two meshes; print the certified Procrustes distance.")
 @click.argument("mesh_a", metavar="A", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
-@click.option("--points", "-k", "points", type=click.IntRange(min=3), default=200, show_default=True,
+@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
               help="Points sampled from each surface.")
 @click.option("--method", type=click.Choice(["qbnb", "local"]), default="qbnb", show_default=True,
               help="qbnb: certified global optimum; local: auto3dgm's principal-axis starts (fast, "
@@ -303,12 +327,17 @@ def make_samples_command(out, seed, per_species, quiet):
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
 @click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
               help="Give up after this many seconds and report the gap reached (not certified).")
+@click.option("--sampling", type=click.Choice(["surface", "vertices"]), default="surface", show_default=True,
+              help="FPS over an area-weighted surface sample, or over the mesh vertices.")
+@click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Threads sharing the cubes of each depth of the search.")
 def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
-                 time_limit):
+                 time_limit, sampling, workers):
     """Align two meshes A and B and print the certified Procrustes distance.
 
     Each mesh is sampled into POINTS points spread evenly over its surface
-    (farthest-point sampling), centred and scaled to unit centroid size. The
+    (farthest-point sampling; --sampling vertices for FPS over the mesh
+    vertices), centred and scaled to unit centroid size. The
     orthogonal map R (a rotation, or a reflection unless --no-reflection)
     and the one-to-one correspondence pi minimising
 
@@ -342,15 +371,16 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
             raise MorphoalignError(f"{path}: has {specimen.vertices.shape[0]} vertices, fewer than "
                                    f"--points {points}")
         try:
-            clouds.append(sample_specimen(specimen, points, mode="surface", seed=seed))
+            clouds.append(sample_specimen(specimen, points, mode=sampling, seed=seed))
         except ValueError as exc:
             raise MorphoalignError(f"{path}: cannot be sampled: {exc}") from None
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
-                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=2)
+                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers)
     summary = {
         "a": str(mesh_a),
         "b": str(mesh_b),
         "points": points,
+        "sampling": sampling,
         "method": result.method,
         "bound": result.bound,
         "energy": result.energy,
@@ -376,8 +406,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
                         reflection_allowed=not no_reflection)
         try:
             atomic_write_text(json_path, json.dumps(document, indent=2))
-        except OSError as exc:
-            raise MorphoalignError(f"--json {json_path}: cannot write: {exc.strerror}") from None
+        except MorphoalignError as exc:
+            raise MorphoalignError(f"--json {exc}") from None
         click.echo(f"  wrote {json_path}")
 
 

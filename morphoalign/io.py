@@ -291,10 +291,25 @@ def atomic_write_bytes(path, payload: bytes) -> None:
 
     A reader never sees a half-written file, and a run killed mid-write leaves
     the previous version (or nothing) in place.
+
+    Raises
+    ------
+    MorphoalignError
+        The file cannot be written (read-only or missing folder, a file where
+        a folder is needed, full disk); the message names ``path``.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        # mkdir(exist_ok=True) only fails these ways when a file is in the way.
+        raise MorphoalignError(f"{path}: cannot write ({_file_in_the_way(path)} is a file, not a folder)") from None
+    except OSError as exc:
+        raise MorphoalignError(f"{path}: cannot write ({exc.strerror or exc})") from None
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    except OSError as exc:
+        raise MorphoalignError(f"{path}: cannot write ({exc.strerror or exc})") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(payload)
@@ -303,10 +318,20 @@ def atomic_write_bytes(path, payload: bytes) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise MorphoalignError(f"{path}: cannot write ({exc.strerror or exc})") from None
         raise
+
+
+def _file_in_the_way(path: Path) -> Path:
+    """The file that blocks creating ``path``'s folder: its nearest existing ancestor, or ``path.parent``."""
+    for parent in path.parents:
+        if parent.exists():
+            return parent if not parent.is_dir() else path.parent
+    return path.parent
 
 
 def atomic_write_text(path, text: str) -> None:
@@ -350,8 +375,8 @@ def write_clouds_csv(path, ids, points, centroids, scales) -> None:
     """Write sampled clouds as long-form CSV.
 
     Columns: ``specimen, point, x, y, z, centroid_x, centroid_y, centroid_z,
-    scale``; one row per point, coordinates normalised, floats written with
-    17 significant digits so that they read back exactly.
+    scale``; one row per point, coordinates normalised, floats written as
+    Python's shortest round-trip repr so that they read back exactly.
     """
     lines = ["specimen,point,x,y,z,centroid_x,centroid_y,centroid_z,scale"]
     for sid, cloud, c, s in zip(ids, points, centroids, scales):

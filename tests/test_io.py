@@ -1,5 +1,3 @@
-import struct
-
 import numpy as np
 import pytest
 import trimesh

@@ -459,6 +459,21 @@ def test_a_figure_that_fails_is_named_and_the_rest_are_made(collection, tmp_path
     assert "distances.png" in _links(summary.index)
 
 
+def test_an_interrupted_rebuild_keeps_the_previous_report(collection, tmp_path, monkeypatch):
+    first = build_report(collection, tmp_path / "out", dpi=60, probe=_unavailable)
+    before = {p.name: p.read_bytes() for p in first.report_dir.iterdir()}
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(build_module, "write_index", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        build_report(collection, tmp_path / "out", dpi=80, probe=_unavailable)
+    after = {p.name: p.read_bytes() for p in first.report_dir.iterdir()}
+    assert after == before
+    assert set(_links(first.index)) <= set(after)
+
+
 def test_missing_mesh_is_drawn_as_points_and_noted(collection, tmp_path, backend):
     Path(collection.mesh_paths["sp03"]).unlink()
     summary = build_report(collection, tmp_path / "out", dpi=60)

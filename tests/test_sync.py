@@ -73,6 +73,15 @@ def test_exact_pairs_give_exact_frames(method):
     assert result.outliers == []
 
 
+@pytest.mark.parametrize("method", ["spectral", "mst"])
+def test_reference_transform_is_exactly_the_identity(method):
+    ids, _, _, pairs = synthetic_pairs(8, seed=4, noise=0.05, mirrored={1, 6})
+    for reference in ("x00", "x06"):
+        result = synchronise(alignment_graph(ids, pairs), reference, method)
+        assert np.array_equal(result.transforms[reference], np.eye(3))
+        assert result.mirrored[reference] is False
+
+
 @pytest.mark.parametrize("method, tolerance", [("spectral", 0.06), ("mst", 0.25)])
 def test_noisy_pairs_stay_close(method, tolerance):
     """Noise of 0.02 per matrix entry on every edge (about 0.04 Frobenius after projection).

@@ -28,13 +28,6 @@ def pending_pairs(ids: Iterable[str], finished: Iterable[tuple[str, str]]) -> li
     return [p for p in all_pairs(ids) if p not in done]
 
 
-def alignment_between(pairs: Mapping[tuple[str, str], PairAlignment], i: str, j: str) -> PairAlignment:
-    """The alignment taking specimen ``i`` onto ``j``, whichever way it is stored."""
-    if (i, j) in pairs:
-        return pairs[(i, j)]
-    return pairs[(j, i)].reversed()
-
-
 @dataclass
 class PairMatrices:
     """Square matrices over the specimens in ``ids`` order.

@@ -224,7 +224,7 @@ def align_collection(
         # Skipped files are reported in the summary instead.
         warnings.simplefilter("ignore")
         report = load_specimens(
-            directory, recursive=recursive, strict=strict, min_vertices=points if sampling == "vertices" else 0
+            directory, recursive=recursive, strict=strict, min_vertices=points
         )
     specimens = report.specimens
     ids = [s.id for s in specimens]

@@ -270,10 +270,6 @@ class ResultsStore:
         """``(a, b)`` of every stored pair."""
         return {(a, b) for a, b in self._db.execute("SELECT a, b FROM pairs")}
 
-    def count_pairs(self) -> int:
-        """Number of stored pairs."""
-        return int(self._db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0])
-
     def pairs(self) -> dict[tuple[str, str], PairAlignment]:
         """All stored pairs, keyed ``(a, b)`` with ``a < b``, in sorted order."""
         rows = self._db.execute("SELECT a, b, alignment FROM pairs ORDER BY a, b").fetchall()

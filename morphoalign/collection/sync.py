@@ -267,9 +267,12 @@ def synchronise_spectral(graph: nx.Graph, reference: str, *, reweightings: int =
         r = np.array([np.linalg.norm(frames[i] - frames[j] @ r_ij) for i, j, r_ij in edges])
         sigma = max(2.0 * float(np.median(r)), 1e-9)
         frames = _spectral_frames(nodes, edges, base / (1.0 + (r / sigma) ** 2))
-    # Gauge T_ref = I: T_i <- T_ref^T T_i.
+    # Gauge T_ref = I: T_i <- T_ref^T T_i. The reference is set to I exactly
+    # (ref.T @ ref is I only to rounding) so that its exported transform is the identity.
     ref = frames[reference]
-    return {v: ref.T @ frames[v] for v in nodes}
+    transforms = {v: ref.T @ frames[v] for v in nodes}
+    transforms[reference] = np.eye(3)
+    return transforms
 
 
 def consistency_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dict[str, float]:

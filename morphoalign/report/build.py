@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
+import os
 import re
+import shutil
 import time
 import warnings
 from concurrent.futures import ThreadPoolExecutor
@@ -36,6 +39,7 @@ from morphoalign.report.style import FigureStyle
 REPORT_FOLDER = "report"
 #: Files of earlier reports removed before writing a new one, so the page
 #: never shows a stale figure.
+_STAGING_FOLDER = ".report-staging"
 _OWN_PATTERNS = ("gallery.png", "overlay.png", "distances.png", "mds.png", "convergence_summary.png",
                  "pair_*.png", "convergence_*.png", "pairs.csv", "specimens.csv", "index.html")
 #: Order of the figures in the page.
@@ -245,11 +249,21 @@ def _frame(result: CollectionResult, out_dir: Path) -> _Frame:
     return _Frame(views=views, half_widths=widths, half_height=height, common_clouds=common)
 
 
-def _clear_previous(report_dir: Path) -> None:
+def _publish(staging: Path, report_dir: Path) -> None:
+    """Move a finished report from ``staging`` into ``report_dir``.
+
+    Each file is moved with ``os.replace`` (atomic), ``index.html`` last, and
+    only then are the previous report's figures that the new one does not
+    have removed; files of the user's own in ``report_dir`` are left alone.
+    """
+    new_files = sorted(p.name for p in staging.iterdir() if p.is_file())
+    for name in sorted(new_files, key=lambda n: n == "index.html"):
+        os.replace(staging / name, report_dir / name)
     for pattern in _OWN_PATTERNS:
         for old in report_dir.glob(pattern):
-            if old.is_file():
+            if old.is_file() and old.name not in new_files:
                 old.unlink()
+    shutil.rmtree(staging, ignore_errors=True)
 
 
 def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
@@ -314,12 +328,16 @@ def build_report(
     started = time.perf_counter()
     style, chosen = _check_options(result, dpi, size, pair)
     out_dir = Path(out_dir)
-    report_dir = out_dir / REPORT_FOLDER
+    final_dir = out_dir / REPORT_FOLDER
+    # Everything is drawn in a staging folder and moved into place at the end,
+    # so an interrupted run leaves the previous report whole.
+    report_dir = out_dir / _STAGING_FOLDER
     try:
-        report_dir.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(report_dir, ignore_errors=True)
+        report_dir.mkdir(parents=True)
+        final_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
-        raise MorphoalignError(f"{report_dir}: cannot create the report folder ({exc.strerror or exc})") from None
-    _clear_previous(report_dir)
+        raise MorphoalignError(f"{final_dir}: cannot create the report folder ({exc.strerror or exc})") from None
     a, b = chosen or default_pair(result)
     alignment = pair_alignment(result, a, b)
     ids = list(result.specimens)
@@ -508,12 +526,14 @@ def build_report(
         downloads=[("pairs.csv", "every pair's energy, bounds, gap and work"),
                    ("specimens.csv", "mirroring, synchronisation residual and centroid size of each specimen")],
     )
+    _publish(report_dir, final_dir)
+    written = [dataclasses.replace(f, path=final_dir / f.path.name) for f in written]
     return ReportSummary(
-        report_dir=report_dir,
-        index=index,
+        report_dir=final_dir,
+        index=final_dir / index.name,
         figures=written,
         not_rendered=problems,
-        tables=tables,
+        tables=[final_dir / t.name for t in tables],
         backend=backend,
         notes=notes,
         seconds=time.perf_counter() - started,
