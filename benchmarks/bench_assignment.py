@@ -18,17 +18,15 @@ Run ``.venv/bin/python benchmarks/bench_assignment.py``; writes
 
 from __future__ import annotations
 
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
-import numba
 import numpy as np
-import scipy
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
+
+from machine import describe
 
 from morphoalign.assignment import (
     assign_inner_product,
@@ -42,24 +40,6 @@ SIZES = (50, 200, 500)
 PERTURBATIONS = (0.001, 0.01, 0.03, 0.1)
 GAPS = (1e-2, 1e-3, 1e-4, 1e-6)  # in units of F (twice the benefit gap)
 INSTANCES = 6
-
-
-def machine_description() -> str:
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return (
-        f"platform: {platform.platform()}\n"
-        f"cpu: {cpu}\n"
-        f"cores: {os.cpu_count()}\n"
-        f"python {platform.python_version()}, numpy {np.__version__}, "
-        f"numba {numba.__version__}, scipy {scipy.__version__}"
-    )
 
 
 def read_off_vertices(path: Path) -> np.ndarray:
@@ -121,7 +101,7 @@ def main() -> None:
         assign_inner_product(Xw, Xw[::-1].copy())
         linear_assignment(Xw @ Xw.T)
         linear_sum_assignment(Xw @ Xw.T)
-    lines = [machine_description(), ""]
+    lines = [describe(), ""]
     header = None
     for n in SIZES:
         cl, source = clouds(n, INSTANCES + 1, rng)

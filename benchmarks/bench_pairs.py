@@ -27,12 +27,12 @@ import argparse
 import itertools
 import json
 import os
-import platform
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from machine import machine_facts
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data" / "teeth15" / "meshes"
@@ -40,31 +40,6 @@ RESULTS = ROOT / "benchmarks" / "results"
 RAW = RESULTS / "pairs.jsonl"
 SUMMARY = RESULTS / "pairs.txt"
 METHODS = ("tight", "paper", "local")
-
-
-def machine_description() -> dict:
-    """Platform, CPU model, cores, load and library versions."""
-    import numba
-    import scipy
-
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "platform": platform.platform(),
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "load_average": os.getloadavg() if hasattr(os, "getloadavg") else None,
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "scipy": scipy.__version__,
-        "numba": numba.__version__,
-    }
 
 
 def all_pairs(ids: list[str]) -> list[tuple[str, str]]:
@@ -105,7 +80,6 @@ def run(ns: list[int], pair_spec: str, methods: list[str], rtol: float, raw: Pat
     # Compile the numba kernels outside the timings.
     warm = np.random.default_rng(0).normal(size=(12, 3))
     align_pair(warm, warm[::-1].copy(), workers=workers)
-    machine = machine_description()
     for n in ns:
         clouds = load_clouds(n)
         ids = sorted(clouds)
@@ -141,6 +115,7 @@ ABLATIONS = {
     "exact-kept-cubes": dict(gap_fraction=0.0),
     "stop-when-kept": dict(stop_when_kept=True),
     "polish-incumbent": dict(polish_iterations=20),
+    "no-parking": dict(park_settled=False),
     "plain (exact cold solves)": dict(screen=False, warm_start=False, early_decisions=False,
                                       gap_fraction=0.0),
     "default, workers=2": {"workers": 2},
@@ -157,7 +132,7 @@ def ablation(ns: list[int], count: int, rtol: float, out: Path) -> str:
         qbnb_search(warm, warm[::-1].copy(), workers=workers)
     lines = [f"Ablation (tight bound, rtol={rtol}, fixed subset of {count} pairs; qBnB search only, seeded",
              "by the local method; CPU = process time, which on a shared machine is steadier than wall time)",
-             "machine: " + json.dumps(machine_description()),
+             "machine: " + json.dumps(machine_facts()),
              f"{'n':>4} {'variant':28} {'median wall s':>13} {'median cpu s':>12} {'max wall s':>10} "
              f"{'median solves':>13} {'median screened':>15}"]
     for n in ns:
@@ -194,7 +169,7 @@ def summarise(raw: Path, out: Path, rtol: float) -> str:
              f"qBnB certified to rtol={rtol}, atol=0; one core per pair unless 'workers' says otherwise.",
              "Evaluations count assignment solves (local seeding included); cubes discarded by a",
              "parent's dual bound without a solve are not counted.", ""]
-    lines.append("machine: " + json.dumps(machine_description()))
+    lines.append("machine: " + json.dumps(machine_facts()))
     lines.append("")
     header = f"{'n':>4} {'method':7} {'pairs':>5} {'median s':>9} {'worst s':>8} {'mean s':>7} " \
              f"{'median ev':>9} {'max ev':>7} {'certified':>9}"

@@ -8,8 +8,8 @@ import sys
 from datetime import datetime, timezone
 
 
-def describe() -> str:
-    """Platform, CPU model, core count, memory and library versions, one per line."""
+def machine_facts() -> dict:
+    """Date, platform, CPU model, cores, memory, load average and library versions."""
     cpu = platform.processor() or "unknown"
     try:
         with open("/proc/cpuinfo") as fh:
@@ -26,19 +26,23 @@ def describe() -> str:
             memory = f"{kib / 2**20:.1f} GiB"
     except (OSError, ValueError, IndexError):
         pass
-    import numpy
-
-    versions = [f"python {sys.version.split()[0]}", f"numpy {numpy.__version__}"]
-    for name in ("scipy", "numba"):
+    facts = {
+        "date": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "platform": platform.platform(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "memory": memory,
+        "load_average": [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else None,
+        "python": sys.version.split()[0],
+    }
+    for name in ("numpy", "scipy", "numba"):
         try:
-            versions.append(f"{name} {__import__(name).__version__}")
+            facts[name] = __import__(name).__version__
         except ImportError:
             pass
-    return "\n".join([
-        f"date: {datetime.now(timezone.utc).isoformat(timespec='seconds')}",
-        f"platform: {platform.platform()}",
-        f"cpu: {cpu}",
-        f"cores: {os.cpu_count()}",
-        f"memory: {memory}",
-        "versions: " + ", ".join(versions),
-    ])
+    return facts
+
+
+def describe() -> str:
+    """:func:`machine_facts`, one ``key: value`` per line."""
+    return "\n".join(f"{key}: {value}" for key, value in machine_facts().items())

@@ -232,18 +232,23 @@ def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, b
         if head == n:
             head = 0
         count -= 1
+        # Best and second-best value in three branch-free passes that the
+        # compiler vectorises (a single pass tracking both with branches
+        # does not vectorise).  Same result as the single pass: the first
+        # maximiser, and the largest value among the other objects.
         best = A[i, 0] - prices[0]
-        best_j = 0
-        second = -_INT_LIMIT * 4
         for j in range(1, n):
             val = A[i, j] - prices[j]
-            if val > second:
-                if val > best:
-                    second = best
-                    best = val
-                    best_j = j
-                else:
-                    second = val
+            best = max(best, val)
+        best_j = 0
+        while A[i, best_j] - prices[best_j] != best:
+            best_j += 1
+        second = -_INT_LIMIT * 4
+        for j in range(n):
+            val = A[i, j] - prices[j]
+            if j == best_j:
+                val = -_INT_LIMIT * 4
+            second = max(second, val)
         prices[best_j] += best - second + eps
         previous = person_of_obj[best_j]
         person_of_obj[best_j] = i
@@ -530,16 +535,31 @@ def dual_upper_bound_nb(X, Y, prices):
             xmax = xn
         if yn > ymax:
             ymax = yn
+    # Column-outer order over a struct-of-arrays copy of X: the inner loop
+    # updates n independent row maxima (no loop-carried dependency), which
+    # the compiler vectorises; a per-row max reduction over floats is not
+    # vectorised without fastmath.  Each entry is rounded exactly as in the
+    # row-wise sum (same operations, same order), so the margin is unchanged.
+    # About 5x faster at n = 200 (benchmarks/results/assignment.txt).
+    x0 = np.empty(n)
+    x1 = np.empty(n)
+    x2 = np.empty(n)
     for i in range(n):
-        x0 = X[i, 0]
-        x1 = X[i, 1]
-        x2 = X[i, 2]
-        best = -np.inf
-        for j in range(n):
-            val = x0 * Y[j, 0] + x1 * Y[j, 1] + x2 * Y[j, 2] - prices[j]
-            if val > best:
-                best = val
-        total += best
+        x0[i] = X[i, 0]
+        x1[i] = X[i, 1]
+        x2[i] = X[i, 2]
+    best = np.full(n, -np.inf)
+    for j in range(n):
+        y0 = Y[j, 0]
+        y1 = Y[j, 1]
+        y2 = Y[j, 2]
+        vj = prices[j]
+        for i in range(n):
+            val = x0[i] * y0 + x1[i] * y1 + x2[i] * y2 - vj
+            if val > best[i]:
+                best[i] = val
+    for i in range(n):
+        total += best[i]
     # float64 rounding of n dot products and 2n additions of terms bounded
     # by |v| + |x||y|.
     margin = 8.0 * (n + 4) * _U * (size + n * (xmax * ymax + vmax))
@@ -597,12 +617,21 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
         scale = n + 1
         inv = 1.0 / quantum
         A = np.empty((n, n), dtype=np.int64)
+        # Struct-of-arrays copy of Y: unit-stride inner loop, which the
+        # compiler vectorises (about 3x faster at n = 200 than reading Y[j, k]).
+        y0 = np.empty(n)
+        y1 = np.empty(n)
+        y2 = np.empty(n)
+        for j in range(n):
+            y0[j] = Y[j, 0]
+            y1[j] = Y[j, 1]
+            y2[j] = Y[j, 2]
         for i in range(n):
             x0 = X[i, 0]
             x1 = X[i, 1]
             x2 = X[i, 2]
             for j in range(n):
-                b = x0 * Y[j, 0] + x1 * Y[j, 1] + x2 * Y[j, 2]
+                b = x0 * y0[j] + x1 * y1[j] + x2 * y2[j]
                 A[i, j] = scale * np.int64(np.floor((b - lo) * inv + 0.5))
         eps0 = max(np.int64(1), (scale * levels) // SCALING_FACTOR)
         if have_prices:

@@ -106,8 +106,10 @@ def test_budget_stops_uncertified_and_reports_gap():
     assert search.stop_reason == "max_evaluations" and search.evaluations <= 1000
     P, Q = normalised(rng.normal(size=(150, 3))), normalised(rng.normal(size=(150, 3)))
     timed = align_pair(P, Q, rtol=0.0, time_limit=0.2)
-    assert not timed.certified and timed.seconds < 5.0
+    assert not timed.certified
     assert timed.lower_bound < timed.energy
+    timed_search = qbnb_search(P, Q, rtol=0.0, time_limit=0.2)
+    assert timed_search.stop_reason == "time_limit"
 
 
 def test_lower_bound_valid_when_stopped_early():
@@ -211,3 +213,32 @@ def test_assignment_kernel_agrees_with_scipy():
         assert ours.upper >= ref.value - 1e-15
         assert sorted(ours.permutation) == list(range(n))
         assert float(np.sum(X * Y[ours.permutation])) == pytest.approx(ours.value, abs=1e-12)
+
+
+@pytest.mark.parametrize("rtol", [1e-4, 1e-2])
+@pytest.mark.parametrize("case", CASES[:8], ids=[c[0] for c in CASES[:8]])
+def test_parking_settled_cubes_keeps_the_certificate(case, rtol):
+    from morphoalign.registration.qbnb import SearchOptions
+
+    name, P, Q = case
+    exact = brute_force_minimum(P, Q)
+    for park in (True, False):
+        search = qbnb_search(P, Q, rtol=rtol, options=SearchOptions(park_settled=park))
+        tol = rtol * search.energy
+        assert search.certified
+        assert search.lower_bound <= exact + 1e-12
+        assert exact - 1e-12 <= search.energy <= exact + tol + SLACK
+        assert search.energy - search.lower_bound <= tol + SLACK
+
+
+def test_parking_saves_evaluations_on_a_loose_tolerance():
+    from morphoalign.registration.qbnb import SearchOptions
+
+    rng = np.random.default_rng(24)
+    P = normalised(rng.normal(size=(30, 3)) * [3, 2, 1])
+    Q = normalised(P[rng.permutation(30)] @ random_rotation(rng).T + 0.05 * rng.normal(size=(30, 3)))
+    parked = qbnb_search(P, Q, rtol=1e-2)
+    split = qbnb_search(P, Q, rtol=1e-2, options=SearchOptions(park_settled=False))
+    assert parked.certified and split.certified
+    assert abs(parked.energy - split.energy) <= 1e-2 * max(parked.energy, split.energy)
+    assert parked.evaluations < split.evaluations

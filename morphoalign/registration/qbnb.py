@@ -22,8 +22,10 @@ The incumbent ``ub`` is the best ``F(c)`` seen (seeded by the caller, e.g.
 with the local method).  ``lb = min qlb`` over the live cubes is a certified
 lower bound on the global minimum: the cubes partition the search space, one
 of them holds a global minimiser, and its ``qlb`` is at most ``F*``.  A cube
-with ``qlb > ub`` holds no global minimiser and is discarded; the others
-are split into ``2^D = 8`` children.  The search stops when
+with ``qlb > ub`` holds no global minimiser and is discarded; one with
+``qlb > ub - tol(ub)`` is parked (its ``qlb`` stays in ``lb``, it is never
+split: certification does not need it refined); the others are split into
+``2^D = 8`` children.  The search stops when
 ``ub - lb <= max(atol, rtol * ub, resolution)``, where ``resolution =
 1e-8 (||P||^2 + ||Q||^2)`` is the precision to which the assignment kernel
 certifies ``F`` (without it, an exact match with ``F* = 0`` could never be
@@ -108,6 +110,9 @@ class SearchOptions:
         If positive, refine the best centre of each depth by alternating
         assignment / Procrustes (at most this many iterations) for an earlier
         incumbent (off by default: it did not pay on the teeth benchmark).
+    park_settled : bool
+        Do not split cubes whose quasi-lower bound already lies within the
+        tolerance of the incumbent; keep only their bound.
     """
 
     screen: bool = True
@@ -116,6 +121,7 @@ class SearchOptions:
     stop_when_kept: bool = False
     gap_fraction: float = 0.05
     polish_iterations: int = 0
+    park_settled: bool = True
 
     @property
     def flags(self) -> int:
@@ -307,6 +313,8 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
     parent_prices = np.zeros((0, n))
     parent_perms = np.zeros((0, n), dtype=np.int64)
     lower = 0.0
+    # Smallest qlb of the cubes set aside unsplit (see below).
+    parked_lower = np.inf
     history: list[tuple[int, float, float]] = []
     per_depth: list[int] = []
     stop_reason = "tolerance"
@@ -378,7 +386,7 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         qlb = lower_f - delta - rounding
         # Unevaluated cubes keep their parent's bound (the parent contains them).
         qlb[done:] = parent_qlb[done:]
-        generation_lower = float(np.min(qlb)) if m else best_energy
+        generation_lower = min(float(np.min(qlb)) if m else best_energy, parked_lower)
         lower = max(lower, min(generation_lower, best_energy))
         history.append((evaluations, float(best_energy), float(lower)))
         if best_energy - lower <= tolerance(best_energy):
@@ -390,7 +398,19 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         if half_edge < _MIN_HALF_EDGE:
             stop_reason = "resolution"
             break
-        keep = np.flatnonzero((qlb <= best_energy) & (status == SOLVED))
+        # A cube whose qlb already exceeds ub - tol(ub) never needs splitting:
+        # its qlb stays a valid bound for its region, and since u - tol(u)
+        # does not decrease with u (rtol < 1; a larger rtol certifies at the
+        # first depth), it still clears every later (smaller) incumbent's
+        # tolerance.  It is parked: only its qlb is kept.
+        solved = status == SOLVED
+        settled = qlb > best_energy - tolerance(best_energy)
+        parked = solved & settled & (qlb <= best_energy)
+        if options.park_settled and parked.any():
+            parked_lower = min(parked_lower, float(np.min(qlb[parked])))
+            keep = np.flatnonzero(solved & (qlb <= best_energy) & ~settled)
+        else:
+            keep = np.flatnonzero(solved & (qlb <= best_energy))
         children = _subdivide(centres[keep], half_edge)
         half_edge *= 0.5
         inside = ~_outside_ball(children, half_edge)
