@@ -215,8 +215,8 @@ def gallery_figure(
         ax.set_ylim(h, 0)
         ax.axis("off")
         header = (
-            f"Common frame of reference {reference}: views along its principal axes "
-            f"({', '.join(view_names)}, left to right); same scale and lighting throughout"
+            f"Frame of {reference}: views along its principal axes "
+            f"({', '.join(view_names)}); same scale and lighting"
         )
         header, hsize = _fit_label(header, w - 2 * layout.gap_px, style.dpi, size=10.0, minimum=6.5)
         ax.text(layout.gap_px, layout.header_px * 0.5, header, fontsize=hsize, va="center", ha="left")
