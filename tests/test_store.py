@@ -67,6 +67,20 @@ def test_round_trip_is_exact_and_wal(tmp_path):
         assert np.array_equal(pairs[key].rotation, original.rotation)
 
 
+def test_read_only_store_reads_everything_and_writes_nothing(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise({**PARAMS, "sync": "spectral"}, _specimens())
+        store.add_pair("sp0", "sp1", _alignment(1))
+    with ResultsStore(tmp_path / "r.sqlite", read_only=True) as store:
+        assert store.parameters() == {**PARAMS, "sync": "spectral"}
+        assert store.finished_pairs() == {("sp0", "sp1")}
+        with pytest.raises(sqlite3.OperationalError, match="readonly"):
+            store.add_pair("sp0", "sp2", _alignment(2))
+    (tmp_path / "bad.sqlite").write_bytes(b"not a database" * 100)
+    with pytest.raises(MorphoalignError, match="bad.sqlite: not a usable results store"):
+        ResultsStore(tmp_path / "bad.sqlite", read_only=True)
+
+
 def test_a_pair_is_stored_once_and_ordered(tmp_path):
     with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
         store.initialise(PARAMS, _specimens())

@@ -326,7 +326,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         No store, or pairs still missing (the run has not finished).
     """
     out = Path(out)
-    with ResultsStore(store_path(out)) as store:
+    with ResultsStore(store_path(out), read_only=True) as store:
         parameters = store.parameters()
         specimens = store.specimens()
         pairs = store.pairs()

@@ -133,12 +133,15 @@ class ResultsStore:
     Use as a context manager, or call :meth:`close`.
     """
 
-    def __init__(self, path: str | Path, *, create: bool = False):
+    def __init__(self, path: str | Path, *, create: bool = False, read_only: bool = False):
         self.path = Path(path)
         if not self.path.exists() and not create:
             raise MorphoalignError(
                 f"{self.path.parent}: no results store ({STORE_NAME}); run 'morphoalign align' first"
             )
+        if read_only:
+            self._db = self._connect_read_only()
+            return
         try:
             self._db = sqlite3.connect(str(self.path), isolation_level=None)
             self._db.execute("PRAGMA journal_mode=WAL")
@@ -148,6 +151,21 @@ class ResultsStore:
             self._db.executescript(_SCHEMA)
         except sqlite3.DatabaseError as exc:
             raise MorphoalignError(f"{self.path}: not a usable results store ({exc})") from None
+
+    def _connect_read_only(self) -> sqlite3.Connection:
+        # A WAL database needs its -shm file even to read; on read-only media
+        # (a finished run on a CD or a read-only share) fall back to opening
+        # it as immutable, which is safe because nothing writes to it there.
+        uri = self.path.resolve().as_uri()
+        last = None
+        for query in ("mode=ro", "immutable=1"):
+            try:
+                db = sqlite3.connect(f"{uri}?{query}", uri=True, isolation_level=None)
+                db.execute("SELECT count(*) FROM meta").fetchone()
+                return db
+            except sqlite3.DatabaseError as exc:
+                last = exc
+        raise MorphoalignError(f"{self.path}: not a usable results store ({last})")
 
     # -- context manager -------------------------------------------------
     def __enter__(self) -> "ResultsStore":
