@@ -515,6 +515,21 @@ def linear_assignment_nb(cost):
 
 
 @njit(cache=True, nogil=True)
+def _max_row_norms(X, Y):
+    """``(max_i ||x_i||, max_j ||y_j||)`` of two ``(n, 3)`` arrays; ``O(n)``."""
+    xmax = 0.0
+    ymax = 0.0
+    for i in range(X.shape[0]):
+        xn = np.sqrt(X[i, 0] ** 2 + X[i, 1] ** 2 + X[i, 2] ** 2)
+        yn = np.sqrt(Y[i, 0] ** 2 + Y[i, 1] ** 2 + Y[i, 2] ** 2)
+        if xn > xmax:
+            xmax = xn
+        if yn > ymax:
+            ymax = yn
+    return xmax, ymax
+
+
+@njit(cache=True, nogil=True)
 def dual_upper_bound_nb(X, Y, prices):
     """Jitted :func:`dual_upper_bound` (float64 C-contiguous inputs)."""
     n = X.shape[0]
@@ -526,15 +541,7 @@ def dual_upper_bound_nb(X, Y, prices):
         size += abs(prices[j])
         if abs(prices[j]) > vmax:
             vmax = abs(prices[j])
-    xmax = 0.0
-    ymax = 0.0
-    for i in range(n):
-        xn = np.sqrt(X[i, 0] ** 2 + X[i, 1] ** 2 + X[i, 2] ** 2)
-        yn = np.sqrt(Y[i, 0] ** 2 + Y[i, 1] ** 2 + Y[i, 2] ** 2)
-        if xn > xmax:
-            xmax = xn
-        if yn > ymax:
-            ymax = yn
+    xmax, ymax = _max_row_norms(X, Y)
     # Column-outer order over a struct-of-arrays copy of X: the inner loop
     # updates n independent row maxima (no loop-carried dependency), which
     # the compiler vectorises; a per-row max reduction over floats is not
@@ -585,15 +592,7 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
     n = X.shape[0]
     have_perm = permutation.shape[0] == n and n > 0
     have_prices = prices.shape[0] == n and n > 0
-    xmax = 0.0
-    ymax = 0.0
-    for i in range(n):
-        xn = np.sqrt(X[i, 0] ** 2 + X[i, 1] ** 2 + X[i, 2] ** 2)
-        yn = np.sqrt(Y[i, 0] ** 2 + Y[i, 1] ** 2 + Y[i, 2] ** 2)
-        if xn > xmax:
-            xmax = xn
-        if yn > ymax:
-            ymax = yn
+    xmax, ymax = _max_row_norms(X, Y)
     # float64 rounding in forming B, quantising it and summing n terms.
     margin = 32.0 * (n + 2) * _U * xmax * ymax
 
