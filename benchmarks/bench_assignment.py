@@ -23,10 +23,9 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import describe
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
-
-from machine import describe
 
 from morphoalign.assignment import (
     assign_inner_product,

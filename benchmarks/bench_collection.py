@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 from machine import describe
+
 from morphoalign.collection.run import align_collection, read_results
 
 ROOT = Path(__file__).resolve().parents[1]

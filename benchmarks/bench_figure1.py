@@ -20,8 +20,8 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-
 from machine import describe  # noqa: E402
+
 from morphoalign.io import load_mesh  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
 from morphoalign.sampling import sample_specimen  # noqa: E402

@@ -27,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 
 from machine import describe  # noqa: E402
+
 from morphoalign.collection.result import CollectionResult, SyncResult  # noqa: E402
 from morphoalign.io import load_mesh  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-
 from machine import describe
+
 from morphoalign.sampling import (
     DENSE_SURFACE_POINTS,
     dense_surface_sample,

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from click.testing import CliRunner
-
 from collection_fixtures import write_family
+
 from morphoalign.cli import cli
 from morphoalign.collection.export import read_matrix_csv, read_pairs_csv, read_transforms_json
 from morphoalign.collection.run import read_results

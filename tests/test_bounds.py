@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from registration_oracles import brute_force_optimum, normalised, random_rotation
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
@@ -16,7 +17,6 @@ from morphoalign.registration.bounds import (
     tight_remainder,
 )
 from morphoalign.registration.procrustes import alignment_energy, procrustes_rotation
-from registration_oracles import brute_force_optimum, normalised, random_rotation
 
 
 def F(P, Q, R):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 from click.testing import CliRunner
-
 from collection_fixtures import write_family
+
 from morphoalign.cli import cli
 from morphoalign.collection.export import read_pairs_csv
 

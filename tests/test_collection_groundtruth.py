@@ -17,8 +17,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from collection_fixtures import blob, write_copies
+
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.io import load_mesh
 

@@ -19,8 +19,8 @@ import time
 
 import pytest
 from click.testing import CliRunner
-
 from collection_fixtures import write_family
+
 from morphoalign.cli import cli
 from morphoalign.collection.export import read_pairs_csv
 from morphoalign.collection.store import store_path

@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-
 from collection_fixtures import write_family
+
 from morphoalign.collection.export import (
     MARKUPS_SCHEMA,
     PAIR_COLUMNS,

@@ -1,10 +1,10 @@
 import numpy as np
 import pytest
+from registration_oracles import brute_force_minimum, normalised, random_rotation
 from scipy.optimize import linear_sum_assignment
 
 from morphoalign.registration.local import align_local, principal_axes, principal_axis_starts, refine
 from morphoalign.registration.procrustes import alignment_energy
-from registration_oracles import brute_force_minimum, normalised, random_rotation
 
 
 def _anisotropic_cloud(rng, n):

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 from click.testing import CliRunner
+from registration_oracles import brute_force_minimum, normalised, random_rotation
 
 import morphoalign
 from morphoalign.cli import cli
@@ -13,7 +14,6 @@ from morphoalign.io import load_mesh
 from morphoalign.registration.pair import align_pair, invariant_lower_bound
 from morphoalign.registration.result import PairAlignment
 from morphoalign.sampling import sample_specimen
-from registration_oracles import brute_force_minimum, normalised, random_rotation
 
 
 def _tooth(shared_data, name, n):

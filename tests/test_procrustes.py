@@ -1,5 +1,6 @@
 import numpy as np
 import pytest
+from registration_oracles import random_rotation
 from scipy.linalg import orthogonal_procrustes
 
 from morphoalign.registration.procrustes import (
@@ -8,7 +9,6 @@ from morphoalign.registration.procrustes import (
     procrustes_fit,
     procrustes_rotation,
 )
-from registration_oracles import random_rotation
 
 
 @pytest.mark.parametrize("seed", range(5))

@@ -2,16 +2,16 @@
 
 import numpy as np
 import pytest
-
-from morphoalign.registration.pair import align_pair
-from morphoalign.registration.procrustes import alignment_energy
-from morphoalign.registration.qbnb import qbnb_search, rotations_from_exponential
 from registration_oracles import (
     brute_force_minimum,
     normalised,
     random_rotation,
     symmetric_configurations,
 )
+
+from morphoalign.registration.pair import align_pair
+from morphoalign.registration.procrustes import alignment_energy
+from morphoalign.registration.qbnb import qbnb_search, rotations_from_exponential
 
 #: Tolerances per bound; Lipschitz BnB needs ~eps^(-3/2) evaluations, so a loose absolute gap.
 OPTIONS = {

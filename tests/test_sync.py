@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from collection_fixtures import random_orthogonal
+
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.sync import (
     alignment_graph,

@@ -143,7 +143,7 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         certified = search.certified or gap <= max(atol, rtol * energy)
         evaluations = local.evaluations + search.evaluations
         per_depth = list(search.evaluations_per_depth)
-        history = [(local.evaluations + e, u, l) for e, u, l in search.history]
+        history = [(local.evaluations + e, upper, lower) for e, upper, lower in search.history]
         bound_name = bound
 
     rotation = np.asarray(rotation, dtype=np.float64)

@@ -59,7 +59,6 @@ from itertools import product
 import numpy as np
 
 from morphoalign.registration.bounds import CubeBound, make_bound
-from morphoalign.registration.local import refine
 from morphoalign.registration.evaluate import (
     DECIDE,
     SCREEN,
@@ -71,6 +70,7 @@ from morphoalign.registration.evaluate import (
     max_inner_assignment,
     sum_sq_of,
 )
+from morphoalign.registration.local import refine
 
 #: Cubes evaluated between two checks of the budget and of the incumbent.
 _CHUNK = 256

@@ -80,7 +80,7 @@ class PairAlignment:
         d["translation"] = np.asarray(self.translation, dtype=float).tolist()
         d["permutation"] = np.asarray(self.permutation, dtype=np.int64).tolist()
         d["evaluations_per_depth"] = [int(x) for x in self.evaluations_per_depth]
-        d["history"] = [[int(e), float(u), float(l)] for e, u, l in self.history]
+        d["history"] = [[int(e), float(upper), float(lower)] for e, upper, lower in self.history]
         d["energy"] = float(self.energy)
         d["lower_bound"] = float(self.lower_bound)
         d["gap"] = float(self.gap)
@@ -111,7 +111,7 @@ class PairAlignment:
             seconds=float(d["seconds"]),
             method=str(d["method"]),
             bound=str(d["bound"]),
-            history=[(int(e), float(u), float(l)) for e, u, l in d.get("history", [])],
+            history=[(int(e), float(upper), float(lower)) for e, upper, lower in d.get("history", [])],
         )
 
     @classmethod
