@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import sys
 
 import numpy as np
@@ -82,6 +83,19 @@ def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatc
     assert all(len(t) == 2 and all(isinstance(x, str) for x in t) for t in recorded["tasks"])
     for (a, b), r in got.items():
         assert r.energy == align_pair(clouds[a], clouds[b], method="local").energy
+
+
+def test_a_dead_worker_is_a_clear_error(monkeypatch):
+    real = execution.ProcessPoolExecutor
+
+    class Dying(real):
+        def submit(self, fn, *args, **kwargs):
+            return super().submit(os._exit, 1)  # the worker dies as if killed
+
+    monkeypatch.setattr(execution, "ProcessPoolExecutor", Dying)
+    clouds = _clouds()
+    with pytest.raises(MorphoalignError, match="worker process died.*run the same command again to resume"):
+        run_pairs(clouds, all_pairs(clouds), PairOptions(method="local"), lambda a, b, r: None, workers=2)
 
 
 def test_missing_dask_is_a_clear_error(monkeypatch):

@@ -35,7 +35,7 @@ import morphoalign.collection.run as run
 
 def slowed(function):
     def wrapper(*args, **kwargs):
-        time.sleep(0.15)
+        time.sleep(0.25)
         return function(*args, **kwargs)
     return wrapper
 

@@ -74,6 +74,33 @@ def test_against_brute_force(case, bound):
     _check(P, Q, bound, loose=5.0 if "_" in name else 1.0)
 
 
+@pytest.mark.parametrize("reflection", [True, False])
+@pytest.mark.parametrize("bound", list(OPTIONS))
+def test_unseeded_search_against_brute_force(bound, reflection):
+    """The search alone, with no local-method incumbent to fall back on.
+
+    ``align_pair`` seeds the search with the local optimum, which on small
+    clouds is often already the global one; without it every cube decision
+    counts, so an invalid (too small) bound shows up as a missed optimum.
+    """
+    for name, P, Q in CASES:
+        exact = brute_force_minimum(P, Q, reflection=reflection)
+        options = dict(OPTIONS[bound])
+        options["atol"] *= 5.0 if "_" in name else 1.0
+        search = qbnb_search(P, Q, bound=bound, reflection=reflection, incumbent_rotation=None, **options)
+        tol = max(options["atol"], options["rtol"] * search.energy)
+        assert search.certified, name
+        assert search.lower_bound <= exact + 1e-12, name
+        assert exact - 1e-12 <= search.energy <= exact + tol + SLACK, name
+
+
+def test_no_evaluation_is_never_certified():
+    rng = np.random.default_rng(24)
+    P, Q = normalised(rng.normal(size=(8, 3))), normalised(rng.normal(size=(8, 3)))
+    search = qbnb_search(P, Q, incumbent_rotation=None, max_evaluations=0)
+    assert not search.certified and search.stop_reason == "max_evaluations"
+
+
 @pytest.mark.parametrize("bound", list(OPTIONS))
 def test_rotations_only_against_brute_force(bound):
     rng = np.random.default_rng(21)

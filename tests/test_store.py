@@ -81,6 +81,28 @@ def test_read_only_store_reads_everything_and_writes_nothing(tmp_path):
         ResultsStore(tmp_path / "bad.sqlite", read_only=True)
 
 
+def test_a_non_finite_result_is_refused_not_dropped(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise({**PARAMS, "sync": "spectral"}, _specimens())
+        bad = _alignment(1)
+        bad.energy = float("nan")
+        with pytest.raises(MorphoalignError, match="sp0 / sp1: non-finite result"):
+            store.add_pair("sp0", "sp1", bad)
+        assert store.finished_pairs() == set()
+
+
+def test_read_only_store_with_a_pending_log_is_not_opened_as_immutable(tmp_path):
+    path = tmp_path / "r.sqlite"
+    writer = ResultsStore(path, create=True)
+    writer._db.execute("PRAGMA wal_autocheckpoint=0")  # keep committed pages in the log
+    writer.initialise({**PARAMS, "sync": "spectral"}, _specimens())
+    writer.add_pair("sp0", "sp1", _alignment(1))
+    assert (tmp_path / "r.sqlite-wal").stat().st_size > 0
+    with ResultsStore(path, read_only=True) as reader:
+        assert reader.finished_pairs() == {("sp0", "sp1")}
+    writer.close()
+
+
 def test_a_pair_is_stored_once_and_ordered(tmp_path):
     with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
         store.initialise(PARAMS, _specimens())

@@ -15,6 +15,7 @@ import os
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from typing import Any, Callable, Iterable, Mapping, TextIO
 
@@ -246,7 +247,14 @@ def _run_process_pool(
         while in_flight:
             finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
             for future in finished:
-                deliver(*future.result())
+                try:
+                    a, b, alignment = future.result()
+                except BrokenProcessPool:
+                    raise MorphoalignError(
+                        "a worker process died (killed, or out of memory); the pairs finished so far are "
+                        "stored: run the same command again to resume"
+                    ) from None
+                deliver(a, b, alignment)
                 nxt = next(todo, None)
                 if nxt is not None:
                     in_flight.add(executor.submit(_solve_in_worker, *nxt))

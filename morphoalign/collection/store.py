@@ -157,8 +157,12 @@ class ResultsStore:
         # (a finished run on a CD or a read-only share) fall back to opening
         # it as immutable, which is safe because nothing writes to it there.
         uri = self.path.resolve().as_uri()
+        wal = self.path.with_name(self.path.name + "-wal")
+        # immutable=1 ignores the write-ahead log, so it is only safe when no
+        # committed pages are waiting there (a run killed before a checkpoint).
+        queries = ("mode=ro",) if wal.exists() and wal.stat().st_size > 0 else ("mode=ro", "immutable=1")
         last = None
-        for query in ("mode=ro", "immutable=1"):
+        for query in queries:
             try:
                 db = sqlite3.connect(f"{uri}?{query}", uri=True, isolation_level=None)
                 db.execute("SELECT count(*) FROM meta").fetchone()
@@ -265,10 +269,18 @@ class ResultsStore:
         """
         if not a < b:
             raise ValueError(f"pair ({a!r}, {b!r}) must be ordered a < b")
+        values = (alignment.energy, alignment.lower_bound, alignment.gap, alignment.seconds)
+        if not all(np.isfinite(v) for v in values):
+            # SQLite stores NaN as NULL, which the schema refuses; say so
+            # instead of silently losing the pair.
+            raise MorphoalignError(f"pair {a} / {b}: non-finite result (energy, lower bound, gap, seconds = {values})")
         with self._transaction():
+            # ON CONFLICT on the key only: any other constraint failure is an
+            # error, never a silently dropped row.
             cursor = self._db.execute(
-                "INSERT OR IGNORE INTO pairs (a, b, energy, lower_bound, gap, certified, reflection,"
-                " evaluations, seconds, alignment) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO pairs (a, b, energy, lower_bound, gap, certified, reflection,"
+                " evaluations, seconds, alignment) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                " ON CONFLICT (a, b) DO NOTHING",
                 (
                     a,
                     b,

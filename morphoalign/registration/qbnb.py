@@ -389,7 +389,9 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         generation_lower = min(float(np.min(qlb)) if m else best_energy, parked_lower)
         lower = max(lower, min(generation_lower, best_energy))
         history.append((evaluations, float(best_energy), float(lower)))
-        if best_energy - lower <= tolerance(best_energy):
+        # (an infinite incumbent, possible only before any evaluation, has an
+        # infinite tolerance and must never count as certified)
+        if np.isfinite(best_energy) and best_energy - lower <= tolerance(best_energy):
             certified = True
             stop_reason = "tolerance"
             break
