@@ -164,3 +164,29 @@ def test_closed_forms():
     assert paper.delta(0.1) == pytest.approx(2 * np.linalg.norm(P) * np.linalg.norm(Q) * psi2(SQRT3 * 0.1))
     with pytest.raises(ValueError, match="unknown bound"):
         make_bound("loose", P, Q)
+
+
+@pytest.mark.parametrize("theta", [0.01, 0.05, 0.2])
+def test_tight_and_paper_bounds_are_attained_and_not_exceeded(theta):
+    """A planar cloud matched to itself, turned about its normal: ``F(theta) = 2 (1 - cos theta)``.
+
+    For a cloud in the plane normal to ``w`` matched to itself, ``F* = 0`` at
+    ``R = I``, and after a turn by a small ``theta`` about ``w`` the identity
+    stays the optimal correspondence, so ``F = sum_i ||R p_i - p_i||^2 =
+    2 (1 - cos theta) sum_i ||p_i||^2`` and every ``B`` of the tight bound
+    equals 1. The tight bound is then attained exactly, so any smaller
+    bound would be violated here; the paper's bound is within
+    ``psi_2(theta) / (1 - cos theta)`` of it.
+    """
+    rng = np.random.default_rng(40)
+    P = normalised(np.c_[rng.normal(size=(8, 2)) * [1.4, 0.7], np.zeros(8)])
+    turned = expm([0.0, 0.0, theta])
+    excess = F(P, P, turned)  # F* = F(I) = 0
+    assert excess == pytest.approx(2.0 * (1.0 - np.cos(theta)), rel=1e-9)
+    half_edge = theta / SQRT3  # a cube whose corner is exactly theta away
+    tight = make_bound("tight", P, P).delta(half_edge)
+    paper = make_bound("paper", P, P).delta(half_edge)
+    assert excess <= tight * (1 + 1e-9)
+    assert excess >= tight * (1 - 1e-9)
+    assert excess <= paper
+    assert excess >= paper * (1.0 - np.cos(theta)) / psi2(theta) * (1 - 1e-9)
