@@ -103,6 +103,16 @@ def test_read_only_store_with_a_pending_log_is_not_opened_as_immutable(tmp_path)
     writer.close()
 
 
+def test_a_store_is_initialised_once(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as first, \
+            ResultsStore(tmp_path / "r.sqlite", create=True) as second:
+        first.initialise({**PARAMS, "sync": "spectral"}, _specimens())
+        with pytest.raises(MorphoalignError, match="another run initialised this store"):
+            second.initialise({**PARAMS, "sync": "spectral"}, _specimens())
+    with ResultsStore(tmp_path / "r.sqlite") as store:
+        assert len(store.specimens()) == 3
+
+
 def test_a_pair_is_stored_once_and_ordered(tmp_path):
     with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
         store.initialise(PARAMS, _specimens())

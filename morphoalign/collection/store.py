@@ -199,6 +199,13 @@ class ResultsStore:
         """
         specimens = list(specimens)
         with self._transaction():
+            # Checked again inside the write lock: two runs started at once on
+            # the same empty OUT must not both initialise it.
+            if self.is_initialised():
+                raise MorphoalignError(
+                    f"{self.path}: another run initialised this store at the same time; "
+                    "run one command per output folder"
+                )
             self._db.execute(
                 "INSERT OR REPLACE INTO meta (key, value) VALUES ('schema_version', ?)",
                 (str(SCHEMA_VERSION),),
