@@ -55,6 +55,23 @@ passes to a child cube and what :func:`dual_upper_bound` evaluates:
 .. math:: \max_\sigma \sum_i B_{i\sigma(i)} \le \sum_j v_j
           + \sum_i \max_j (B_{ij} - v_j) \quad\text{for every } v \in \mathbb{R}^n.
 
+Two precisions
+--------------
+Everything above holds for any integer scale ``s >= 1`` in ``A = s K``
+(``floor(S / s)`` bounds the integer gap because ``sum K`` is an integer).
+The *64-bit* kernels use ``s = n + 1`` and ``L`` as above, so a complete
+phase at step 1 solves the integer problem exactly.  The *32-bit* kernels
+use ``s = 1`` and :data:`LEVELS_32` ``= 2^27`` levels: benefits, prices
+(kept below about ``2.3 L``) and their differences fit in int32, and a
+complete phase at step 1 leaves a total slack ``S <= n``, so
+``upper - value <= 2 n Delta_32`` plus rounding, with ``Delta_32 = (hi - lo)
+/ 2^27``, about ``1.5e-8`` of ``n max|x| max|y|``.  Their passes run in
+32-bit vector lanes: twice as many per instruction and half the memory
+traffic (1.3x per solve measured at n = 200, 1.5x at n = 1,000).  A solve
+asked for a gap of at least :data:`GAP_FACTOR_32` times that resolution uses
+them (every decision stays certified; it is conservative by at most the
+resolution); exact solves use the 64-bit kernels.
+
 Complexity
 ----------
 Quantisation is ``O(n^2)``; each scaling phase costs one ``O(n^2)`` slack pass
@@ -81,7 +98,8 @@ from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.extending import overload
 
 __all__ = [
     "RELATIVE_RESOLUTION",
@@ -90,6 +108,8 @@ __all__ = [
     "STOP_GAP",
     "STOP_DISCARD",
     "STOP_KEEP",
+    "LEVELS_32",
+    "PRECISIONS",
     "AssignmentResult",
     "InnerAssignment",
     "AssignmentRecord",
@@ -113,8 +133,19 @@ FINAL_JUMP = 1 << 14
 #: Bids per person allowed to that merged final phase before it falls back
 #: to the regular step.
 JUMP_BUDGET = 8
-#: Largest integer magnitude the kernels are allowed to form (2**60).
+#: Largest integer magnitude the 64-bit kernels are allowed to form (2**60).
 _INT_LIMIT = 1 << 60
+#: Quantisation levels of the 32-bit kernels (2**27): benefits, prices (kept
+#: below about 2.3 times the levels) and their differences stay well inside
+#: int32.
+LEVELS_32 = 1 << 27
+#: The 32-bit kernels are used when the requested gap is at least this many
+#: times their resolution ``2 n quantum`` (see :func:`assign_inner_product_nb`).
+GAP_FACTOR_32 = 16.0
+#: ``precision`` codes of :func:`assign_inner_product_nb`.
+PRECISION_AUTO = 0
+PRECISION_32 = 32
+PRECISION_64 = 64
 #: Unit roundoff of float64.
 _U = 2.0**-53
 
@@ -199,6 +230,35 @@ class InnerAssignment:
 # ---------------------------------------------------------------------------
 
 
+def _narrow(value, like):
+    """``value`` in the integer type of ``like`` (jitted code only).
+
+    Numba widens ``int32 - int32`` to ``int64``; casting the difference back
+    lets LLVM keep the loops in 32-bit lanes (twice as many per vector).
+    """
+    return value
+
+
+@overload(_narrow)
+def _narrow_overload(value, like):
+    if like == types.int32:
+        return lambda value, like: np.int32(value)
+    return lambda value, like: value
+
+
+def _lowest(values):
+    """A sentinel below every value difference the kernels form, in the dtype of ``values``."""
+    return values[0]
+
+
+@overload(_lowest)
+def _lowest_overload(values):
+    if values.dtype == types.int32:
+        return lambda values: np.int32(-(1 << 31) + 1)
+    return lambda values: np.int64(-_INT_LIMIT * 4)
+
+
+
 @njit(cache=True)
 def _levels(n):
     """Number of quantisation levels ``L`` for an ``n x n`` problem."""
@@ -221,6 +281,7 @@ def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, b
     person is assigned; an abandoned phase leaves a valid partial state.
     """
     n = A.shape[0]
+    neg = _lowest(prices)
     head = 0
     tail = count % n
     while count > 0:
@@ -236,18 +297,18 @@ def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, b
         # compiler vectorises (a single pass tracking both with branches
         # does not vectorise).  Same result as the single pass: the first
         # maximiser, and the largest value among the other objects.
-        best = A[i, 0] - prices[0]
-        for j in range(1, n):
-            val = A[i, j] - prices[j]
+        best = neg
+        for j in range(n):
+            val = _narrow(A[i, j] - prices[j], neg)
             best = max(best, val)
         best_j = 0
-        while A[i, best_j] - prices[best_j] != best:
+        while _narrow(A[i, best_j] - prices[best_j], neg) != best:
             best_j += 1
-        second = -_INT_LIMIT * 4
+        second = neg
         for j in range(n):
-            val = A[i, j] - prices[j]
+            val = _narrow(A[i, j] - prices[j], neg)
             if j == best_j:
-                val = -_INT_LIMIT * 4
+                val = neg
             second = max(second, val)
         prices[best_j] += best - second + eps
         previous = person_of_obj[best_j]
@@ -272,17 +333,17 @@ def _slack_pass(A, prices, obj_of_person, slack):
     ``D(v) - primal`` exactly.
     """
     n = A.shape[0]
+    neg = _lowest(prices)
     slack_max = np.int64(0)
     slack_sum = np.int64(0)
     primal = np.int64(0)
     for i in range(n):
-        best = A[i, 0] - prices[0]
-        for j in range(1, n):
-            val = A[i, j] - prices[j]
-            if val > best:
-                best = val
+        best = neg
+        for j in range(n):
+            val = _narrow(A[i, j] - prices[j], neg)
+            best = max(best, val)
         j0 = obj_of_person[i]
-        s = best - (A[i, j0] - prices[j0])
+        s = np.int64(best) - (A[i, j0] - prices[j0])
         slack[i] = s
         slack_sum += s
         if s > slack_max:
@@ -292,12 +353,13 @@ def _slack_pass(A, prices, obj_of_person, slack):
 
 
 @njit(cache=True)
-def _bracket(n, lo, quantum, margin, slack_sum, primal):
+def _bracket(n, scale, lo, quantum, margin, slack_sum, primal):
     """Real-unit ``(lower, upper)`` on the maximum benefit from integer data.
 
-    ``lower <= value of the current permutation``; ``upper`` is certified.
+    ``A = scale * K``; ``lower <= value of the current permutation``;
+    ``upper`` is certified (``max_sigma sum K <= K_pi + floor(S / scale)``
+    because the left side is an integer).
     """
-    scale = n + 1
     k_pi = primal // scale
     gap_levels = slack_sum // scale
     lower = n * lo + quantum * (k_pi - 0.5 * n) - margin
@@ -306,15 +368,15 @@ def _bracket(n, lo, quantum, margin, slack_sum, primal):
 
 
 @njit(cache=True)
-def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, lo, quantum, margin,
+def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, quantum, margin,
                     target_gap, decide_below, decide_above):
     """Epsilon-scaled auction on the integer matrix ``A`` (``n >= 2``).
 
     Parameters
     ----------
-    A : int64 (n, n)
-        Integer benefits, multiples of ``n + 1``.
-    prices : int64 (n,)
+    A : int64 or int32 (n, n)
+        Integer benefits, multiples of ``scale``.
+    prices : int (n,), the dtype of ``A``
         Initial prices, updated in place.
     obj_of_person : int64 (n,)
         Initial assignment (``-1`` = unassigned), updated in place; when
@@ -325,6 +387,9 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, lo, quantum, 
     fallback : int
         With ``eps == 1``, a first phase that is abandoned after
         ``JUMP_BUDGET * n`` bids for the step ``fallback`` (``1``: never).
+    scale : int
+        ``n + 1`` (64-bit kernels: a phase at step 1 ends exactly optimal)
+        or ``1`` (32-bit kernels: it ends within ``n`` levels).
     lo, quantum, margin : float
         Real-unit conversion of ``A`` (see module docstring).
     target_gap, decide_below, decide_above : float
@@ -357,7 +422,7 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, lo, quantum, 
         checked = False
     while True:
         if checked:
-            stop = _decision(n, lo, quantum, margin, slack_sum, primal,
+            stop = _decision(n, scale, lo, quantum, margin, slack_sum, primal,
                              target_gap, decide_below, decide_above)
             if stop >= 0:
                 return phases, stop, slack_sum, primal
@@ -409,12 +474,18 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, lo, quantum, 
 
 
 @njit(cache=True)
-def _decision(n, lo, quantum, margin, slack_sum, primal, target_gap,
+def _decision(n, scale, lo, quantum, margin, slack_sum, primal, target_gap,
               decide_below, decide_above):
-    """Stop code for the current phase, or ``-1`` to continue."""
-    if slack_sum // (n + 1) == 0:
+    """Stop code for the current phase, or ``-1`` to continue.
+
+    ``slack_sum <= n`` holds after every complete phase at step 1 (each
+    person's slack is at most the step), so the schedule always ends; with
+    ``scale = n + 1`` it means ``floor(S / scale) = 0``: the integer
+    problem is solved.
+    """
+    if slack_sum <= n:
         return STOP_EXACT
-    lower, upper = _bracket(n, lo, quantum, margin, slack_sum, primal)
+    lower, upper = _bracket(n, scale, lo, quantum, margin, slack_sum, primal)
     if upper - lower <= target_gap:
         return STOP_GAP
     if upper < decide_below:
@@ -425,22 +496,22 @@ def _decision(n, lo, quantum, margin, slack_sum, primal, target_gap,
 
 
 @njit(cache=True)
-def _warm_prices(prices_real, n, quantum, levels):
-    """Real prices -> integer prices of the current quantisation."""
-    prices = np.zeros(n, dtype=np.int64)
+def _warm_prices(prices_real, prices, scale, quantum, levels):
+    """Real prices -> integer ``prices`` (filled in place, their dtype) of the current quantisation."""
+    n = prices.shape[0]
+    prices[:] = 0
     if prices_real.shape[0] != n or quantum <= 0.0:
-        return prices
+        return
     vmin = prices_real.min()
     # Spread of equilibrium prices never exceeds the benefit range; clipping
     # at twice that keeps integer arithmetic bounded for arbitrary input.
-    cap = 2.0 * (n + 1) * levels
-    factor = (n + 1) / quantum
+    cap = 2.0 * scale * levels
+    factor = scale / quantum
     for j in range(n):
         p = (prices_real[j] - vmin) * factor
         if p > cap:
             p = cap
         prices[j] = np.int64(np.floor(p + 0.5))
-    return prices
 
 
 @njit(cache=True)
@@ -505,7 +576,7 @@ def linear_assignment_nb(cost):
         prices = np.zeros(n, dtype=np.int64)
         eps0 = max(np.int64(1), (scale * levels) // SCALING_FACTOR)
         obj = np.full(n, -1, dtype=np.int64)
-        _scaled_auction(A, prices, obj, eps0, np.int64(1), False, -cmax, quantum, 0.0,
+        _scaled_auction(A, prices, obj, eps0, np.int64(1), False, scale, -cmax, quantum, 0.0,
                         0.0, -np.inf, np.inf)
         perm = obj
     total = 0.0
@@ -530,6 +601,20 @@ def _max_row_norms(X, Y):
 
 
 @njit(cache=True, nogil=True)
+def _coordinate_columns(X):
+    """The three columns of an ``(n, 3)`` array as contiguous arrays (struct of arrays)."""
+    n = X.shape[0]
+    c0 = np.empty(n)
+    c1 = np.empty(n)
+    c2 = np.empty(n)
+    for i in range(n):
+        c0[i] = X[i, 0]
+        c1[i] = X[i, 1]
+        c2[i] = X[i, 2]
+    return c0, c1, c2
+
+
+@njit(cache=True, nogil=True)
 def dual_upper_bound_nb(X, Y, prices):
     """Jitted :func:`dual_upper_bound` (float64 C-contiguous inputs)."""
     n = X.shape[0]
@@ -548,13 +633,7 @@ def dual_upper_bound_nb(X, Y, prices):
     # vectorised without fastmath.  Each entry is rounded exactly as in the
     # row-wise sum (same operations, same order), so the margin is unchanged.
     # About 5x faster at n = 200 (benchmarks/results/assignment.txt).
-    x0 = np.empty(n)
-    x1 = np.empty(n)
-    x2 = np.empty(n)
-    for i in range(n):
-        x0[i] = X[i, 0]
-        x1[i] = X[i, 1]
-        x2[i] = X[i, 2]
+    x0, x1, x2 = _coordinate_columns(X)
     best = np.full(n, -np.inf)
     for j in range(n):
         y0 = Y[j, 0]
@@ -573,8 +652,65 @@ def dual_upper_bound_nb(X, Y, prices):
     return total + margin
 
 
+@njit(cache=True)
+def _quantise(X, Y, lo, quantum, scale, A):
+    """``A_ij = scale * round((<x_i, y_j> - lo) / quantum)`` into ``A`` (its dtype); ``O(n^2)``."""
+    n = X.shape[0]
+    inv = 1.0 / quantum
+    # Struct-of-arrays copy of Y: unit-stride inner loop, which the
+    # compiler vectorises (about 3x faster at n = 200 than reading Y[j, k]).
+    y0, y1, y2 = _coordinate_columns(Y)
+    for i in range(n):
+        x0 = X[i, 0]
+        x1 = X[i, 1]
+        x2 = X[i, 2]
+        for j in range(n):
+            b = x0 * y0[j] + x1 * y1[j] + x2 * y2[j]
+            A[i, j] = scale * np.int64(np.floor((b - lo) * inv + 0.5))
+
+
+@njit(cache=True)
+def _solve_quantised(X, Y, A, iprices, prices, perm, have_perm, have_prices, scale, levels, lo, quantum,
+                     margin, target_gap, decide_below, decide_above):
+    """Quantise into ``A``, warm-start and run the scaled auction; ``(perm, phases, stop, upper, prices)``.
+
+    ``A`` (n, n) and ``iprices`` (n,) are work arrays of one integer dtype
+    (int64 with ``scale = n + 1``, or int32 with ``scale = 1``).
+    """
+    n = X.shape[0]
+    _quantise(X, Y, lo, quantum, scale, A)
+    eps0 = max(np.int64(1), (scale * levels) // SCALING_FACTOR)
+    if have_prices:
+        _warm_prices(prices, iprices, scale, quantum, levels)
+    else:
+        iprices[:] = 0
+    obj = np.full(n, -1, dtype=np.int64)
+    warm = False
+    if have_perm:
+        obj[:] = perm
+        warm = True
+    fallback = np.int64(1)
+    if not have_perm and have_prices:
+        _greedy_partial(A, iprices, obj)
+        # Try to finish at step 1 directly (prices of a very close
+        # rotation); failing that, continue at a step matched to prices
+        # accurate to ~1/512 of the benefit range.
+        fallback = max(np.int64(1), eps0 // (SCALING_FACTOR * SCALING_FACTOR))
+        eps0 = np.int64(1)
+    phases, stop, slack_sum, primal = _scaled_auction(
+        A, iprices, obj, eps0, fallback, warm, scale, lo, quantum, margin,
+        target_gap, decide_below, decide_above)
+    _, upper = _bracket(n, scale, lo, quantum, margin, slack_sum, primal)
+    out_prices = np.empty(n)
+    factor = quantum / scale
+    for j in range(n):
+        out_prices[j] = iprices[j] * factor
+    return obj, phases, stop, upper, out_prices
+
+
 @njit(cache=True, nogil=True)
-def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below, decide_above):
+def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below, decide_above,
+                            precision=PRECISION_AUTO):
     """Jitted :func:`assign_inner_product`.
 
     Parameters are as in the Python function with these encodings: ``prices``
@@ -583,6 +719,8 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
     ``decide_above`` to ``decide_below`` happens here).  ``X``, ``Y``:
     float64 C-contiguous (n, 3); ``prices`` float64 (n,) or (0,);
     ``permutation`` int64 (n,) or (0,), a valid permutation when given.
+    ``precision``: :data:`PRECISION_AUTO`, :data:`PRECISION_32` or
+    :data:`PRECISION_64` (see :func:`assign_inner_product`).
 
     Returns
     -------
@@ -611,53 +749,22 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
     stop = STOP_EXACT
     upper = 0.0
     if n >= 2 and hi > lo:
-        levels = _levels(n)
-        quantum = (hi - lo) / levels
-        scale = n + 1
-        inv = 1.0 / quantum
-        A = np.empty((n, n), dtype=np.int64)
-        # Struct-of-arrays copy of Y: unit-stride inner loop, which the
-        # compiler vectorises (about 3x faster at n = 200 than reading Y[j, k]).
-        y0 = np.empty(n)
-        y1 = np.empty(n)
-        y2 = np.empty(n)
-        for j in range(n):
-            y0[j] = Y[j, 0]
-            y1[j] = Y[j, 1]
-            y2[j] = Y[j, 2]
-        for i in range(n):
-            x0 = X[i, 0]
-            x1 = X[i, 1]
-            x2 = X[i, 2]
-            for j in range(n):
-                b = x0 * y0[j] + x1 * y1[j] + x2 * y2[j]
-                A[i, j] = scale * np.int64(np.floor((b - lo) * inv + 0.5))
-        eps0 = max(np.int64(1), (scale * levels) // SCALING_FACTOR)
-        if have_prices:
-            iprices = _warm_prices(prices, n, quantum, levels)
+        # 32-bit lanes halve the memory traffic and double the vector width
+        # of every pass; their resolution 2 n quantum (about 5e-8 of the
+        # benefit scale n max|x| max|y|) suffices for all but the finest gaps.
+        quantum32 = (hi - lo) / LEVELS_32
+        if precision == PRECISION_32 or (
+                precision == PRECISION_AUTO and target_gap >= GAP_FACTOR_32 * 2.0 * n * quantum32):
+            perm, phases, stop, upper, out_prices = _solve_quantised(
+                X, Y, np.empty((n, n), dtype=np.int32), np.zeros(n, dtype=np.int32), prices, perm,
+                have_perm, have_prices, np.int64(1), np.int64(LEVELS_32), lo, quantum32, margin,
+                target_gap, decide_below, decide_above)
         else:
-            iprices = np.zeros(n, dtype=np.int64)
-        obj = np.full(n, -1, dtype=np.int64)
-        warm = False
-        if have_perm:
-            obj[:] = perm
-            warm = True
-        fallback = np.int64(1)
-        if not have_perm and have_prices:
-            _greedy_partial(A, iprices, obj)
-            # Try to finish at step 1 directly (prices of a very close
-            # rotation); failing that, continue at a step matched to prices
-            # accurate to ~1/512 of the benefit range.
-            fallback = max(np.int64(1), eps0 // (SCALING_FACTOR * SCALING_FACTOR))
-            eps0 = np.int64(1)
-        phases, stop, slack_sum, primal = _scaled_auction(
-            A, iprices, obj, eps0, fallback, warm, lo, quantum, margin,
-            target_gap, decide_below, decide_above)
-        perm = obj
-        _, upper = _bracket(n, lo, quantum, margin, slack_sum, primal)
-        factor = quantum / scale
-        for j in range(n):
-            out_prices[j] = iprices[j] * factor
+            levels = _levels(n)
+            perm, phases, stop, upper, out_prices = _solve_quantised(
+                X, Y, np.empty((n, n), dtype=np.int64), np.zeros(n, dtype=np.int64), prices, perm,
+                have_perm, have_prices, np.int64(n + 1), levels, lo, (hi - lo) / levels, margin,
+                target_gap, decide_below, decide_above)
     value = 0.0
     for i in range(n):
         j = perm[i]
@@ -748,8 +855,12 @@ def linear_assignment(cost) -> AssignmentResult:
     return AssignmentResult(permutation=record.permutation, cost=float(record.cost))
 
 
+#: ``precision`` names of :func:`assign_inner_product` and their codes.
+PRECISIONS = {"auto": PRECISION_AUTO, "int32": PRECISION_32, "int64": PRECISION_64}
+
+
 def assign_inner_product(X, Y, *, prices=None, permutation=None, target_gap=0.0,
-                         decide_below=None, decide_above=None) -> InnerAssignment:
+                         decide_below=None, decide_above=None, precision="auto") -> InnerAssignment:
     r"""Bracket ``max_pi sum_i <x_i, y_pi(i)>``, stopping once it is decided.
 
     The qBnB evaluation of ``F(R)``: with ``X = P R^T`` and ``Y = Q``,
@@ -797,6 +908,16 @@ def assign_inner_product(X, Y, *, prices=None, permutation=None, target_gap=0.0,
         gap is twice this).  ``0`` solves exactly.
     decide_below, decide_above : float, optional
         Decision thresholds (benefit units), see above.
+    precision : {"auto", "int32", "int64"}
+        Integer type of the quantised benefits.  ``"int64"``: ``L ~ n / 1e-9``
+        levels scaled by ``n + 1`` (the integer problem is solved exactly:
+        ``upper - value <= n * quantum``).  ``"int32"``: :data:`LEVELS_32`
+        levels, unscaled; a phase at step 1 ends with ``upper - value <=
+        2 n quantum32 + rounding`` (``quantum32 = 2 max|x| max|y| / 2^27``,
+        about ``1.5e-8`` of ``n max|x| max|y|``), and the passes run in
+        32-bit vector lanes (about 1.3x faster).  ``"auto"`` takes int32
+        when ``target_gap >= GAP_FACTOR_32 * 2 n quantum32``.  Either way
+        ``value <= max <= upper`` is certified.
 
     Returns
     -------
@@ -827,12 +948,14 @@ def assign_inner_product(X, Y, *, prices=None, permutation=None, target_gap=0.0,
     target_gap = float(target_gap)
     if not target_gap >= 0.0:
         raise ValueError("target_gap must be >= 0")
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {', '.join(PRECISIONS)}")
     below = -np.inf if decide_below is None else float(decide_below)
     if decide_above is None:
         above = np.inf if decide_below is None else below
     else:
         above = float(decide_above)
-    record = assign_inner_product_nb(X, Y, p, perm, target_gap, below, above)
+    record = assign_inner_product_nb(X, Y, p, perm, target_gap, below, above, PRECISIONS[precision])
     return InnerAssignment(
         permutation=record.permutation,
         value=float(record.value),

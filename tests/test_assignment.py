@@ -16,6 +16,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from morphoalign.assignment import (
+    LEVELS_32,
     STOP_DISCARD,
     STOP_EXACT,
     STOP_GAP,
@@ -458,6 +459,98 @@ def test_warm_start_from_unrelated_or_extreme_prices():
         res = assign_inner_product(X, Q, prices=prices, permutation=rng.permutation(n))
         assert_bracket(res, truth, X, Q)
         assert truth - res.value <= 1e-8
+
+
+# ---------------------------------------------------------------------------
+# the 32-bit kernels
+# ---------------------------------------------------------------------------
+
+
+def resolution_32(X, Y):
+    """2 n quantum32 plus float64 rounding: the gap a complete 32-bit step-1 phase leaves."""
+    n = X.shape[0]
+    spread = 2 * np.linalg.norm(X, axis=1).max() * np.linalg.norm(Y, axis=1).max()
+    return 2 * n * spread / LEVELS_32 + 1e-12 * n * spread
+
+
+@pytest.mark.parametrize("n", [2, 3, 5, 6])
+def test_32_bit_exact_solve_against_brute_force(n):
+    """Real and integer-valued (tied) clouds: bracket and resolution of the 32-bit kernels."""
+    rng = np.random.default_rng(300 + n)
+    for trial in range(20):
+        if trial % 2:
+            X, Y = rng.integers(-2, 3, size=(n, 3)).astype(float), rng.integers(-2, 3, size=(n, 3)).astype(float)
+        else:
+            X, Y = rng.normal(size=(n, 3)), rng.normal(size=(n, 3))
+        truth = -brute_force_cost(-(X @ Y.T))
+        res = assign_inner_product(X, Y, precision="int32")
+        if np.abs(X).max() == 0 or np.abs(Y).max() == 0:
+            continue
+        assert res.stop == STOP_EXACT
+        assert_bracket(res, truth, X, Y)
+        assert res.upper - res.value <= resolution_32(X, Y)
+
+
+@pytest.mark.parametrize("kind", ["gauss", "tooth"])
+@pytest.mark.parametrize("n", [40, 200])
+def test_32_and_64_bit_kernels_agree_with_scipy(kind, n):
+    rng = np.random.default_rng(310 + n)
+    for _ in range(3):
+        P, Q, R = random_pair(n, rng, kind)
+        X = rotated(P, R)
+        truth = true_max(X, Q)
+        wide = assign_inner_product(X, Q, precision="int64")
+        narrow = assign_inner_product(X, Q, precision="int32")
+        for res in (wide, narrow):
+            assert res.stop == STOP_EXACT
+            assert_bracket(res, truth, X, Q)
+        assert narrow.upper - narrow.value <= resolution_32(X, Q)
+        assert truth - narrow.value <= resolution_32(X, Q)
+        # warm starts and decisions in 32 bits
+        parent = assign_inner_product(rotated(P, perturbed(R, 0.05, rng)), Q, precision="int32", target_gap=1e-3)
+        warm = assign_inner_product(X, Q, prices=parent.prices, permutation=parent.permutation,
+                                    precision="int32", target_gap=1e-4)
+        assert_bracket(warm, truth, X, Q)
+        assert warm.upper - warm.value <= 1e-4 or warm.stop == STOP_EXACT
+        for offset in (-1e-3, 1e-3):
+            res = assign_inner_product(X, Q, decide_below=truth + offset, precision="int32",
+                                       prices=parent.prices, permutation=parent.permutation)
+            assert_bracket(res, truth, X, Q)
+            # an exact solve decides as well
+            assert res.stop in ((STOP_DISCARD if offset > 0 else STOP_KEEP), STOP_EXACT)
+            assert (res.upper < truth + offset) if offset > 0 else (res.value >= truth + offset)
+
+
+def test_32_bit_kernels_on_degenerate_clouds():
+    """Repeated points, a collinear cloud and a planar grid: ties everywhere."""
+    rng = np.random.default_rng(320)
+    line = np.outer(np.linspace(-1, 1, 30), [0.3, -0.5, 0.8])
+    grid = np.array([[i, j, 0.0] for i in range(6) for j in range(6)]) - 2.5
+    repeated = np.repeat(rng.normal(size=(6, 3)), 5, axis=0)
+    for X, Y in ((line, line[::-1].copy()), (grid, grid @ perturbed(np.eye(3), 0.3, rng).T),
+                 (repeated, repeated[rng.permutation(30)])):
+        truth = true_max(X, Y)
+        res = assign_inner_product(X, Y, precision="int32")
+        assert_bracket(res, truth, X, Y)
+        assert truth - res.value <= resolution_32(X, Y)
+
+
+def test_automatic_precision_follows_the_target_gap():
+    """A coarse target takes the 32-bit kernels (their integer prices), an exact solve the 64-bit ones."""
+    rng = np.random.default_rng(330)
+    P, Q, R = random_pair(60, rng, "tooth")
+    X = rotated(P, R)
+    spread = 2 * np.linalg.norm(X, axis=1).max() * np.linalg.norm(Q, axis=1).max()
+    coarse = assign_inner_product(X, Q, target_gap=1e-3)
+    forced = assign_inner_product(X, Q, target_gap=1e-3, precision="int32")
+    assert np.array_equal(coarse.prices, forced.prices)
+    exact = assign_inner_product(X, Q)
+    assert np.array_equal(exact.prices, assign_inner_product(X, Q, precision="int64").prices)
+    # prices are integer multiples of the quantum of the kernel that ran
+    assert np.allclose(np.round(forced.prices / (spread / LEVELS_32)), forced.prices / (spread / LEVELS_32),
+                       atol=1e-6)
+    with pytest.raises(ValueError, match="precision"):
+        assign_inner_product(X, Q, precision="float16")
 
 
 def test_deterministic_inner_product():
