@@ -388,7 +388,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
         "lower_bound": result.lower_bound,
         "gap": result.gap,
         "certified": result.certified,
-        "reflection": result.reflection,
+        "reflection": result.is_reflection,
         "evaluations": result.evaluations,
         "seconds": result.seconds,
     }
@@ -398,7 +398,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
     click.echo(f"  certified   {'yes' if result.certified else 'no'}")
-    click.echo(f"  reflection  {'yes' if result.reflection else 'no'}")
+    click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
     click.echo(f"  evaluations {result.evaluations}")
     click.echo(f"  seconds     {result.seconds:.3f}")
     if json_path:

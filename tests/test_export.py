@@ -65,7 +65,7 @@ def test_pairs_csv(finished):
         assert (row["energy"], row["lower_bound"], row["gap"], row["seconds"]) == (
             p.energy, p.lower_bound, p.gap, p.seconds)
         assert row["distance"] == p.distance
-        assert (row["certified"], row["reflection"], row["evaluations"]) == (p.certified, p.reflection, p.evaluations)
+        assert (row["certified"], row["reflection"], row["evaluations"]) == (p.certified, p.is_reflection, p.evaluations)
 
 
 def test_transforms_map_original_coordinates_into_the_common_frame(finished):

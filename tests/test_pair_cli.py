@@ -54,8 +54,10 @@ def test_bad_shapes():
     P = np.zeros((6, 3))
     with pytest.raises(ValueError, match="same number of points"):
         align_pair(P, np.zeros((7, 3)))
-    with pytest.raises(ValueError, match=r"shape \(n, 3\)"):
-        align_pair(np.zeros((6, 2)), np.zeros((6, 2)))
+    with pytest.raises(ValueError, match=r"shape \(n, 2\) or \(n, 3\)"):
+        align_pair(np.zeros((6, 4)), np.zeros((6, 4)))
+    with pytest.raises(ValueError, match="same dimension"):
+        align_pair(np.zeros((6, 2)), P)
     with pytest.raises(ValueError, match="NaN"):
         align_pair(np.full((6, 3), np.nan), P)
 
@@ -85,7 +87,7 @@ def test_known_transform_recovery_on_real_tooth(shared_data, reflect):
     Q = normalised(Q + 0.003 * rng.normal(size=Q.shape))
     result = align_pair(P, Q)
     assert result.certified
-    assert result.reflection == reflect
+    assert result.is_reflection == reflect
     angle = np.arccos(np.clip((np.trace(result.rotation.T @ R) - 1) / 2, -1, 1))
     assert angle < 0.05
     assert np.mean(result.permutation == perm) > 0.9

@@ -98,7 +98,7 @@ def test_no_evaluation_is_never_certified():
     rng = np.random.default_rng(24)
     P, Q = normalised(rng.normal(size=(8, 3))), normalised(rng.normal(size=(8, 3)))
     search = qbnb_search(P, Q, incumbent_rotation=None, max_evaluations=0)
-    assert not search.certified and search.stop_reason == "max_evaluations"
+    assert not search.certified and search.stop_reason == "evaluation budget"
 
 
 @pytest.mark.parametrize("bound", list(OPTIONS))
@@ -110,7 +110,7 @@ def test_rotations_only_against_brute_force(bound):
         Q = normalised(-P[rng.permutation(6)] @ random_rotation(rng).T + 0.02 * rng.normal(size=(6, 3)))
         result = _check(P, Q, bound, reflection=False)
         assert result.energy > brute_force_minimum(P, Q) + 1e-3
-        assert not result.reflection
+        assert not result.is_reflection
 
 
 def test_exact_match_is_certified_with_zero_energy():
@@ -118,7 +118,7 @@ def test_exact_match_is_certified_with_zero_energy():
     P = normalised(rng.normal(size=(30, 3)) * [3, 2, 1])
     Q = -P @ random_rotation(rng).T
     result = align_pair(P, Q)
-    assert result.certified and result.energy < 1e-12 and result.reflection
+    assert result.certified and result.energy < 1e-12 and result.is_reflection
 
 
 def test_budget_stops_uncertified_and_reports_gap():
@@ -130,13 +130,13 @@ def test_budget_stops_uncertified_and_reports_gap():
     assert result.evaluations <= 150 + 100  # local starts plus at most the budget
     assert sum(result.evaluations_per_depth) <= 150
     search = qbnb_search(P, Q, max_evaluations=1000, rtol=0.0)
-    assert search.stop_reason == "max_evaluations" and search.evaluations <= 1000
+    assert search.stop_reason == "evaluation budget" and search.evaluations <= 1000
     P, Q = normalised(rng.normal(size=(150, 3))), normalised(rng.normal(size=(150, 3)))
     timed = align_pair(P, Q, rtol=0.0, time_limit=0.2)
     assert not timed.certified
     assert timed.lower_bound < timed.energy
     timed_search = qbnb_search(P, Q, rtol=0.0, time_limit=0.2)
-    assert timed_search.stop_reason == "time_limit"
+    assert timed_search.stop_reason == "time limit"
 
 
 def test_lower_bound_valid_when_stopped_early():

@@ -111,7 +111,7 @@ def make_collection(folder: Path, n: int = 5, k: int = 60, *, mirrored=(2,), unc
             pairs[(a, b)] = PairAlignment(
                 rotation=rotation, translation=np.zeros(3), permutation=permutation, energy=energy,
                 lower_bound=lower_bound, gap=energy - lower_bound, certified=(ia, ib) not in uncertified,
-                reflection=bool(np.linalg.det(rotation) < 0), evaluations=int(evals[-1]),
+                is_reflection=bool(np.linalg.det(rotation) < 0), evaluations=int(evals[-1]),
                 evaluations_per_depth=per_depth[:stop], seconds=0.01 * (ia + ib + 1), method="qbnb",
                 bound="tight", history=[(int(e), float(u), float(lo)) for e, u, lo in zip(evals, upper, lower)],
             )

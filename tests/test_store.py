@@ -36,7 +36,7 @@ def _alignment(seed: int, k: int = 5) -> PairAlignment:
     q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     e = float(rng.uniform(0, 1))
     return PairAlignment(rotation=q, translation=np.zeros(3), permutation=rng.permutation(k), energy=e,
-                         lower_bound=e * 0.9999, gap=e * 1e-4, certified=True, reflection=bool(np.linalg.det(q) < 0),
+                         lower_bound=e * 0.9999, gap=e * 1e-4, certified=True, is_reflection=bool(np.linalg.det(q) < 0),
                          evaluations=17, evaluations_per_depth=[8, 9], seconds=0.123456789, method="qbnb",
                          bound="tight", history=[(8, e, 0.0), (17, e, e * 0.9999)])
 

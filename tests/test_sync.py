@@ -24,7 +24,7 @@ from morphoalign.registration.result import PairAlignment
 def _alignment(rotation: np.ndarray, permutation: np.ndarray, energy: float) -> PairAlignment:
     return PairAlignment(
         rotation=rotation, translation=np.zeros(3), permutation=permutation, energy=energy,
-        lower_bound=energy, gap=0.0, certified=True, reflection=bool(np.linalg.det(rotation) < 0),
+        lower_bound=energy, gap=0.0, certified=True, is_reflection=bool(np.linalg.det(rotation) < 0),
         evaluations=1, evaluations_per_depth=[1], seconds=0.0, method="local", bound="none",
     )
 

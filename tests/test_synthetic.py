@@ -532,7 +532,7 @@ def test_certified_alignment_recovers_the_true_transform_within_each_species(col
         result = align_pair(P, Q)
         expected = expected_alignment(p.truth, q.truth)
         assert result.certified
-        assert result.reflection == (np.linalg.det(expected) < 0)
+        assert result.is_reflection == (np.linalg.det(expected) < 0)
         _, cols = linear_sum_assignment(-(P @ expected.T) @ Q.T)
         energy_at_truth = float(np.sum((P @ expected.T - Q[cols]) ** 2))
         assert result.energy <= energy_at_truth + 1e-12

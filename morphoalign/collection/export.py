@@ -123,7 +123,7 @@ def write_pairs_csv(path: str | Path, result: CollectionResult) -> None:
                 fmt(p.lower_bound),
                 fmt(p.gap),
                 _bool(p.certified),
-                _bool(p.reflection),
+                _bool(p.is_reflection),
                 str(int(p.evaluations)),
                 fmt(p.seconds),
             ]

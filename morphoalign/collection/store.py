@@ -295,7 +295,7 @@ class ResultsStore:
                     float(alignment.lower_bound),
                     float(alignment.gap),
                     int(bool(alignment.certified)),
-                    int(bool(alignment.reflection)),
+                    int(bool(alignment.is_reflection)),
                     int(alignment.evaluations),
                     float(alignment.seconds),
                     alignment.to_json(),

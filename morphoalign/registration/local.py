@@ -1,12 +1,13 @@
 """The local alignment of auto3dgm: principal-axis starts refined by alternating minimisation.
 
-For centred clouds ``P`` and ``Q`` (``n x 3``) with principal axes
-``U_P``, ``U_Q`` (eigenvectors of the scatter matrices ``P^T P``, ``Q^T Q``,
-sorted by decreasing eigenvalue), the starts are the eight matrices
+For centred clouds ``P`` and ``Q`` (``n x d``, ``d`` = 2 or 3) with
+principal axes ``U_P``, ``U_Q`` (eigenvectors of the scatter matrices
+``P^T P``, ``Q^T Q``, sorted by decreasing eigenvalue), the starts are the
+``2^d`` matrices
 
-.. math:: R_s = U_Q \\, \\mathrm{diag}(s_1, s_2, s_3) \\, U_P^T, \\qquad s \\in \\{\\pm 1\\}^3,
+.. math:: R_s = U_Q \\, \\mathrm{diag}(s_1, \\ldots, s_d) \\, U_P^T, \\qquad s \\in \\{\\pm 1\\}^d,
 
-four in each component of ``O(3)``.  Each start is refined by alternating
+half of them in each component of ``O(d)`` (eight in 3-D, as in auto3dgm).  Each start is refined by alternating
 
 1. ``pi <- argmin_pi E(R, pi)`` (a linear assignment), and
 2. ``R <- argmin_{R, det R = det R_s} E(R, pi)`` (closed-form Procrustes),
@@ -19,12 +20,14 @@ only, with no certificate.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from itertools import product
 
 import numpy as np
 
 from morphoalign.registration.evaluate import max_inner_assignment
+from morphoalign.registration.geometry import embed_3d
 from morphoalign.registration.procrustes import procrustes_rotation
 
 
@@ -34,7 +37,7 @@ class LocalAlignment:
 
     Attributes
     ----------
-    rotation : ndarray, shape (3, 3)
+    rotation : ndarray, shape (d, d)
         Best orthogonal matrix found (takes ``P`` onto ``Q``).
     permutation : ndarray of int64, shape (n,)
         Assignment optimal for ``rotation``.
@@ -44,6 +47,8 @@ class LocalAlignment:
         Number of linear assignments solved over all starts.
     start_energies : list of float
         Final energy reached from each start, in the order of the starts.
+    timed_out : bool
+        True when the deadline stopped the refinement early.
     """
 
     rotation: np.ndarray
@@ -51,6 +56,7 @@ class LocalAlignment:
     energy: float
     evaluations: int
     start_energies: list[float] = field(default_factory=list)
+    timed_out: bool = False
 
 
 def principal_axes(points: np.ndarray) -> np.ndarray:
@@ -58,11 +64,11 @@ def principal_axes(points: np.ndarray) -> np.ndarray:
 
     Parameters
     ----------
-    points : ndarray, shape (n, 3)
+    points : ndarray, shape (n, d)
 
     Returns
     -------
-    ndarray, shape (3, 3)
+    ndarray, shape (d, d)
         Orthogonal matrix whose column ``k`` is the ``k``-th principal axis.
         Each axis is oriented so that its largest-magnitude component is
         positive, which makes the choice deterministic; the sign is immaterial
@@ -71,38 +77,46 @@ def principal_axes(points: np.ndarray) -> np.ndarray:
     scatter = points.T @ points
     eigenvalues, vectors = np.linalg.eigh(scatter)
     vectors = vectors[:, ::-1].copy()
-    for k in range(3):
+    for k in range(vectors.shape[1]):
         if vectors[np.argmax(np.abs(vectors[:, k])), k] < 0:
             vectors[:, k] = -vectors[:, k]
     return vectors
 
 
 def principal_axis_starts(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True) -> list[np.ndarray]:
-    """The eight (four if ``reflection`` is false) sign-pattern starts ``U_Q diag(s) U_P^T``."""
+    """The ``2^d`` (half as many if ``reflection`` is false) sign-pattern starts ``U_Q diag(s) U_P^T``."""
     UP = principal_axes(P)
     UQ = principal_axes(Q)
     starts = []
-    for signs in product((1.0, -1.0), repeat=3):
+    for signs in product((1.0, -1.0), repeat=P.shape[1]):
         R = UQ @ np.diag(signs) @ UP.T
         if reflection or np.linalg.det(R) > 0:
             starts.append(R)
     return starts
 
 
-def refine(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, *, max_iterations: int = 1000):
+def refine(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, *, max_iterations: int = 1000,
+           deadline: float | None = None):
     """Alternate assignment and Procrustes from ``rotation`` until a permutation repeats.
 
     The determinant of ``rotation`` is kept.  Returns a :class:`LocalAlignment`
-    for this single start.  Each iteration costs one ``O(n^3)`` assignment.
+    for this single start.  Each iteration costs one assignment (an auction:
+    ``O(n^2)`` per scaling phase).  At the ``time.perf_counter()`` value
+    ``deadline`` the loop stops after the current iteration (``timed_out``).
     """
     determinant = 1 if np.linalg.det(rotation) > 0 else -1
     sum_sq = float(np.sum(P * P) + np.sum(Q * Q))
+    P3, Q3 = embed_3d(P), embed_3d(Q)
+    d = P.shape[1]
     R = rotation
     seen: set[bytes] = set()
     best_R, best_perm, best_energy = None, None, np.inf
     evaluations = 0
+    timed_out = False
     for _ in range(max_iterations):
-        match = max_inner_assignment(P @ R.T, Q)
+        R3 = np.eye(3)
+        R3[:d, :d] = R
+        match = max_inner_assignment(P3 @ R3.T, Q3)
         evaluations += 1
         energy = max(sum_sq - 2.0 * match.value, 0.0)
         if energy < best_energy:
@@ -110,21 +124,28 @@ def refine(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, *, max_iterations
         key = match.permutation.tobytes()
         if key in seen:
             break
+        if deadline is not None and time.perf_counter() > deadline:
+            timed_out = True
+            break
         seen.add(key)
         R = procrustes_rotation(P, Q[match.permutation], determinant)
     return LocalAlignment(rotation=best_R, permutation=best_perm, energy=float(best_energy),
-                          evaluations=evaluations, start_energies=[float(best_energy)])
+                          evaluations=evaluations, start_energies=[float(best_energy)], timed_out=timed_out)
 
 
-def align_local(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True) -> LocalAlignment:
+def align_local(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True,
+                deadline: float | None = None) -> LocalAlignment:
     """auto3dgm's local alignment of two centred clouds of equal size.
 
     Parameters
     ----------
-    P, Q : ndarray, shape (n, 3)
-        Centred point clouds.
+    P, Q : ndarray, shape (n, d)
+        Centred point clouds, ``d`` = 2 or 3.
     reflection : bool
-        Also try the four starts with ``det = -1`` (search all of ``O(3)``).
+        Also try the starts with ``det = -1`` (search all of ``O(d)``).
+    deadline : float, optional
+        ``time.perf_counter()`` value after which no further iteration or
+        start is begun (the best so far is returned, ``timed_out``).
 
     Returns
     -------
@@ -133,17 +154,23 @@ def align_local(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True) -> Loc
 
     Notes
     -----
-    Cost: (number of starts) x (iterations per start) assignments of
-    ``O(n^3)`` each; typically a handful of iterations per start.
+    Cost: (number of starts) x (iterations per start) assignments
+    (auctions, ``O(n^2)`` per scaling phase); typically a handful of
+    iterations per start.
     """
     best = None
     energies = []
     evaluations = 0
+    timed_out = False
     for start in principal_axis_starts(P, Q, reflection=reflection):
-        result = refine(P, Q, start)
+        if best is not None and deadline is not None and time.perf_counter() > deadline:
+            timed_out = True
+            break
+        result = refine(P, Q, start, deadline=deadline)
         evaluations += result.evaluations
         energies.append(result.energy)
+        timed_out |= result.timed_out
         if best is None or result.energy < best.energy:
             best = result
     return LocalAlignment(rotation=best.rotation, permutation=best.permutation, energy=best.energy,
-                          evaluations=evaluations, start_energies=energies)
+                          evaluations=evaluations, start_energies=energies, timed_out=timed_out)

@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
 
 from morphoalign.registration.bounds import BOUND_NAMES, singular_values
+from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.local import align_local
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
 
+#: Pairwise methods of :func:`align_pair`.
 METHODS = ("qbnb", "local")
+
+#: Unit roundoff of float64.
+_U = 2.0**-53
 
 
 def invariant_lower_bound(P: np.ndarray, Q: np.ndarray) -> float:
@@ -27,21 +33,26 @@ def invariant_lower_bound(P: np.ndarray, Q: np.ndarray) -> float:
       ``SO(3)`` only, ``k_1 + k_2 - k_3`` could be used, the sum is kept for
       simplicity (still valid).
 
+    Each is reduced by a bound on its float64 rounding, ``8 (n + 4) u
+    (||P||^2 + ||Q||^2)`` (``u = 2^-53``; sums of ``n`` terms each within
+    ``4 u`` of exact), so the result never exceeds the true minimum.
     ``O(n log n)``.
     """
     a = np.sort(np.linalg.norm(P, axis=1))
     b = np.sort(np.linalg.norm(Q, axis=1))
+    sum_sq = float(np.sum(P * P) + np.sum(Q * Q))
+    margin = 8.0 * (len(P) + 4) * _U * sum_sq
     norms = float(np.sum((a - b) ** 2))
     sp = singular_values(P)
     sq = singular_values(Q)
-    spectra = float(np.sum(P * P) + np.sum(Q * Q) - 2.0 * np.dot(sp, sq))
-    return max(norms, spectra, 0.0)
+    spectra = sum_sq - 2.0 * float(np.dot(sp, sq))
+    return max(max(norms, spectra) - margin, 0.0)
 
 
 def _check_cloud(name: str, X) -> np.ndarray:
     X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {X.shape}")
+    if X.ndim != 2 or X.shape[1] not in (2, 3):
+        raise ValueError(f"{name} must have shape (n, 2) or (n, 3), got {X.shape}")
     if len(X) < 1:
         raise ValueError(f"{name} is empty")
     if not np.all(np.isfinite(X)):
@@ -49,9 +60,35 @@ def _check_cloud(name: str, X) -> np.ndarray:
     return X
 
 
+def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
+    """A power of two ``s`` near the RMS norm of the centred clouds (``0`` if every point is at the centroid).
+
+    Dividing by a power of two is exact in floating point, so the solver
+    works on clouds of norm ~1 whatever the input's units (no underflow
+    near 1e-160, no overflow near 1e154) and every energy scales back by
+    ``s^2`` exactly.
+
+    Raises
+    ------
+    ValueError
+        When the energies themselves (``~ n s^2``) would overflow float64.
+    """
+    largest = max(float(np.max(np.abs(Pc))), float(np.max(np.abs(Qc))))
+    if largest == 0.0:
+        return 0.0
+    # Scale by the largest magnitude first so the squares cannot over- or underflow.
+    unit = 2.0 ** math.frexp(largest)[1]
+    rms = unit * math.sqrt((float(np.sum((Pc / unit) ** 2)) + float(np.sum((Qc / unit) ** 2))) / (2 * len(Pc)))
+    scale = 2.0 ** math.frexp(rms)[1]
+    if not math.isfinite(16.0 * len(Pc) * scale * scale):
+        raise ValueError(f"P and Q: coordinates up to {largest:.3g} give energies beyond float64; rescale the clouds")
+    return scale
+
+
 def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float = 1e-4,
-               atol: float = 0.0, reflection: bool = True, max_evaluations: int | None = None,
-               time_limit: float | None = None, workers: int = 1) -> PairAlignment:
+               atol: float | None = None, reflection: bool = True, max_evaluations: int | None = None,
+               time_limit: float | None = None, max_boxes: int | None = None,
+               workers: int = 1) -> PairAlignment:
     """Globally optimal (certified) or local orthogonal alignment of two equal-size clouds.
 
     Minimises ``E(R, t, pi) = sum_i ||R p_i + t - q_pi(i)||^2`` over orthogonal
@@ -62,25 +99,39 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
 
     Parameters
     ----------
-    P, Q : array_like, shape (n, 3)
-        Point clouds of the same size ``n`` (units of length; typically
-        normalised to unit centroid size, so that ``E`` lies in ``[0, 4]``).
+    P, Q : array_like, shape (n, d)
+        Point clouds of the same size ``n`` and dimension ``d`` = 2 or 3
+        (units of length; typically normalised to unit centroid size, so
+        that ``E`` lies in ``[0, 4]``).  Any scale is accepted: the solver
+        works on a copy rescaled by a power of two.
     method : {"qbnb", "local"}
-        ``"qbnb"``: quasi branch and bound over exponential coordinates,
-        seeded with the local result, certified to the tolerance.
-        ``"local"``: auto3dgm's 8 principal-axis starts with alternating
-        assignment / Procrustes (no certificate; ``lower_bound`` is a cheap
-        invariant bound).
+        ``"qbnb"``: quasi branch and bound over exponential coordinates (one
+        angle in 2-D), seeded with the local result, certified to the
+        tolerance.  ``"local"``: auto3dgm's principal-axis starts with
+        alternating assignment / Procrustes (no certificate; ``lower_bound``
+        is a cheap invariant bound).
     bound : {"tight", "paper", "lipschitz"}
         Cube bound for qBnB (see :mod:`morphoalign.registration.bounds`).
     rtol, atol : float
-        qBnB stops when ``energy - lower_bound <= max(atol, rtol * energy)``.
+        The result is certified when ``energy - lower_bound <= max(atol,
+        rtol * energy)`` (``atol`` in the units of ``E``).  The default
+        ``atol`` is the assignment kernel's resolution, ``1e-8 (||P - p̄||^2 +
+        ||Q - q̄||^2)``: below it a gap cannot be closed, so pairs whose
+        optimum is near zero (a specimen and its copy) are certified to that
+        absolute tolerance.  A smaller ``atol`` is honoured; the search then
+        runs until it meets it or stops at the resolution of the cubes, and
+        ``certified`` is true only for the tolerance asked for
+        (:attr:`PairAlignment.tolerance` states it).
     reflection : bool
         Allow ``det R = -1``.
     max_evaluations : int, optional
         qBnB budget in assignment solves; exceeded -> ``certified=False``.
     time_limit : float, optional
-        qBnB budget in seconds; exceeded -> ``certified=False``.
+        Seconds for the whole call (local seed included); exceeded ->
+        ``certified=False`` with the gap reached.
+    max_boxes : int, optional
+        Cap on the live cubes of the search (default: what fits in 1 GiB of
+        warm-start state); exceeded -> ``certified=False``.
     workers : int
         Threads for the evaluations of one depth (1 inside collection runs).
 
@@ -88,79 +139,119 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     -------
     PairAlignment
         Every field filled; ``evaluations_per_depth`` and ``history`` list the
-        breadth-first depths (one entry for ``"local"``).
+        breadth-first depths (one entry for ``"local"``).  ``energy`` is
+        recomputed from the returned ``(R, t, pi)``.
 
     Raises
     ------
     ValueError
-        Bad shapes, different sizes, non-finite coordinates or bad options.
+        Bad shapes, different sizes, non-finite coordinates or bad options,
+        each naming the parameter.
+
+    Notes
+    -----
+    One assignment per cube evaluation: an integer auction, ``O(n^2)`` per
+    scaling phase; a certified pair at ``n = 200`` takes a few thousand
+    evaluations (see ``benchmarks/results/pairs.txt``).
     """
     start = time.perf_counter()
+    deadline = None if time_limit is None else start + time_limit
     P = _check_cloud("P", P)
     Q = _check_cloud("Q", Q)
     if len(P) != len(Q):
         raise ValueError(f"P and Q must have the same number of points, got {len(P)} and {len(Q)}")
+    if P.shape[1] != Q.shape[1]:
+        raise ValueError(f"P and Q must have the same dimension, got {P.shape[1]} and {Q.shape[1]}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if bound not in BOUND_NAMES:
         raise ValueError(f"unknown bound {bound!r}; choose one of {', '.join(BOUND_NAMES)}")
-    if not (rtol >= 0 and atol >= 0):
-        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
+    if not rtol >= 0:
+        raise ValueError(f"rtol must be non-negative, got {rtol}")
+    if atol is not None and not atol >= 0:
+        raise ValueError(f"atol must be non-negative, got {atol}")
     if max_evaluations is not None and max_evaluations < 1:
         raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
     if time_limit is not None and not time_limit > 0:
         raise ValueError(f"time_limit must be positive, got {time_limit}")
+    if max_boxes is not None and max_boxes < 1:
+        raise ValueError(f"max_boxes must be at least 1, got {max_boxes}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
 
+    d = P.shape[1]
+    n = len(P)
     centroid_p = P.mean(axis=0)
     centroid_q = Q.mean(axis=0)
     Pc = P - centroid_p
     Qc = Q - centroid_q
-    tolerance_energy_scale = float(np.sum(Pc * Pc) + np.sum(Qc * Qc))
+    scale = normalising_scale(Pc, Qc)
+    if scale == 0.0:
+        # Every point at its centroid: every map is optimal, with energy 0.
+        rotation, permutation = np.eye(d), np.arange(n, dtype=np.int64)
+        return _result(P, Q, centroid_p, centroid_q, rotation, permutation, 0.0, 0.0, atol or 0.0, rtol, reflection,
+                       method, "none" if method == "local" else bound, 0, [0], [(0, 0.0, 0.0)], "certified", start)
+    Pn, Qn = Pc / scale, Qc / scale
+    energy_unit = scale * scale
+    floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
+    atol_n = floor if atol is None else atol / energy_unit
 
-    local = align_local(Pc, Qc, reflection=reflection)
+    local = align_local(Pn, Qn, reflection=reflection, deadline=deadline)
+    invariant = invariant_lower_bound(Pn, Qn)
     if method == "local":
-        lower = min(invariant_lower_bound(Pc, Qc), local.energy)
-        gap = max(local.energy - lower, 0.0)
-        rotation, permutation, energy = local.rotation, local.permutation, local.energy
-        certified = gap <= max(atol, rtol * energy, RESOLUTION * tolerance_energy_scale)
+        rotation, permutation = local.rotation, local.permutation
+        lower = invariant
         evaluations = local.evaluations
         per_depth = [local.evaluations]
-        history = [(local.evaluations, float(energy), float(lower))]
+        history = None
+        stop_reason = "local"
         bound_name = "none"
     else:
-        search = qbnb_search(Pc, Qc, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
+        search = qbnb_search(Pn, Qn, bound=bound, rtol=rtol, atol=atol_n, reflection=reflection,
                              incumbent_rotation=local.rotation, max_evaluations=max_evaluations,
-                             time_limit=time_limit, workers=workers)
+                             deadline=deadline, max_boxes=max_boxes, workers=workers)
         if search.energy <= local.energy:
-            rotation, permutation, energy = search.rotation, search.permutation, search.energy
+            rotation, permutation = search.rotation, search.permutation
         else:
-            rotation, permutation, energy = local.rotation, local.permutation, local.energy
-        lower = max(search.lower_bound, invariant_lower_bound(Pc, Qc))
-        lower = min(lower, energy)
-        gap = max(energy - lower, 0.0)
-        certified = search.certified or gap <= max(atol, rtol * energy)
+            rotation, permutation = local.rotation, local.permutation
+        lower = max(search.lower_bound, invariant)
         evaluations = local.evaluations + search.evaluations
         per_depth = list(search.evaluations_per_depth)
-        history = [(local.evaluations + e, upper, lower) for e, upper, lower in search.history]
+        history = [(local.evaluations + e, upper * energy_unit, low * energy_unit) for e, upper, low in search.history]
+        stop_reason = search.stop_reason
         bound_name = bound
+    energy_n = float(matched_energy(Pn, Qn, np.asarray(rotation)[None], np.asarray(permutation)[None])[0])
+    lower_n = min(lower, energy_n)
+    if history is None:
+        history = [(evaluations, energy_n * energy_unit, lower_n * energy_unit)]
+    gap_n = max(energy_n - lower_n, 0.0)
+    if gap_n <= max(atol_n, rtol * energy_n) and method == "qbnb":
+        stop_reason = "certified"
+    return _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy_n * energy_unit,
+                   lower_n * energy_unit, atol_n * energy_unit, rtol, reflection, method, bound_name, evaluations,
+                   per_depth, history, stop_reason, start, certified=gap_n <= max(atol_n, rtol * energy_n))
 
+
+def _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy, lower, atol, rtol, reflection, method,
+            bound_name, evaluations, per_depth, history, stop_reason, start, certified=True) -> PairAlignment:
     rotation = np.asarray(rotation, dtype=np.float64)
-    translation = centroid_q - rotation @ centroid_p
+    gap = max(energy - lower, 0.0)
     return PairAlignment(
         rotation=rotation,
-        translation=translation,
+        translation=centroid_q - rotation @ centroid_p,
         permutation=np.asarray(permutation, dtype=np.int64),
         energy=float(energy),
         lower_bound=float(lower),
         gap=float(gap),
         certified=bool(certified),
-        reflection=bool(np.linalg.det(rotation) < 0),
+        is_reflection=bool(np.linalg.det(rotation) < 0),
         evaluations=int(evaluations),
         evaluations_per_depth=[int(x) for x in per_depth],
         seconds=time.perf_counter() - start,
         method=method,
         bound=bound_name,
-        history=history,
+        history=[(int(e), float(u), float(lo)) for e, u, lo in history],
+        stop_reason=stop_reason,
+        tolerance=float(max(atol, rtol * energy)),
+        reflection_allowed=bool(reflection),
     )

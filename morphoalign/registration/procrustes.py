@@ -1,15 +1,15 @@
 """Closed-form orthogonal Procrustes (Kabsch) with a prescribed determinant.
 
-For corresponded point sets ``P`` and ``Q`` (rows ``p_i``, ``q_i``; ``n x 3``)
+For corresponded point sets ``P`` and ``Q`` (rows ``p_i``, ``q_i``; ``n x d``, ``d`` = 2 or 3)
 the rotation minimising ``sum_i ||R p_i - q_i||^2`` over ``{R : R^T R = I,
 det R = s}`` (``s = +1`` rotations, ``s = -1`` reflections) maximises
 ``tr(R^T K)`` with ``K = Q^T P = sum_i q_i p_i^T``.  With the SVD
-``K = U diag(k_1, k_2, k_3) V^T`` (``k_1 >= k_2 >= k_3 >= 0``) the optimum is
+``K = U diag(k_1, ..., k_d) V^T`` (decreasing, non-negative) the optimum is
 
-.. math:: R = U \\, \\mathrm{diag}(1, 1, d) \\, V^T, \\qquad d = s \\det(U V^T),
+.. math:: R = U \\, \\mathrm{diag}(1, \\ldots, 1, \\epsilon) \\, V^T, \\qquad \\epsilon = s \\det(U V^T),
 
 (von Neumann's trace inequality; the smallest singular direction absorbs the
-sign) and the maximum is ``k_1 + k_2 + d k_3``.
+sign) and the maximum is ``k_1 + ... + k_{d-1} + epsilon k_d``.
 """
 
 from __future__ import annotations
@@ -43,26 +43,27 @@ def procrustes_rotation(P: np.ndarray, Q: np.ndarray, determinant: int = 1) -> n
 
     Parameters
     ----------
-    P, Q : ndarray, shape (n, 3)
+    P, Q : ndarray, shape (n, d)
         Corresponded points (row ``i`` of ``P`` matches row ``i`` of ``Q``);
         not re-centred here.
     determinant : {1, -1}
-        Component of ``O(3)`` to search.
+        Component of ``O(d)`` to search.
 
     Returns
     -------
-    ndarray, shape (3, 3)
+    ndarray, shape (d, d)
 
     Notes
     -----
-    ``O(n)`` for the 3 x 3 cross-covariance plus a constant-size SVD.
+    ``O(n)`` for the d x d cross-covariance plus a constant-size SVD.
     """
     if determinant not in (1, -1):
         raise ValueError(f"determinant must be +1 or -1, got {determinant!r}")
     K = np.asarray(Q, dtype=np.float64).T @ np.asarray(P, dtype=np.float64)
     U, _, Vt = np.linalg.svd(K)
-    d = determinant * (1.0 if np.linalg.det(U @ Vt) > 0 else -1.0)
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
+    signs = np.ones(K.shape[0])
+    signs[-1] = determinant * (1.0 if np.linalg.det(U @ Vt) > 0 else -1.0)
+    return (U * signs) @ Vt
 
 
 def alignment_energy(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray,

@@ -1,60 +1,66 @@
-"""Quasi branch and bound over O(3) for the rigid-bijective problem (Dym & Kovalsky 2019, Algorithm 1).
+"""Quasi branch and bound over O(d) for the rigid-bijective problem (Dym & Kovalsky 2019, Algorithm 1).
 
-Problem.  For centred clouds ``P``, ``Q`` (``n x 3``) minimise
-``E(R, pi) = sum_i ||R p_i - q_pi(i)||^2`` over orthogonal ``R`` and
-permutations ``pi``; equivalently minimise ``F(R) = min_pi E(R, pi)`` (one
-linear assignment per evaluation).
+Problem.  For centred clouds ``P``, ``Q`` (``n x d``, ``d`` = 2 or 3)
+minimise ``E(R, pi) = sum_i ||R p_i - q_pi(i)||^2`` over orthogonal ``R``
+and permutations ``pi``; equivalently minimise ``F(R) = min_pi E(R, pi)``
+(one linear assignment per evaluation).
 
-Search space.  Rotations are ``R_r = exp([r])`` with exponential coordinates
-``r`` in the cube ``[-pi, pi]^3``, whose inscribed ball of radius ``pi`` already
-covers ``SO(3)``; cubes lying wholly outside that ball are dropped.  In 3-D
-every reflection is ``-S`` with ``S`` a rotation, and
-``E(-S, pi; P, Q) = E(S, pi; -P, Q)``, so the reflected component is the
-same search with ``P`` replaced by ``-P``.  Both copies are searched
-together, breadth first, sharing one upper bound.  For a collinear cloud
-the minimisers form circles, so the search is restricted to a plane of
-exponential coordinates instead (:func:`search_plane`; squares, ``D = 2``).
+Search space.  In 3-D, rotations are ``R_r = exp([r])`` with exponential
+coordinates ``r`` in the cube ``[-pi, pi]^3``, whose inscribed ball of
+radius ``pi`` already covers ``SO(3)``; cubes lying wholly outside that ball
+are dropped.  In 2-D a rotation is one angle in ``[-pi, pi]`` (``D = 1``);
+the clouds are embedded in the plane ``z = 0`` of ``R^3`` and the angle is
+the exponential coordinate about the ``z`` axis, so the same kernels and
+bounds apply.  ``O(d)`` is two copies of ``SO(d)``: each *component* ``k``
+has a fixed orthogonal ``M_k`` and searches ``R_r M_k`` (``M = -I`` in 3-D,
+where every reflection is ``-S``; ``M = diag(1, -1)`` in 2-D, where ``-I``
+is a rotation).  Both copies are searched together, sharing one upper
+bound.  For a collinear 3-D cloud the minimisers form circles, so the
+search is restricted to a plane of exponential coordinates instead
+(:func:`search_plane`; squares, ``D = 2``).
 
-Algorithm (per depth ``g``, cubes of half-edge ``h = pi / 2^g``).
-For each live cube with centre ``c`` compute ``F(c)`` and the quasi-lower
-bound ``qlb = F(c) - Delta(h)`` (:mod:`morphoalign.registration.bounds`).
-The incumbent ``ub`` is the best ``F(c)`` seen (seeded by the caller, e.g.
-with the local method).  ``lb = min qlb`` over the live cubes is a certified
-lower bound on the global minimum: the cubes partition the search space, one
-of them holds a global minimiser, and its ``qlb`` is at most ``F*``.  A cube
-with ``qlb > ub`` holds no global minimiser and is discarded; one with
-``qlb > ub - tol(ub)`` is parked (its ``qlb`` stays in ``lb``, it is never
-split: certification does not need it refined); the others are split into
-``2^D = 8`` children.  The search stops when
-``ub - lb <= max(atol, rtol * ub, resolution)``, where ``resolution =
-1e-8 (||P||^2 + ||Q||^2)`` is the precision to which the assignment kernel
-certifies ``F`` (without it, an exact match with ``F* = 0`` could never be
-certified relatively).  It also stops at ``max_evaluations`` or ``time_limit``; the
-lower bound is then taken over the evaluated cubes and, for cubes not yet
-evaluated, their parents' bounds, and the result is not certified.
+Algorithm.  The search is :func:`morphoalign.registration.search.search`
+(breadth first, one round per depth ``g``, cubes of half-edge
+``h = pi / 2^g``) over :class:`RigidBijectiveProblem`: for each live cube
+with centre ``c`` it computes ``F(c)`` and the quasi-lower bound
+``qlb = F(c) - Delta(h)`` (:mod:`morphoalign.registration.bounds`); the
+engine keeps the incumbent, the certified lower bound ``min qlb``, discards
+cubes with ``qlb > ub``, parks cubes within the tolerance and splits the
+rest into ``2^D`` children.  The search stops when
+``ub - lb <= max(atol, rtol * ub)``.  The default ``atol`` is the precision
+to which the assignment kernel certifies ``F``: ``RESOLUTION (||P||^2 +
+||Q||^2)`` (without it an exact match, ``F* = 0``, could never be certified
+relatively); a smaller ``atol`` is honoured, and a search that cannot reach
+it stops at the cubes' resolution, uncertified.  ``F >= 0``, so every lower
+bound is clamped at zero.
 
 Inexact evaluations.  A quasi-lower bound stays valid when ``F(c)`` is
 replaced by any certified lower bound ``L(c) <= F(c)``, and the incumbent
-needs only a feasible permutation.  So each centre is evaluated by
+needs only a feasible permutation, whose energy is recomputed directly from
+``(R, pi)`` (``sum ||R p - q||^2``, not ``||P||^2 + ||Q||^2 - 2 <.,.>``,
+which loses all precision near zero).  So each centre is evaluated by
 :func:`morphoalign.registration.evaluate.evaluate_cubes`: a child is first
 screened with the dual bound of its parent's auction prices (``O(n^2)``, no
 solve); otherwise an integer auction warm-started from the parent runs only
 until its certified bracket decides the discard test, or until it is
 narrower than ``max(tol / 8, gap_fraction * Delta(h))`` for kept cubes.
-:class:`SearchOptions` switches each of these off for measurement.
+The discard tests are made with ``Delta(h)`` plus the float64 rounding
+margin of ``||P||^2 + ||Q||^2 - 2 upper``, the same margin the quasi-lower
+bound subtracts.  :class:`SearchOptions` switches each speed-up off for
+measurement.
 
 Complexity.  Each evaluation is one assignment (``O(n^2)`` per auction
 phase, a few phases when warm-started); with a quadratic quasi-lower bound
 the number of evaluations per depth stays bounded near isolated
 minimisers, so ``O(log(1/eps))`` depths suffice (Theorem 2 of the paper).
-Memory ``O(m n)`` for the prices and permutations of the ``m`` live cubes.
+Memory ``O(m n)`` for the prices and permutations of the ``m`` live cubes,
+capped by ``max_boxes``.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from itertools import product
 
 import numpy as np
 
@@ -70,17 +76,19 @@ from morphoalign.registration.evaluate import (
     max_inner_assignment,
     sum_sq_of,
 )
+from morphoalign.registration.geometry import embed_3d, embed_rotation, matched_energy
 from morphoalign.registration.local import refine
+from morphoalign.registration.search import Boxes, Evaluation, search
 
 #: Cubes evaluated between two checks of the budget and of the incumbent.
 _CHUNK = 256
-#: Smallest certifiable gap relative to ||P||^2 + ||Q||^2.
+#: Smallest certifiable gap relative to ||P||^2 + ||Q||^2 (the default ``atol``).
 RESOLUTION = 1e-8
 #: Below this half-edge (radians) cubes no longer resolve distinct rotations.
 _MIN_HALF_EDGE = 1e-9
-
-# Offsets of the 2^D children of a cube, in units of the child half-edge.
-_CHILD_OFFSETS = {d: np.array(list(product((-1.0, 1.0), repeat=d))) for d in (2, 3)}
+#: Default memory for the live cubes' warm-start state (bytes); ``max_boxes``
+#: follows from it and the cloud size.
+FRONTIER_MEMORY = 1 << 30
 
 
 @dataclass(frozen=True)
@@ -130,33 +138,38 @@ class SearchOptions:
                 | (STOP_WHEN_KEPT if self.stop_when_kept else 0))
 
 
+
+
 @dataclass
 class QbnbSearch:
     """Result of :func:`qbnb_search`.
 
     Attributes
     ----------
-    rotation : ndarray, shape (3, 3)
+    rotation : ndarray, shape (d, d)
         Best orthogonal matrix found (``det = -1`` when it came from the
         reflected copy).
     permutation : ndarray of int64, shape (n,)
         Assignment optimal for ``rotation``.
     energy : float
-        Upper bound: ``E(rotation, permutation)``.
+        Upper bound: ``E(rotation, permutation)``, computed directly.
     lower_bound : float
-        Certified lower bound on ``min E`` over the searched components.
+        Certified lower bound on ``min E`` over the searched components (``>= 0``).
     certified : bool
         True when ``energy - lower_bound`` met the tolerance.
+    tolerance : float
+        ``max(atol, rtol * energy)`` with the ``atol`` used.
     evaluations : int
-        Assignment problems solved.
+        Assignment problems solved (the seed's included).
     evaluations_per_depth : list of int
     history : list of (int, float, float)
         ``(evaluations so far, upper, lower)`` after each depth.
     stop_reason : str
-        ``"tolerance"``, ``"max_evaluations"``, ``"time_limit"`` or
-        ``"resolution"`` (cubes too small to refine further).
+        One of :data:`morphoalign.registration.result.STOP_REASONS`.
     screened : int
         Cubes discarded by a parent's dual bound without any solve.
+    live_boxes : int
+        Cubes still alive when the search stopped.
     """
 
     rotation: np.ndarray
@@ -167,8 +180,10 @@ class QbnbSearch:
     evaluations: int
     evaluations_per_depth: list[int] = field(default_factory=list)
     history: list[tuple[int, float, float]] = field(default_factory=list)
-    stop_reason: str = "tolerance"
+    stop_reason: str = "certified"
     screened: int = 0
+    tolerance: float = 0.0
+    live_boxes: int = 0
 
 
 def rotations_from_exponential(r: np.ndarray) -> np.ndarray:
@@ -196,13 +211,6 @@ def rotations_from_exponential(r: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + s * K + c * (K @ K)
 
 
-def _subdivide(centres: np.ndarray, half_edge: float) -> np.ndarray:
-    """Centres of the ``2^D`` children (half-edge ``half_edge / 2``) of each cube, parent-major."""
-    child = 0.5 * half_edge
-    d = centres.shape[1]
-    return (centres[:, None, :] + child * _CHILD_OFFSETS[d][None]).reshape(-1, d)
-
-
 def search_plane(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Rows spanning the exponential coordinates to search: ``I`` (3-D) or a plane (collinear clouds).
 
@@ -221,43 +229,197 @@ def search_plane(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
         Orthonormal rows; ``r = c @ basis`` for search coordinates ``c``.
     """
     for X in (P, Q):
-        _, s, vt = np.linalg.svd(X, full_matrices=True)
+        # Only V is needed: a full U would be an n x n matrix.
+        _, s, vt = np.linalg.svd(X, full_matrices=len(X) < 3)
         s = np.concatenate([s, np.zeros(3 - len(s))])
         if s[1] <= 1e-12 * max(s[0], 1e-300):
             return vt[1:3].copy()
     return np.eye(3)
 
 
-def _outside_ball(centres: np.ndarray, half_edge: float, radius: float = np.pi) -> np.ndarray:
-    """True for cubes whose every point is farther than ``radius`` from the origin."""
-    gap = np.maximum(np.abs(centres) - half_edge, 0.0)
+def _outside_ball(centres: np.ndarray, half_widths, radius: float = np.pi) -> np.ndarray:
+    """True for boxes (half-widths (m, D) or a scalar) whose every point is farther than ``radius`` from 0."""
+    gap = np.maximum(np.abs(centres) - half_widths, 0.0)
     return np.sum(gap * gap, axis=1) > radius * radius
 
 
-def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight",
-                rtol: float = 1e-4, atol: float = 0.0, reflection: bool = True,
-                incumbent_rotation: np.ndarray | None = None,
-                max_evaluations: int | None = None, time_limit: float | None = None,
-                workers: int = 1, options: SearchOptions | None = None) -> QbnbSearch:
-    """Certified global minimum of ``E(R, pi)`` over ``R`` in ``O(3)`` (or ``SO(3)``).
+class RigidBijectiveProblem:
+    """The rigid-bijective problem as a :mod:`~morphoalign.registration.search` problem.
+
+    Boxes are cubes of exponential coordinates ``c`` (``D`` = 3, 2 or 1; the
+    rotation is ``exp([c @ basis])``) with a component label ``k`` (the
+    searched map is ``exp([c @ basis]) M_k``).  The state of a cube is its
+    auction prices and permutation (warm starts for its children) and its
+    rotation.
 
     Parameters
     ----------
     P, Q : ndarray, shape (n, 3)
-        Centred clouds (not re-centred here).
+        Centred clouds (2-D clouds embedded with ``z = 0``).
+    basis : ndarray, shape (D, 3)
+        Rows spanning the searched exponential coordinates.
+    components : ndarray, shape (K, 3, 3)
+        ``M_k`` of each component.
+    cube_bound : CubeBound
+    options : SearchOptions
+    workers : int
+    planar : bool
+        2-D clouds (embedded with ``z = 0``).
+    """
+
+    groups = 1
+
+    def __init__(self, P, Q, basis, components, cube_bound: CubeBound, options: "SearchOptions", workers: int = 1,
+                 planar: bool = False):
+        self.P = np.ascontiguousarray(P, dtype=np.float64)
+        self.Q = np.ascontiguousarray(Q, dtype=np.float64)
+        self.n = len(self.P)
+        self.basis = np.asarray(basis, dtype=np.float64)
+        self.dimension = len(self.basis)
+        self.components = np.asarray(components, dtype=np.float64)
+        self.cube_bound = cube_bound
+        self.options = options
+        self.workers = workers
+        self.planar = bool(planar)
+        self.sum_sq = sum_sq_of(self.P, self.Q)
+        # Rounding of sum_sq - 2 upper - delta in float64.
+        self.rounding = 1e-13 * max(self.sum_sq, 1e-300)
+
+    def roots(self) -> Boxes:
+        k = len(self.components)
+        return Boxes.roots(np.zeros((k, self.dimension)), np.pi, component=np.arange(k))
+
+    def admissible(self, boxes: Boxes) -> np.ndarray:
+        return ~_outside_ball(boxes.centres, boxes.half_widths)
+
+    def rotations(self, boxes: Boxes) -> np.ndarray:
+        """``exp([c @ basis]) M_k`` of each box, shape (m, 3, 3)."""
+        return rotations_from_exponential(boxes.centres @ self.basis) @ self.components[boxes.component]
+
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
+        rotations = self.rotations(boxes)
+        half_edges = boxes.half_widths[:, 0]
+        # Cubes of one breadth-first round share their half-edge; any mix is
+        # evaluated correctly, one half-edge at a time.
+        if np.all(half_edges == half_edges[0]):
+            return self._evaluate_cubes(rotations, boxes.parent, float(half_edges[0]), parent_state, incumbent,
+                                        tolerance)
+        sizes = np.unique(half_edges)
+        parts = []
+        for h in sizes:
+            rows = np.flatnonzero(half_edges == h)
+            parts.append((rows, self._evaluate_cubes(rotations[rows], boxes.parent[rows], float(h), parent_state,
+                                                     incumbent, tolerance)))
+        order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")
+        return Evaluation(
+            lower=np.concatenate([e.lower for _, e in parts])[order],
+            value=np.concatenate([e.value for _, e in parts])[order],
+            split=np.concatenate([e.split for _, e in parts])[order],
+            evaluations=sum(e.evaluations for _, e in parts), screened=sum(e.screened for _, e in parts),
+            state={k: np.concatenate([e.state[k] for _, e in parts])[order] for k in parts[0][1].state})
+
+    def _evaluate_cubes(self, rotations, parent, half_edge, parent_state, incumbent, tolerance) -> Evaluation:
+        n = self.n
+        parent_prices = parent_state.get("prices", np.zeros((0, n)))
+        parent_perms = parent_state.get("permutation", np.zeros((0, n), dtype=np.int64))
+        tol = float(tolerance[0])
+        delta = float(self.cube_bound.delta(half_edge))
+        # The discard test F - (delta + rounding) > incumbent is the
+        # quasi-lower bound's own test, margin included.
+        margin_delta = delta + self.rounding
+        flags = self.options.flags if delta > 2.0 * tol else self.options.flags & ~STOP_WHEN_KEPT
+        result = evaluate_cubes(
+            self.P, self.Q, rotations, np.ones(len(rotations)), parent, parent_prices, parent_perms,
+            delta=margin_delta, incumbent=float(incumbent[0]),
+            target_gap=max(0.125 * tol, self.options.gap_fraction * delta), flags=flags, workers=self.workers)
+        is_solved = result.status != SCREENED
+        values = np.where(is_solved, result.value, np.inf)
+        # The kernel's value ||P||^2 + ||Q||^2 - 2 benefit loses all
+        # precision near zero; the rows that can become the incumbent
+        # (within rounding of the chunk's best) get E computed directly.
+        best = float(np.min(values, initial=np.inf))
+        near = np.flatnonzero(values <= best + 4.0 * self.rounding) if best < incumbent[0] + 4.0 * self.rounding \
+            else ()
+        if len(near):
+            values[near] = matched_energy(self.P, self.Q, rotations[near], result.permutations[near])
+        solved = int(np.count_nonzero(is_solved))
+        return Evaluation(lower=np.maximum(result.lower - margin_delta, 0.0), value=values, evaluations=solved,
+                          screened=len(rotations) - solved, split=result.status == SOLVED,
+                          state={"prices": result.prices, "permutation": result.permutations, "rotation": rotations})
+
+    def polish(self, values, state, groups):
+        """Alternating assignment / Procrustes from the best centre of a depth (``polish_iterations``)."""
+        if not self.options.polish_iterations:
+            return None
+        # It lands on the local optimum of its basin: the incumbent reaches
+        # the global optimum depths earlier than cube centres alone would.
+        # Planar clouds are refined in 2-D, where the determinant is the
+        # component's (a 3-D fit could mirror the plane and flip z).
+        d = 2 if self.planar else 3
+        polished = refine(self.P[:, :d], self.Q[:, :d], state["rotation"][0][:d, :d],
+                          max_iterations=self.options.polish_iterations)
+        rotation = embed_rotation(polished.rotation)
+        energy = matched_energy(self.P, self.Q, rotation[None], polished.permutation[None])
+        return energy, {"prices": np.zeros((1, self.n)), "permutation": polished.permutation[None],
+                        "rotation": rotation[None]}, polished.evaluations
+
+
+def search_space(P: np.ndarray, Q: np.ndarray, planar: bool, reflection: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(basis, components)`` of the search for clouds embedded in 3-D.
+
+    ``planar``: 2-D clouds (one angle about ``z``; the reflected copy is
+    ``diag(1, -1, 1)``).  Otherwise 3-D: the full cube, or a plane of it for
+    collinear clouds (:func:`search_plane`, where rotations alone already
+    reach every map), with the copy ``-I`` for reflections.
+    """
+    if planar:
+        basis = np.array([[0.0, 0.0, 1.0]])
+        mirror = np.diag([1.0, -1.0, 1.0])
+    else:
+        basis = search_plane(P, Q)
+        mirror = -np.eye(3)
+    components = [np.eye(3)]
+    if reflection and (planar or len(basis) == 3):
+        components.append(mirror)
+    return basis, np.array(components)
+
+
+def default_max_boxes(n: int) -> int:
+    """Live cubes whose warm-start state fits :data:`FRONTIER_MEMORY`."""
+    per_box = 16 * n + 9 * 8 + 8 * 8
+    return max(1024, FRONTIER_MEMORY // per_box)
+
+
+def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight",
+                rtol: float = 1e-4, atol: float | None = None, reflection: bool = True,
+                incumbent_rotation: np.ndarray | None = None,
+                max_evaluations: int | None = None, time_limit: float | None = None,
+                deadline: float | None = None, max_boxes: int | None = None,
+                workers: int = 1, options: "SearchOptions | None" = None) -> QbnbSearch:
+    """Certified global minimum of ``E(R, pi)`` over ``R`` in ``O(d)`` (or ``SO(d)``).
+
+    Parameters
+    ----------
+    P, Q : ndarray, shape (n, d)
+        Centred clouds (not re-centred here), ``d`` = 2 or 3.
     bound : str or CubeBound
         ``"tight"``, ``"paper"`` or ``"lipschitz"``.
     rtol, atol : float
-        Stop when ``upper - lower <= max(atol, rtol * upper)``.
+        Stop when ``upper - lower <= max(atol, rtol * upper)``; ``atol``
+        defaults to ``RESOLUTION * (||P||^2 + ||Q||^2)``.
     reflection : bool
-        Search ``O(3)`` (both components) if true, ``SO(3)`` only if false.
-    incumbent_rotation : ndarray, shape (3, 3), optional
+        Search ``O(d)`` (both components) if true, ``SO(d)`` only if false.
+    incumbent_rotation : ndarray, shape (d, d), optional
         A starting guess (e.g. from the local method); ``F`` is evaluated
         there to seed the upper bound.
     max_evaluations : int, optional
         Stop (uncertified) after this many assignment solves.
-    time_limit : float, optional
-        Stop (uncertified) after this many seconds.
+    time_limit, deadline : float, optional
+        Stop (uncertified) after ``time_limit`` seconds or at the
+        ``time.perf_counter()`` value ``deadline``.
+    max_boxes : int, optional
+        Cap on live cubes (default: :func:`default_max_boxes`); the search
+        stops uncertified (``"box limit"``) rather than exceed it.
     workers : int
         Threads evaluating the cubes of one depth (results do not depend on it).
     options : SearchOptions, optional
@@ -267,163 +429,52 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
     -------
     QbnbSearch
     """
-    start_time = time.perf_counter()
     options = SearchOptions() if options is None else options
-    P = np.ascontiguousarray(P, dtype=np.float64)
-    Q = np.ascontiguousarray(Q, dtype=np.float64)
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    d = P.shape[1]
     n = len(P)
-    basis = search_plane(P, Q)
+    P3, Q3 = embed_3d(P), embed_3d(Q)
+    basis, components = search_space(P3, Q3, planar=d == 2, reflection=reflection)
     dimension = len(basis)
-    children_per_cube = 2 ** dimension
     if isinstance(bound, CubeBound):
         cube_bound = replace(bound, dimension=dimension)
     else:
-        cube_bound = make_bound(bound, P, Q, dimension=dimension)
-    sum_sq = sum_sq_of(P, Q)
-    # The assignment kernel certifies F to about 2e-9 sum_sq (integer
-    # quantisation), so gaps below RESOLUTION * sum_sq cannot be closed.
-    resolution = RESOLUTION * max(sum_sq, 1e-300)
-    # Rounding of sum_sq - 2 upper - delta in float64.
-    rounding = 1e-13 * max(sum_sq, 1e-300)
-    # For collinear clouds the rotations already reach every R u (see search_plane).
-    signs = np.array([1.0, -1.0] if reflection and dimension == 3 else [1.0])
+        cube_bound = make_bound(bound, P3, Q3, dimension=dimension)
+    problem = RigidBijectiveProblem(P3, Q3, basis, components, cube_bound, options, workers, planar=d == 2)
+    floor = RESOLUTION * max(problem.sum_sq, 1e-300)
+    atol = floor if atol is None else float(atol)
 
-    evaluations = 0
-    screened = 0
-    best_energy = np.inf
-    best_rotation = np.eye(3)
-    best_permutation = np.arange(n, dtype=np.int64)
-
+    seeded = 0
+    incumbent = None
+    incumbent_state = None
     if incumbent_rotation is not None:
-        R0 = np.asarray(incumbent_rotation, dtype=np.float64)
+        R0 = embed_rotation(incumbent_rotation)
         if reflection or np.linalg.det(R0) > 0:
-            match = max_inner_assignment(P @ R0.T, Q)
-            evaluations += 1
-            best_energy = max(sum_sq - 2.0 * match.value, 0.0)
-            best_rotation, best_permutation = R0, match.permutation
-
-    def tolerance(upper: float) -> float:
-        return max(atol, rtol * upper, resolution)
-
-    half_edge = np.pi
-    centres = np.zeros((len(signs), dimension))
-    copy_of = np.arange(len(signs))
-    parent_of = np.full(len(signs), -1, dtype=np.int64)
-    parent_qlb = np.full(len(signs), -np.inf)
-    parent_prices = np.zeros((0, n))
-    parent_perms = np.zeros((0, n), dtype=np.int64)
-    lower = 0.0
-    # Smallest qlb of the cubes set aside unsplit (see below).
-    parked_lower = np.inf
-    history: list[tuple[int, float, float]] = []
-    per_depth: list[int] = []
-    stop_reason = "tolerance"
-    certified = False
-
-    while True:
-        m = len(centres)
-        delta = float(cube_bound.delta(half_edge))
-        rotations = rotations_from_exponential(centres @ basis) if m else np.zeros((0, 3, 3))
-        cube_signs = signs[copy_of]
-        lower_f = np.full(m, -np.inf)
-        value_f = np.full(m, np.inf)
-        status = np.full(m, -1, dtype=np.int8)
-        prices = np.zeros((m, n))
-        perms = np.zeros((m, n), dtype=np.int64)
-        done = 0
-        solved_here = 0
-        while done < m:
-            if max_evaluations is not None and evaluations >= max_evaluations:
-                stop_reason = "max_evaluations"
-                break
-            if time_limit is not None and time.perf_counter() - start_time > time_limit:
-                stop_reason = "time_limit"
-                break
-            # Chunks of fixed size (never above the remaining budget) keep the
-            # budget checks frequent and the results independent of ``workers``.
-            size = min(_CHUNK, m - done)
-            if max_evaluations is not None:
-                size = min(size, max_evaluations - evaluations)
-            chunk = slice(done, done + size)
-            tol = tolerance(best_energy)
-            # Far from certification the bounds only need to decide discards;
-            # near it they are solved to a fraction of the tolerance.
-            result = evaluate_cubes(
-                P, Q, rotations[chunk], cube_signs[chunk], parent_of[chunk],
-                parent_prices, parent_perms, delta=delta, incumbent=best_energy,
-                target_gap=max(0.125 * tol, options.gap_fraction * delta),
-                flags=options.flags if delta > 2.0 * tol else options.flags & ~STOP_WHEN_KEPT,
-                workers=workers)
-            status[chunk] = result.status
-            lower_f[chunk] = result.lower
-            value_f[chunk] = result.value
-            prices[chunk] = result.prices
-            perms[chunk] = result.permutations
-            solved = int(np.count_nonzero(result.status != SCREENED))
-            evaluations += solved
-            solved_here += solved
-            screened += size - solved
-            k = int(np.argmin(result.value))
-            if result.value[k] < best_energy:
-                best_energy = float(result.value[k])
-                best_rotation = cube_signs[done + k] * rotations[done + k]
-                best_permutation = result.permutations[k].copy()
-            done += size
-        if options.polish_iterations and done and np.isfinite(value_f[:done]).any():
-            # Alternating assignment / Procrustes from the best centre of this
-            # depth lands on the local optimum of its basin: the incumbent
-            # reaches the global optimum depths earlier than cube centres
-            # alone would, and every later discard test profits.
-            k = int(np.argmin(value_f[:done]))
-            polished = refine(P, Q, cube_signs[k] * rotations[k], max_iterations=options.polish_iterations)
-            evaluations += polished.evaluations
-            solved_here += polished.evaluations
-            if polished.energy < best_energy:
-                best_energy = polished.energy
-                best_rotation = polished.rotation
-                best_permutation = polished.permutation
-        per_depth.append(solved_here)
-        qlb = lower_f - delta - rounding
-        # Unevaluated cubes keep their parent's bound (the parent contains them).
-        qlb[done:] = parent_qlb[done:]
-        generation_lower = min(float(np.min(qlb)) if m else best_energy, parked_lower)
-        lower = max(lower, min(generation_lower, best_energy))
-        history.append((evaluations, float(best_energy), float(lower)))
-        # (an infinite incumbent, possible only before any evaluation, has an
-        # infinite tolerance and must never count as certified)
-        if np.isfinite(best_energy) and best_energy - lower <= tolerance(best_energy):
-            certified = True
-            stop_reason = "tolerance"
-            break
-        if done < m:
-            break
-        if half_edge < _MIN_HALF_EDGE:
-            stop_reason = "resolution"
-            break
-        # A cube whose qlb already exceeds ub - tol(ub) never needs splitting:
-        # its qlb stays a valid bound for its region, and since u - tol(u)
-        # does not decrease with u (rtol < 1; a larger rtol certifies at the
-        # first depth), it still clears every later (smaller) incumbent's
-        # tolerance.  It is parked: only its qlb is kept.
-        solved = status == SOLVED
-        settled = qlb > best_energy - tolerance(best_energy)
-        parked = solved & settled & (qlb <= best_energy)
-        if options.park_settled and parked.any():
-            parked_lower = min(parked_lower, float(np.min(qlb[parked])))
-            keep = np.flatnonzero(solved & (qlb <= best_energy) & ~settled)
-        else:
-            keep = np.flatnonzero(solved & (qlb <= best_energy))
-        children = _subdivide(centres[keep], half_edge)
-        half_edge *= 0.5
-        inside = ~_outside_ball(children, half_edge)
-        centres = children[inside]
-        copy_of = np.repeat(copy_of[keep], children_per_cube)[inside]
-        parent_qlb = np.repeat(qlb[keep], children_per_cube)[inside]
-        parent_of = np.repeat(np.arange(len(keep), dtype=np.int64), children_per_cube)[inside]
-        parent_prices = prices[keep]
-        parent_perms = perms[keep]
-
-    return QbnbSearch(rotation=best_rotation, permutation=best_permutation,
-                      energy=float(best_energy), lower_bound=float(lower), certified=certified,
-                      evaluations=evaluations, evaluations_per_depth=per_depth, history=history,
-                      stop_reason=stop_reason, screened=screened)
+            match = max_inner_assignment(P3 @ R0.T, Q3)
+            seeded = 1
+            incumbent = matched_energy(P3, Q3, R0[None], match.permutation[None])
+            incumbent_state = {"prices": np.zeros((1, n)), "permutation": match.permutation[None],
+                               "rotation": R0[None]}
+    if time_limit is not None:
+        now = time.perf_counter()
+        deadline = now + time_limit if deadline is None else min(deadline, now + time_limit)
+    result = search(problem, rtol=rtol, atol=atol, max_evaluations=None if max_evaluations is None else
+                    max(max_evaluations - seeded, 0), deadline=deadline,
+                    max_boxes=default_max_boxes(n) if max_boxes is None else max_boxes,
+                    min_half_width=_MIN_HALF_EDGE, chunk=_CHUNK, park=options.park_settled, incumbent=incumbent,
+                    incumbent_state=incumbent_state)
+    energy = float(result.upper[0])
+    if np.isfinite(energy):
+        rotation = result.best_state["rotation"][0][:d, :d].copy()
+        permutation = result.best_state["permutation"][0].copy()
+    else:
+        rotation, permutation = np.eye(d), np.arange(n, dtype=np.int64)
+    history = [(seeded + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
+    return QbnbSearch(rotation=rotation, permutation=permutation, energy=energy,
+                      lower_bound=float(min(max(result.lower[0], 0.0), energy)),
+                      certified=bool(result.certified[0]), evaluations=seeded + result.evaluations,
+                      evaluations_per_depth=list(result.evaluations_per_round), history=history,
+                      stop_reason=result.stop_reason[0], screened=result.screened,
+                      tolerance=max(atol, rtol * energy) if np.isfinite(energy) else np.inf,
+                      live_boxes=result.live_boxes)

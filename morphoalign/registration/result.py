@@ -1,57 +1,135 @@
-"""Typed result of a pairwise alignment."""
+"""Typed result of a pairwise alignment, and the few facts every solver shares about it.
+
+One place for: the stop reasons of a search (:data:`STOP_REASONS`), the
+relative gap (:func:`relative_gap`), the inverse of a (partial) permutation
+(:func:`inverse_permutation`) and the homogeneous matrix of an affine map
+(:func:`homogeneous_matrix`).
+"""
 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
 
+#: Why a search stopped.  ``"certified"``: the gap met the tolerance;
+#: ``"evaluation budget"``/``"time limit"``/``"box limit"``: a budget ran out
+#: (``max_evaluations``, ``time_limit``, the cap on live boxes);
+#: ``"resolution"``: boxes too small to refine (the gap is at the solver's
+#: numerical resolution); ``"max depth"``: the depth limit of a search that
+#: stops by depth (RPM-HTB); ``"local"``: a local method (no search).
+STOP_REASONS = ("certified", "evaluation budget", "time limit", "box limit", "resolution", "max depth", "local")
 
-@dataclass
+
+def relative_gap(gap: float, energy: float) -> float:
+    """``gap / energy``: the optimality gap relative to the energy reached.
+
+    ``0`` when the gap is zero, ``inf`` when a positive gap meets a zero energy.
+    """
+    gap = max(float(gap), 0.0)
+    if gap == 0.0:
+        return 0.0
+    return gap / float(energy) if energy > 0 else float("inf")
+
+
+def inverse_permutation(permutation: np.ndarray, size: int | None = None) -> np.ndarray:
+    """Inverse of a (partial) one-to-one map ``i -> permutation[i]``.
+
+    Parameters
+    ----------
+    permutation : ndarray of int, shape (n,)
+        ``permutation[i]`` is the index matched to ``i``, or ``-1`` when ``i``
+        is unmatched; matched indices are distinct.
+    size : int, optional
+        Number of targets (default ``n``: a bijection).
+
+    Returns
+    -------
+    ndarray of int64, shape (size,)
+        ``inverse[permutation[i]] = i``; ``-1`` for targets matched to nothing.
+        ``O(n + size)``.
+    """
+    permutation = np.asarray(permutation, dtype=np.int64)
+    size = len(permutation) if size is None else int(size)
+    inverse = np.full(size, -1, dtype=np.int64)
+    matched = permutation >= 0
+    inverse[permutation[matched]] = np.flatnonzero(matched)
+    return inverse
+
+
+def homogeneous_matrix(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """``[[A, t], [0, 1]]``: the ``(d+1) x (d+1)`` matrix of ``x -> A x + t``."""
+    linear = np.asarray(linear, dtype=np.float64)
+    d = linear.shape[0]
+    matrix = np.eye(d + 1)
+    matrix[:d, :d] = linear
+    matrix[:d, d] = np.asarray(translation, dtype=np.float64).reshape(d)
+    return matrix
+
+
+@dataclass(eq=False, repr=False)
 class PairAlignment:
-    """The optimal orthogonal alignment of two equal-size point clouds.
+    """The optimal alignment of point cloud ``P`` onto point cloud ``Q``.
 
-    For clouds ``P`` and ``Q`` of ``n`` points each, the alignment is the
-    orthogonal matrix ``R`` (``det R = +1`` or ``-1``), translation ``t`` and
-    permutation ``pi`` that minimise
+    For clouds ``P`` (``n x d``) and ``Q`` (``m x d``), ``d`` = 2 or 3, the
+    alignment is the map ``x -> A x + t`` and the one-to-one correspondence
+    ``pi`` (all of ``P`` when ``n == m``; ``k`` matches of a partial problem)
+    minimising
 
-    .. math:: E(R, \\pi) = \\sum_i \\| R p_i + t - q_{\\pi(i)} \\|^2 .
+    .. math:: E(A, t, \\pi) = \\sum_{i \\,\\text{matched}} \\| A p_i + t - q_{\\pi(i)} \\|^2 .
+
+    For rigid alignments ``A`` is the orthogonal :attr:`rotation`
+    (``det = -1`` for a reflection); :attr:`linear` holds a general ``A``
+    (similarity or affine transforms) and is ``None`` otherwise.
 
     Attributes
     ----------
-    rotation : ndarray, shape (3, 3)
-        Orthogonal matrix taking ``P`` onto ``Q``; a reflection when
-        ``reflection`` is true (``det = -1``).
-    translation : ndarray, shape (3,)
-        Translation applied after ``rotation`` (zero for centred clouds).
-    permutation : ndarray of int, shape (n,)
-        ``permutation[i]`` is the index of the point of ``Q`` matched to ``p_i``.
+    rotation : ndarray, shape (d, d)
+        Orthogonal matrix taking ``P`` onto ``Q`` (for non-rigid transforms,
+        the orthogonal polar factor of :attr:`linear`).
+    translation : ndarray, shape (d,)
+        Applied after the linear part.
+    permutation : ndarray of int64, shape (n,)
+        ``permutation[i]`` is the index of the point of ``Q`` matched to
+        ``p_i``, or ``-1`` when ``p_i`` is unmatched (partial problems).
     energy : float
-        ``E`` at the returned ``(R, pi)``, the best upper bound found.
+        ``E`` at the returned solution, computed directly from it.
     lower_bound : float
-        A certified lower bound on the global minimum of ``E``.
+        Certified lower bound on the global minimum of ``E`` (never above
+        ``energy``).
     gap : float
         ``energy - lower_bound`` (non-negative).
     certified : bool
-        True when the gap met the requested tolerance.
-    reflection : bool
-        True when ``det(rotation) < 0``.
+        True when ``gap <= tolerance``.
+    tolerance : float
+        The gap the certificate was asked for: ``max(atol, rtol * energy)``
+        (energy units).  ``certified`` is never true for a larger gap.
+    is_reflection : bool
+        True when the returned map reverses orientation (``det < 0``).
+    reflection_allowed : bool
+        True when the search covered both components of ``O(d)``.
     evaluations : int
-        Number of linear-assignment evaluations of ``F(R) = min_pi E(R, pi)``.
+        Evaluations of ``F`` (assignment solves) over the whole call.
     evaluations_per_depth : list of int
-        Evaluations at each breadth-first depth (one entry for local methods).
+        Evaluations at each round of the search (one entry for local methods).
     seconds : float
         Wall-clock time of the solve.
     method : str
-        ``"qbnb"`` or ``"local"``.
+        ``"qbnb"``, ``"local"`` or ``"rpm-htb"``.
     bound : str
-        Name of the quasi-lower bound used (``"tight"``, ``"paper"``,
-        ``"lipschitz"``), or ``"none"`` for the local method.
+        Name of the cube bound used, or ``"none"``.
     history : list of tuple
-        ``(evaluations, upper_bound, lower_bound)`` after each depth, for
-        convergence plots.
+        ``(evaluations, upper_bound, lower_bound)`` after each round.
+    stop_reason : str
+        One of :data:`STOP_REASONS`.
+    target_size : int, optional
+        ``m``, the number of points of ``Q`` (default: ``n``).
+    linear : ndarray, shape (d, d), optional
+        General linear part for similarity and affine transforms.
+    transform : str
+        ``"rigid"``, ``"similarity"`` or ``"affine"``.
     """
 
     rotation: np.ndarray
@@ -61,35 +139,106 @@ class PairAlignment:
     lower_bound: float
     gap: float
     certified: bool
-    reflection: bool
+    is_reflection: bool
     evaluations: int
     evaluations_per_depth: list[int]
     seconds: float
     method: str
     bound: str
     history: list[tuple[int, float, float]] = field(default_factory=list)
+    stop_reason: str = "certified"
+    tolerance: float = 0.0
+    reflection_allowed: bool = True
+    target_size: int | None = None
+    linear: np.ndarray | None = None
+    transform: str = "rigid"
+
+    # -- derived quantities -------------------------------------------------
+    @property
+    def dimension(self) -> int:
+        """``d``, 2 or 3."""
+        return int(np.asarray(self.rotation).shape[0])
 
     @property
     def distance(self) -> float:
         """Procrustes distance ``sqrt(energy)``."""
         return float(np.sqrt(max(self.energy, 0.0)))
 
+    @property
+    def relative_gap(self) -> float:
+        """:func:`relative_gap` of this result."""
+        return relative_gap(self.gap, self.energy)
+
+    @property
+    def matches(self) -> int:
+        """Number of matched points (``n`` for a bijection)."""
+        return int(np.count_nonzero(np.asarray(self.permutation) >= 0))
+
+    @property
+    def linear_part(self) -> np.ndarray:
+        """``A``: :attr:`linear` when set, else :attr:`rotation`."""
+        return np.asarray(self.rotation if self.linear is None else self.linear, dtype=np.float64)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The homogeneous ``(d+1) x (d+1)`` matrix of ``x -> A x + t``."""
+        return homogeneous_matrix(self.linear_part, self.translation)
+
+    def apply(self, points) -> np.ndarray:
+        """``A x + t`` for each row ``x`` of ``points`` (shape ``(k, d)``)."""
+        points = np.asarray(points, dtype=np.float64)
+        return points @ self.linear_part.T + np.asarray(self.translation, dtype=np.float64)
+
+    # -- comparison and display ------------------------------------------------
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, PairAlignment):
+            return NotImplemented
+        for f in fields(self):
+            a, b = getattr(self, f.name), getattr(other, f.name)
+            if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+                if a is None or b is None or not np.array_equal(np.asarray(a), np.asarray(b)):
+                    return False
+            elif a != b:
+                return False
+        return True
+
+    __hash__ = None  # mutable, with array fields
+
+    def __repr__(self) -> str:
+        n = len(self.permutation)
+        size = f"n={n}" if self.matches == n and self.target_size in (None, n) else \
+            f"n={n}, m={self.target_size}, matches={self.matches}"
+        return (f"PairAlignment({size}, d={self.dimension}, energy={self.energy:.6g}, "
+                f"lower_bound={self.lower_bound:.6g}, gap={self.gap:.3g}, certified={self.certified}, "
+                f"is_reflection={self.is_reflection}, stop_reason={self.stop_reason!r}, "
+                f"evaluations={self.evaluations}, method={self.method!r})")
+
+    # -- serialisation -------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["rotation"] = np.asarray(self.rotation, dtype=float).tolist()
-        d["translation"] = np.asarray(self.translation, dtype=float).tolist()
-        d["permutation"] = np.asarray(self.permutation, dtype=np.int64).tolist()
-        d["evaluations_per_depth"] = [int(x) for x in self.evaluations_per_depth]
-        d["history"] = [[int(e), float(upper), float(lower)] for e, upper, lower in self.history]
-        d["energy"] = float(self.energy)
-        d["lower_bound"] = float(self.lower_bound)
-        d["gap"] = float(self.gap)
-        d["certified"] = bool(self.certified)
-        d["reflection"] = bool(self.reflection)
-        d["evaluations"] = int(self.evaluations)
-        d["seconds"] = float(self.seconds)
-        d["distance"] = self.distance
-        return d
+        """Plain-Python form (lists and scalars); :meth:`from_dict` inverts it exactly."""
+        return {
+            "rotation": np.asarray(self.rotation, dtype=float).tolist(),
+            "translation": np.asarray(self.translation, dtype=float).tolist(),
+            "permutation": np.asarray(self.permutation, dtype=np.int64).tolist(),
+            "energy": float(self.energy),
+            "lower_bound": float(self.lower_bound),
+            "gap": float(self.gap),
+            "certified": bool(self.certified),
+            "tolerance": float(self.tolerance),
+            "is_reflection": bool(self.is_reflection),
+            "reflection_allowed": bool(self.reflection_allowed),
+            "evaluations": int(self.evaluations),
+            "evaluations_per_depth": [int(x) for x in self.evaluations_per_depth],
+            "seconds": float(self.seconds),
+            "method": str(self.method),
+            "bound": str(self.bound),
+            "history": [[int(e), float(upper), float(lower)] for e, upper, lower in self.history],
+            "stop_reason": str(self.stop_reason),
+            "target_size": None if self.target_size is None else int(self.target_size),
+            "linear": None if self.linear is None else np.asarray(self.linear, dtype=float).tolist(),
+            "transform": str(self.transform),
+            "distance": self.distance,
+        }
 
     def to_json(self, **kwargs: Any) -> str:
         """Serialise to a JSON string (all arrays as nested lists)."""
@@ -97,21 +246,32 @@ class PairAlignment:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "PairAlignment":
+        """Inverse of :meth:`to_dict`; also reads the first store format (``reflection`` key)."""
+        rotation = np.asarray(d["rotation"], dtype=float)
+        dim = rotation.shape[0]
+        certified = bool(d["certified"])
+        linear = d.get("linear")
         return cls(
-            rotation=np.asarray(d["rotation"], dtype=float).reshape(3, 3),
-            translation=np.asarray(d["translation"], dtype=float).reshape(3),
+            rotation=rotation.reshape(dim, dim),
+            translation=np.asarray(d["translation"], dtype=float).reshape(dim),
             permutation=np.asarray(d["permutation"], dtype=np.int64),
             energy=float(d["energy"]),
             lower_bound=float(d["lower_bound"]),
             gap=float(d["gap"]),
-            certified=bool(d["certified"]),
-            reflection=bool(d["reflection"]),
+            certified=certified,
+            is_reflection=bool(d["is_reflection"] if "is_reflection" in d else d["reflection"]),
             evaluations=int(d["evaluations"]),
             evaluations_per_depth=[int(x) for x in d["evaluations_per_depth"]],
             seconds=float(d["seconds"]),
             method=str(d["method"]),
             bound=str(d["bound"]),
             history=[(int(e), float(upper), float(lower)) for e, upper, lower in d.get("history", [])],
+            stop_reason=str(d.get("stop_reason", "certified" if certified else "evaluation budget")),
+            tolerance=float(d.get("tolerance", 0.0)),
+            reflection_allowed=bool(d.get("reflection_allowed", True)),
+            target_size=None if d.get("target_size") is None else int(d["target_size"]),
+            linear=None if linear is None else np.asarray(linear, dtype=float).reshape(dim, dim),
+            transform=str(d.get("transform", "rigid")),
         )
 
     @classmethod
@@ -120,23 +280,35 @@ class PairAlignment:
         return cls.from_dict(json.loads(text))
 
     def reversed(self) -> "PairAlignment":
-        """The alignment of ``Q`` onto ``P``: ``R^T``, ``-R^T t``, ``pi^-1``."""
-        inverse = np.empty_like(self.permutation)
-        inverse[self.permutation] = np.arange(len(self.permutation))
+        """The alignment of ``Q`` onto ``P``: ``A^-1``, ``-A^-1 t``, ``pi^-1``.
+
+        Energies and bounds are those of the same problem (rigid alignments:
+        ``E`` is symmetric).  Not defined for similarity and affine results,
+        whose energy is not symmetric.
+        """
+        if self.transform != "rigid":
+            raise ValueError(f"the reverse of a {self.transform} alignment is a different problem; solve it")
         rt = np.asarray(self.rotation).T
+        n = len(self.permutation)
+        target = n if self.target_size is None else self.target_size
         return PairAlignment(
             rotation=rt,
             translation=-rt @ np.asarray(self.translation),
-            permutation=inverse,
+            permutation=inverse_permutation(self.permutation, target),
             energy=self.energy,
             lower_bound=self.lower_bound,
             gap=self.gap,
             certified=self.certified,
-            reflection=self.reflection,
+            is_reflection=self.is_reflection,
             evaluations=self.evaluations,
             evaluations_per_depth=list(self.evaluations_per_depth),
             seconds=self.seconds,
             method=self.method,
             bound=self.bound,
             history=list(self.history),
+            stop_reason=self.stop_reason,
+            tolerance=self.tolerance,
+            reflection_allowed=self.reflection_allowed,
+            target_size=None if self.target_size is None else n,
+            transform=self.transform,
         )

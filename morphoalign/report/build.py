@@ -453,7 +453,7 @@ def build_report(
         al = result.pairs[k]
         rel = al.gap / al.energy if al.energy > 0 else (0.0 if al.gap <= 0 else math.inf)
         pair_rows.append([k[0], k[1], float(al.energy), float(al.distance), float(al.lower_bound), float(al.gap),
-                          float(rel), bool(al.certified), bool(al.reflection), int(al.evaluations),
+                          float(rel), bool(al.certified), bool(al.is_reflection), int(al.evaluations),
                           len(al.evaluations_per_depth), float(al.seconds), al.method, al.bound])
     pair_header = ["a", "b", "energy", "distance", "lower_bound", "gap", "relative_gap", "certified", "reflection",
                    "evaluations", "depths", "seconds", "method", "bound"]

@@ -358,7 +358,7 @@ def pair_figure(
         bar = fig.colorbar(lines, ax=list(axes), shrink=0.8, location="right")
         bar.set_label("residual $\\|R p_i - q_{\\pi(i)}\\|$ (normalised units)")
         status = "certified" if alignment.certified else "NOT certified"
-        mirror = ", reflection" if alignment.reflection else ""
+        mirror = ", reflection" if alignment.is_reflection else ""
         fig.suptitle(
             f"{a} \u2192 {b}: E = {alignment.energy:.4g}, distance = {alignment.distance:.4g}, "
             f"gap = {alignment.gap:.2g} ({status}{mirror})"

@@ -1,0 +1,46 @@
+"""Small array geometry shared by the registration solvers: embeddings and direct energies."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def embed_3d(X: np.ndarray) -> np.ndarray:
+    """``(n, 3)`` C-contiguous float64 copy of a 2-D or 3-D cloud (2-D clouds in the plane ``z = 0``).
+
+    The assignment kernels work on ``(n, 3)`` arrays; a planar embedding
+    leaves every inner product, norm and energy unchanged.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] not in (2, 3):
+        raise ValueError(f"expected an (n, 2) or (n, 3) array, got shape {X.shape}")
+    if X.shape[1] == 3:
+        return np.ascontiguousarray(X)
+    return np.ascontiguousarray(np.column_stack([X, np.zeros(len(X))]))
+
+
+def embed_rotation(R: np.ndarray) -> np.ndarray:
+    """``3 x 3`` matrix acting as the ``d x d`` matrix ``R`` on the first ``d`` coordinates (``z`` fixed)."""
+    R = np.asarray(R, dtype=np.float64)
+    out = np.eye(3)
+    out[: R.shape[0], : R.shape[1]] = R
+    return out
+
+
+def matched_energy(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, permutation: np.ndarray) -> np.ndarray:
+    """``E = sum_i ||R p_i - q_pi(i)||^2`` computed directly, for a batch of ``m`` solutions.
+
+    Parameters
+    ----------
+    P, Q : ndarray, shape (n, d)
+    rotation : ndarray, shape (m, d, d)
+    permutation : ndarray of int, shape (m, n)
+
+    Returns
+    -------
+    ndarray, shape (m,)
+        Accurate to the rounding of ``E`` itself, also near zero (unlike
+        ``||P||^2 + ||Q||^2 - 2 sum <R p, q>``).  ``O(m n d)``.
+    """
+    diff = np.einsum("mab,nb->mna", rotation, P) - Q[permutation]
+    return np.einsum("mna,mna->m", diff, diff)

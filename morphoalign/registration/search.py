@@ -1,0 +1,534 @@
+r"""One branch-and-bound engine over boxes of any dimension, shared by every solver.
+
+A *problem* minimises a function ``F`` over a box of ``R^D`` (rotation
+angles, exponential coordinates, translations, transformation parameters).
+It supplies the boxes to start from, how to evaluate a batch of boxes (a
+certified lower bound and a feasible value for each) and, optionally, which
+boxes are outside its domain; the engine does the rest: the frontier, the
+incumbent, the certified lower bound, pruning, parking, splitting, budgets
+and the stopping rule.  Rigid-bijective qBnB, closest-point fitting, partial
+matching and RPM-HTB are all problems of this one loop.
+
+Bounds.  ``evaluate`` returns for each box ``B`` a number ``lower(B)`` that
+is at most the minimum of ``F`` over ``B`` *whenever ``B`` contains a global
+minimiser* (a quasi-lower bound, Dym & Kovalsky 2019; a true lower bound on
+``B`` qualifies too), and a value ``value(B)`` of ``F`` at some feasible
+point (``inf`` if none was computed).  Because the live and parked boxes
+always cover every global minimiser that has not been ruled out, and a box
+containing a minimiser ``x*`` has ``lower(B) <= F(x*)``,
+
+.. math:: \mathrm{lb} = \min_{B \text{ live or parked}} \mathrm{lower}(B) \le F^*,
+
+a certified lower bound, and ``ub = min value`` is an upper bound.  A box
+with ``lower(B) > ub`` holds no global minimiser and is discarded.  A box
+with ``ub - tol(ub) < lower(B) <= ub`` is *parked*: its bound is kept in
+``lb`` and it is never split, since certification does not need it refined
+(``u - tol(u)`` does not decrease with ``u`` for ``rtol < 1``, so it stays
+settled for every later, smaller incumbent).  The search stops when
+``ub - lb <= tol(ub) = max(atol, rtol * ub)``: certified.
+
+Groups.  A problem may run ``G`` independent searches together (each box
+carries its group): one incumbent, lower bound and stopping test per group,
+all advanced by the same rounds, so a problem whose evaluation itself is a
+small search (the translations under each rotation of a closest-point fit)
+evaluates its inner searches vectorised, many at a time.  A group can also
+stop once its lower bound exceeds ``stop_above`` (its caller's question is
+decided).
+
+Selection.  ``"breadth"`` splits every live box each round (one round is
+one depth; Dym & Kovalsky's Algorithm 1).  ``"best"`` splits the ``batch``
+live boxes of lowest lower bound (Lian & Zuo's Algorithm 1 with
+``batch=1``).  Splitting is ``"all"`` (``2^D`` children halving every edge,
+for cubes) or ``"longest"`` (two children bisecting the longest edge).
+
+Budgets.  ``max_evaluations`` (as counted by the problem), ``time_limit``
+(seconds), ``max_boxes`` (live boxes, which bounds memory) and
+``max_depth`` end the search uncertified; boxes whose edges are all below
+``min_half_width`` are not split (``"resolution"``).  When a budget stops a
+round half way, the boxes not yet evaluated keep their parent's lower
+bound, which is valid for them (the parent contained them).
+
+Determinism.  Boxes are evaluated in a fixed order in fixed-size chunks,
+and the incumbent is updated between chunks, so the result depends only on
+the inputs and options (not on threads inside ``evaluate``).
+
+Cost.  ``O(m D)`` bookkeeping per round for ``m`` live boxes, plus the
+problem's evaluations; memory ``O(m (D + s))`` for ``s`` numbers of state
+per box.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from itertools import product
+from typing import Protocol
+
+import numpy as np
+
+from morphoalign.registration.result import STOP_REASONS
+
+SELECTIONS = ("breadth", "best")
+SPLITS = ("all", "longest")
+
+#: Stop reason of a group whose lower bound passed its ``stop_above``.
+DECIDED = "decided"
+
+
+@dataclass
+class Boxes:
+    """A batch of axis-aligned boxes (rows).
+
+    Attributes
+    ----------
+    centres : ndarray, shape (m, D)
+    half_widths : ndarray, shape (m, D)
+        Half the edge length along each axis (a cube when all are equal).
+    group : ndarray of int64, shape (m,)
+        Which of the problem's independent searches the box belongs to.
+    component : ndarray of int64, shape (m,)
+        A problem-defined label inherited by the children (e.g. which
+        component of ``O(d)`` the box parametrises).
+    depth : ndarray of int64, shape (m,)
+        Number of splits from the root box.
+    parent : ndarray of int64, shape (m,)
+        Row of the parents' state this box was split from, ``-1`` for roots.
+    """
+
+    centres: np.ndarray
+    half_widths: np.ndarray
+    group: np.ndarray
+    component: np.ndarray
+    depth: np.ndarray
+    parent: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.centres.shape[0])
+
+    def take(self, index) -> "Boxes":
+        """The rows ``index`` (an index array, mask or slice)."""
+        return Boxes(self.centres[index], self.half_widths[index], self.group[index],
+                     self.component[index], self.depth[index], self.parent[index])
+
+    @classmethod
+    def roots(cls, centres, half_widths, *, group=None, component=None) -> "Boxes":
+        """Root boxes (depth 0, no parent); ``group`` and ``component`` default to 0."""
+        centres = np.atleast_2d(np.asarray(centres, dtype=np.float64))
+        m = len(centres)
+        half_widths = np.broadcast_to(np.asarray(half_widths, dtype=np.float64), centres.shape).copy()
+        group = np.zeros(m, np.int64) if group is None else np.asarray(group, dtype=np.int64).reshape(m)
+        component = np.zeros(m, np.int64) if component is None else np.asarray(component, dtype=np.int64).reshape(m)
+        return cls(centres.copy(), half_widths, group, component, np.zeros(m, np.int64), np.full(m, -1, np.int64))
+
+
+@dataclass
+class Evaluation:
+    """What a problem learnt about a batch of ``m`` boxes.
+
+    Attributes
+    ----------
+    lower : ndarray, shape (m,)
+        Certified (quasi-)lower bound of each box (see the module docstring).
+    value : ndarray, shape (m,)
+        ``F`` at a feasible point of each box (``inf`` when none).
+    state : dict of str -> ndarray
+        Per-box arrays (leading dimension ``m``): what the children are
+        warm-started from and what reconstructs the solution of ``value``.
+    evaluations : int
+        Work done, in the problem's unit (counted against ``max_evaluations``).
+    split : ndarray of bool, shape (m,), optional
+        False for boxes that must not be split (the problem decided them);
+        such a box is kept only for its bound.
+    screened : int
+        Boxes decided without a full evaluation (for statistics).
+    """
+
+    lower: np.ndarray
+    value: np.ndarray
+    state: dict[str, np.ndarray] = field(default_factory=dict)
+    evaluations: int = 0
+    split: np.ndarray | None = None
+    screened: int = 0
+
+
+class Problem(Protocol):
+    """What :func:`search` needs from a problem (see the module docstring)."""
+
+    dimension: int
+    groups: int
+
+    def roots(self) -> Boxes: ...
+
+    def evaluate(self, boxes: Boxes, parent_state: dict[str, np.ndarray], incumbent: np.ndarray,
+                 tolerance: np.ndarray) -> Evaluation: ...
+
+
+@dataclass
+class SearchResult:
+    """Outcome of :func:`search`, per group (arrays of length ``G``).
+
+    Attributes
+    ----------
+    upper, lower : ndarray, shape (G,)
+        Best value found and certified lower bound (``lower <= upper`` once
+        a value was found; ``upper`` is ``inf`` for a group with none).
+    certified : ndarray of bool, shape (G,)
+        ``upper - lower <= max(atol, rtol * upper)``.
+    stop_reason : list of str
+        Per group: one of :data:`morphoalign.registration.result.STOP_REASONS`
+        or :data:`DECIDED`.
+    best_state : dict of str -> ndarray
+        The state row of each group's best value (leading dimension ``G``;
+        rows of groups without a value are zeros).
+    best_centre : ndarray, shape (G, D)
+        Centre of the box whose evaluation gave ``upper``.
+    best_component : ndarray of int64, shape (G,)
+    evaluations : int
+        Total, in the problem's unit.
+    screened : int
+    evaluations_per_round : list of int
+    history : list of (int, ndarray, ndarray)
+        ``(evaluations so far, upper, lower)`` after each round.
+    rounds : int
+    live_boxes : int
+        Boxes alive when the search stopped (not counting parked ones).
+    """
+
+    upper: np.ndarray
+    lower: np.ndarray
+    certified: np.ndarray
+    stop_reason: list[str]
+    best_state: dict[str, np.ndarray]
+    best_centre: np.ndarray
+    best_component: np.ndarray
+    evaluations: int
+    screened: int
+    evaluations_per_round: list[int]
+    history: list[tuple[int, np.ndarray, np.ndarray]]
+    rounds: int
+    live_boxes: int
+
+
+def tolerance_of(upper: np.ndarray, rtol: float, atol: np.ndarray) -> np.ndarray:
+    """``max(atol, rtol * upper)``: the gap at which a group is certified (``inf`` for ``upper = inf``)."""
+    with np.errstate(invalid="ignore"):
+        return np.maximum(atol, rtol * upper)
+
+
+def split_boxes(boxes: Boxes, rule: str) -> Boxes:
+    """Children of every box, parent-major; ``children.parent`` indexes ``boxes``.
+
+    ``"all"``: the ``2^D`` boxes halving every edge; ``"longest"``: the two
+    halves along the longest edge (the first such axis on ties).
+    """
+    m, d = boxes.centres.shape
+    if rule == "all":
+        offsets = np.array(list(product((-1.0, 1.0), repeat=d)))
+        k = len(offsets)
+        half = 0.5 * boxes.half_widths
+        centres = (boxes.centres[:, None, :] + half[:, None, :] * offsets[None]).reshape(-1, d)
+        half_widths = np.repeat(half, k, axis=0)
+    elif rule == "longest":
+        k = 2
+        axis = np.argmax(boxes.half_widths, axis=1)
+        half_widths = boxes.half_widths.copy()
+        rows = np.arange(m)
+        half_widths[rows, axis] *= 0.5
+        step = np.zeros((m, d))
+        step[rows, axis] = half_widths[rows, axis]
+        centres = np.stack([boxes.centres - step, boxes.centres + step], axis=1).reshape(-1, d)
+        half_widths = np.repeat(half_widths, k, axis=0)
+    else:
+        raise ValueError(f"unknown split {rule!r}; choose one of {', '.join(SPLITS)}")
+    return Boxes(centres, half_widths, np.repeat(boxes.group, k), np.repeat(boxes.component, k),
+                 np.repeat(boxes.depth + 1, k), np.repeat(np.arange(m, dtype=np.int64), k))
+
+
+def _take_state(state: dict[str, np.ndarray], index) -> dict[str, np.ndarray]:
+    return {key: value[index] for key, value in state.items()}
+
+
+def _concat_state(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    if not a:
+        return dict(b)
+    if not b:
+        return dict(a)
+    return {key: np.concatenate([a[key], b[key]]) for key in a}
+
+
+def _group_min(values: np.ndarray, group: np.ndarray, groups: int) -> np.ndarray:
+    out = np.full(groups, np.inf)
+    if len(values):
+        np.minimum.at(out, group, values)
+    return out
+
+
+def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: int | None = None,
+           time_limit: float | None = None, deadline: float | None = None, max_boxes: int | None = None,
+           max_depth: int | None = None, min_half_width: float = 0.0, selection: str = "breadth",
+           split: str = "all", batch: int = 1, chunk: int = 256, park: bool = True, stop_above=None,
+           incumbent=None, incumbent_state: dict[str, np.ndarray] | None = None) -> SearchResult:
+    """Minimise a problem's ``F`` by branch and bound over boxes (see the module docstring).
+
+    Parameters
+    ----------
+    problem : Problem
+        ``dimension`` ``D``, ``groups`` ``G``, ``roots()``, ``evaluate(...)``
+        and optionally ``admissible(boxes) -> bool mask`` (boxes to keep
+        after a split) and ``polish(values, state, group) -> (values, state,
+        evaluations)`` (called once per round with each group's best state
+        of the round, e.g. for a local refinement of the incumbent).
+    rtol : float
+        Relative tolerance on ``ub - lb``.
+    atol : float or ndarray, shape (G,)
+        Absolute tolerance (per group), in the units of ``F``.
+    max_evaluations : int, optional
+        Budget in the problem's evaluation unit.
+    time_limit : float, optional
+        Seconds from the call; ``deadline`` (a ``time.perf_counter()``
+        value) is the same as an absolute time.  The earlier one counts.
+    max_boxes : int, optional
+        Largest number of live boxes; the search stops (``"box limit"``)
+        rather than hold more.
+    max_depth : int, optional
+        Boxes at this depth are not split; the search stops (``"max depth"``)
+        when no live box can be split.
+    min_half_width : float
+        Boxes whose half-widths are all below this are not split (``"resolution"``).
+    selection : {"breadth", "best"}
+    split : {"all", "longest"}
+    batch : int
+        Boxes split per round with ``selection="best"``.
+    chunk : int
+        Boxes per call of ``evaluate`` (budgets and the incumbent are
+        checked between calls).
+    park : bool
+        Park settled boxes (keep only their bound) instead of splitting them.
+    stop_above : float or ndarray, shape (G,), optional
+        A group stops (``"decided"``) once its lower bound exceeds this.
+    incumbent : float or ndarray, shape (G,), optional
+        Known values of ``F`` (upper bounds) to start from; with
+        ``incumbent_state`` holding their state rows (leading dimension ``G``).
+
+    Returns
+    -------
+    SearchResult
+    """
+    if selection not in SELECTIONS:
+        raise ValueError(f"unknown selection {selection!r}; choose one of {', '.join(SELECTIONS)}")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
+    start = time.perf_counter()
+    if time_limit is not None:
+        deadline = start + time_limit if deadline is None else min(deadline, start + time_limit)
+    G = int(problem.groups)
+    D = int(problem.dimension)
+    atol = np.broadcast_to(np.asarray(atol, dtype=np.float64), (G,)).copy()
+    stop_above = None if stop_above is None else np.broadcast_to(np.asarray(stop_above, np.float64), (G,)).copy()
+    admissible = getattr(problem, "admissible", None)
+    polish = getattr(problem, "polish", None)
+
+    upper = np.full(G, np.inf) if incumbent is None else np.broadcast_to(
+        np.asarray(incumbent, dtype=np.float64), (G,)).copy()
+    best_state: dict[str, np.ndarray] = {} if incumbent_state is None else {
+        k: np.array(v) for k, v in incumbent_state.items()}
+    best_centre = np.full((G, D), np.nan)
+    best_component = np.full(G, -1, dtype=np.int64)
+    lower = np.full(G, -np.inf)
+    parked = np.full(G, np.inf)
+    done = np.zeros(G, dtype=bool)
+    reasons = [""] * G
+    evaluations = 0
+    screened = 0
+    per_round: list[int] = []
+    history: list[tuple[int, np.ndarray, np.ndarray]] = []
+    budget_reason = ""
+
+    # Live boxes, evaluated, with their state; and the boxes waiting for evaluation.
+    live = Boxes.roots(np.zeros((0, D)), np.zeros((0, D)))
+    live_lower = np.zeros(0)
+    live_split = np.zeros(0, dtype=bool)
+    live_state: dict[str, np.ndarray] = {}
+    pending = problem.roots()
+    if admissible is not None and len(pending):
+        pending = pending.take(np.asarray(admissible(pending), dtype=bool))
+    pending_parent_lower = np.full(len(pending), -np.inf)
+    parent_state: dict[str, np.ndarray] = {}
+
+    def adopt(values: np.ndarray, state: dict[str, np.ndarray], boxes: Boxes) -> None:
+        # Per group, the best new value replaces the incumbent if lower
+        # (first minimiser on ties: deterministic).
+        nonlocal best_state
+        if not len(values):
+            return
+        order = np.lexsort((np.arange(len(values)), values, boxes.group))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = boxes.group[order[1:]] != boxes.group[order[:-1]]
+        for k in order[first]:
+            g = boxes.group[k]
+            if values[k] < upper[g]:
+                upper[g] = values[k]
+                best_centre[g] = boxes.centres[k]
+                best_component[g] = boxes.component[k]
+                if not best_state:
+                    best_state = {key: np.zeros((G,) + v.shape[1:], dtype=v.dtype) for key, v in state.items()}
+                for key, v in state.items():
+                    best_state[key][g] = v[k]
+
+    while True:
+        # -- evaluate the pending boxes, chunk by chunk ---------------------
+        m = len(pending)
+        new_lower = pending_parent_lower.copy()
+        new_value = np.full(m, np.inf)
+        new_split = np.zeros(m, dtype=bool)
+        chunk_states: list[dict[str, np.ndarray]] = []
+        evaluated = 0
+        round_evaluations = 0
+        while evaluated < m:
+            if max_evaluations is not None and evaluations >= max_evaluations:
+                budget_reason = "evaluation budget"
+                break
+            if deadline is not None and time.perf_counter() > deadline:
+                budget_reason = "time limit"
+                break
+            size = min(chunk, m - evaluated)
+            if max_evaluations is not None:
+                size = min(size, max_evaluations - evaluations)
+            rows = slice(evaluated, evaluated + size)
+            boxes = pending.take(rows)
+            result = problem.evaluate(boxes, parent_state, upper.copy(), tolerance_of(upper, rtol, atol))
+            new_lower[rows] = result.lower
+            new_value[rows] = result.value
+            new_split[rows] = True if result.split is None else result.split
+            chunk_states.append(result.state)
+            evaluations += int(result.evaluations)
+            round_evaluations += int(result.evaluations)
+            screened += int(result.screened)
+            adopt(result.value, result.state, boxes)
+            evaluated += size
+        new_state = _stack_states(chunk_states, m - evaluated)
+        if polish is not None and evaluated:
+            values = new_value[:evaluated]
+            groups_here = pending.group[:evaluated]
+            best_rows = _group_argmin(values, groups_here, G)
+            if len(best_rows):
+                polished = polish(values[best_rows], _take_state(new_state, best_rows), groups_here[best_rows])
+                if polished is not None:
+                    p_values, p_state, p_evaluations = polished
+                    evaluations += int(p_evaluations)
+                    round_evaluations += int(p_evaluations)
+                    adopt(np.asarray(p_values, dtype=np.float64), p_state, pending.take(best_rows))
+        per_round.append(round_evaluations)
+        unevaluated = np.arange(evaluated, m)
+
+        # -- the frontier after this round ------------------------------------
+        all_boxes = _concat_boxes(live, pending)
+        all_lower = np.concatenate([live_lower, new_lower])
+        all_split = np.concatenate([live_split, new_split])
+        all_evaluated = np.concatenate([np.ones(len(live), bool), np.arange(m) < evaluated])
+        all_state = _concat_state(live_state, new_state) if new_state or live_state else {}
+
+        frontier_lower = np.minimum(_group_min(all_lower, all_boxes.group, G), parked)
+        # A group without boxes has ruled out everything but its incumbent.
+        lower = np.maximum(lower, np.minimum(frontier_lower, upper))
+        history.append((evaluations, upper.copy(), lower.copy()))
+        tolerance = tolerance_of(upper, rtol, atol)
+        with np.errstate(invalid="ignore"):
+            certified_now = np.isfinite(upper) & (upper - lower <= tolerance)
+        for g in np.flatnonzero(certified_now & ~done):
+            done[g], reasons[g] = True, "certified"
+        if stop_above is not None:
+            for g in np.flatnonzero((lower > stop_above) & ~done):
+                done[g], reasons[g] = True, DECIDED
+        if budget_reason or len(unevaluated):
+            break
+        if done.all():
+            break
+
+        # -- prune, park and choose the boxes to split ------------------------
+        g_of = all_boxes.group
+        alive = (all_lower <= upper[g_of]) & ~done[g_of]
+        with np.errstate(invalid="ignore"):
+            settled = alive & (all_lower > upper[g_of] - tolerance[g_of]) & park
+        if settled.any():
+            np.minimum.at(parked, g_of[settled], all_lower[settled])
+        alive &= ~settled
+        splittable = alive & all_split & all_evaluated
+        if max_depth is not None:
+            splittable &= all_boxes.depth < max_depth
+        if min_half_width > 0:
+            splittable &= np.max(all_boxes.half_widths, axis=1) >= min_half_width
+        candidates = np.flatnonzero(splittable)
+        if selection == "best" and len(candidates) > batch:
+            order = np.lexsort((candidates, all_lower[candidates]))
+            candidates = np.sort(candidates[order[:batch]])
+        if not len(candidates):
+            # Nothing can be refined: the remaining gap is what the depth
+            # limit or the resolution allows.
+            reason = "max depth" if max_depth is not None and np.any(alive & (all_boxes.depth >= max_depth)) \
+                else "resolution"
+            for g in np.flatnonzero(~done):
+                reasons[g] = reason
+            done[:] = True
+            break
+        chosen = np.zeros(len(all_lower), dtype=bool)
+        chosen[candidates] = True
+        keep = alive & ~chosen
+        selected = all_boxes.take(candidates)
+        children = split_boxes(selected, split)
+        if admissible is not None and len(children):
+            children = children.take(np.asarray(admissible(children), dtype=bool))
+        if max_boxes is not None and int(np.count_nonzero(keep)) + len(children) > max_boxes:
+            budget_reason = "box limit"
+            break
+        parent_state = _take_state(all_state, candidates) if all_state else {}
+        pending_parent_lower = all_lower[candidates][children.parent]
+        live = all_boxes.take(keep)
+        live_lower = all_lower[keep]
+        live_split = all_split[keep]
+        live_state = _take_state(all_state, keep) if all_state else {}
+        pending = children
+
+    for g in range(G):
+        if not done[g]:
+            reasons[g] = budget_reason or "resolution"
+    certified = np.array([r == "certified" for r in reasons])
+    remaining = int(np.count_nonzero(all_lower <= upper[all_boxes.group])) if len(all_lower) else 0
+    assert all(r in STOP_REASONS or r == DECIDED for r in reasons)
+    return SearchResult(upper=upper, lower=lower, certified=certified, stop_reason=reasons,
+                        best_state=best_state, best_centre=best_centre, best_component=best_component,
+                        evaluations=evaluations, screened=screened, evaluations_per_round=per_round,
+                        history=history, rounds=len(per_round), live_boxes=remaining)
+
+
+def _stack_states(chunks: list[dict[str, np.ndarray]], missing: int) -> dict[str, np.ndarray]:
+    """The state of a round's boxes from its chunks (zero rows for the ``missing`` unevaluated ones)."""
+    if not chunks or not chunks[0]:
+        return {}
+    if len(chunks) == 1 and not missing:
+        return chunks[0]
+    out = {}
+    for key, first in chunks[0].items():
+        parts = [c[key] for c in chunks]
+        if missing:
+            parts.append(np.zeros((missing,) + first.shape[1:], dtype=first.dtype))
+        out[key] = np.concatenate(parts)
+    return out
+
+
+def _group_argmin(values: np.ndarray, group: np.ndarray, groups: int) -> np.ndarray:
+    """Row of the smallest finite value of each group present (first on ties)."""
+    finite = np.isfinite(values)
+    if not finite.any():
+        return np.zeros(0, dtype=np.int64)
+    rows = np.flatnonzero(finite)
+    order = rows[np.lexsort((rows, values[rows], group[rows]))]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = group[order[1:]] != group[order[:-1]]
+    return order[first]
+
+
+def _concat_boxes(a: Boxes, b: Boxes) -> Boxes:
+    return Boxes(np.concatenate([a.centres, b.centres]), np.concatenate([a.half_widths, b.half_widths]),
+                 np.concatenate([a.group, b.group]), np.concatenate([a.component, b.component]),
+                 np.concatenate([a.depth, b.depth]), np.concatenate([a.parent, b.parent]))
