@@ -1,13 +1,60 @@
-"""morphoalign: certified global alignment of specimen surface meshes for morphometrics."""
+"""morphoalign: certified global alignment of specimen surface meshes for morphometrics.
+
+The stable library API is :data:`__all__`:
+
+* :func:`align_pair` and its result :class:`PairAlignment`: the certified
+  optimal alignment of two point clouds (2-D or 3-D);
+* :func:`load_mesh` and :func:`sample_specimen`: a specimen's mesh and its
+  farthest-point sample;
+* :func:`align_collection` and :func:`read_results`: the whole pipeline on a
+  folder of meshes, and a finished run read back.
+
+Names are imported on first use, so ``import morphoalign`` stays light (the
+numerical kernels compile only when a solver is first called).
+"""
+
+from __future__ import annotations
+
+from importlib import import_module
+from typing import TYPE_CHECKING
 
 __version__ = "0.1.0"
 
+#: Public name -> module that defines it.
+_EXPORTS = {
+    "align_pair": "morphoalign.registration.pair",
+    "PairAlignment": "morphoalign.registration.result",
+    "load_mesh": "morphoalign.io",
+    "sample_specimen": "morphoalign.sampling",
+    "align_collection": "morphoalign.collection.run",
+    "read_results": "morphoalign.collection.run",
+}
 
-def align_pair(P, Q, **kwargs):
-    """Align two point clouds; see :func:`morphoalign.registration.pair.align_pair`."""
-    from morphoalign.registration.pair import align_pair as _align_pair
+__all__ = [
+    "PairAlignment",
+    "align_collection",
+    "align_pair",
+    "load_mesh",
+    "read_results",
+    "sample_specimen",
+    "__version__",
+]
 
-    return _align_pair(P, Q, **kwargs)
+if TYPE_CHECKING:  # what static analysers and IDEs see
+    from morphoalign.collection.run import align_collection, read_results
+    from morphoalign.io import load_mesh
+    from morphoalign.registration.pair import align_pair
+    from morphoalign.registration.result import PairAlignment
+    from morphoalign.sampling import sample_specimen
 
 
-__all__ = ["align_pair", "__version__"]
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'morphoalign' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))

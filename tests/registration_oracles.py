@@ -11,9 +11,10 @@ def brute_force_minimum(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True
     """``min_{R, pi} sum_i ||R p_i - q_pi(i)||^2`` by enumerating all ``n!`` permutations.
 
     For each permutation the optimal orthogonal map has the closed form of the
-    SVD ``K = sum_i q_pi(i) p_i^T = U diag(k) V^T``: the best rotation reaches
-    ``tr(R^T K) = k_1 + k_2 + sign(det K) k_3`` and the best reflection
-    ``k_1 + k_2 - sign(det K) k_3`` (Kabsch with either determinant).
+    SVD ``K = sum_i q_pi(i) p_i^T = U diag(k) V^T`` (``d x d``, ``d`` = 2 or
+    3): the best rotation reaches ``tr(R^T K) = k_1 + ... + k_(d-1) +
+    sign(det K) k_d`` and the best reflection ``... - sign(det K) k_d``
+    (Kabsch with either determinant).
     """
     n = len(P)
     perms = np.array(list(permutations(range(n))))
@@ -21,10 +22,10 @@ def brute_force_minimum(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True
     k = np.linalg.svd(K, compute_uv=False)
     sign = np.sign(np.linalg.det(K))
     sign[sign == 0] = 1.0
-    trace_rotation = k[:, 0] + k[:, 1] + sign * k[:, 2]
-    trace = trace_rotation
+    head = np.sum(k[:, :-1], axis=1)
+    trace = head + sign * k[:, -1]
     if reflection:
-        trace = np.maximum(trace_rotation, k[:, 0] + k[:, 1] - sign * k[:, 2])
+        trace = np.maximum(trace, head - sign * k[:, -1])
     const = float(np.sum(P * P) + np.sum(Q * Q))
     return float(max(const - 2.0 * trace.max(), 0.0))
 
@@ -49,9 +50,9 @@ def normalised(X: np.ndarray) -> np.ndarray:
     return X / np.linalg.norm(X)
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """Haar-random rotation (QR of a Gaussian matrix, signs fixed)."""
-    A = rng.normal(size=(3, 3))
+def random_rotation(rng: np.random.Generator, d: int = 3) -> np.ndarray:
+    """Haar-random rotation of ``R^d`` (QR of a Gaussian matrix, signs fixed)."""
+    A = rng.normal(size=(d, d))
     U, R = np.linalg.qr(A)
     U = U * np.sign(np.diag(R))
     if np.linalg.det(U) < 0:

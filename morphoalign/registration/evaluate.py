@@ -45,7 +45,9 @@ class InnerMatch:
     value : float
         Benefit ``sum_i <x_i, y_pi(i)>`` of ``permutation`` (a lower bound on the maximum).
     upper : float
-        Certified upper bound on the maximum benefit (``== value`` for an exact solve).
+        Certified upper bound on the maximum benefit; for an exact solve
+        ``upper - value`` is at most the kernel's resolution (``n`` quanta plus
+        rounding, about ``2e-9 max|x| max|y|``), not zero.
     prices : ndarray of float64, shape (n,) or None
         Dual prices on ``y`` for warm starts, when the kernel provides them.
     """
@@ -82,7 +84,8 @@ def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
     Returns
     -------
     InnerMatch
-        Optimal permutation; ``value == upper`` is the maximum benefit.
+        Permutation optimal to the kernel's resolution: ``value <= max <=
+        upper`` with ``upper - value`` about ``2e-9 max|x| max|y|``.
 
     Notes
     -----

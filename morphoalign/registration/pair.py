@@ -130,8 +130,8 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         Seconds for the whole call (local seed included); exceeded ->
         ``certified=False`` with the gap reached.
     max_boxes : int, optional
-        Cap on the live cubes of the search (default: what fits in 1 GiB of
-        warm-start state); exceeded -> ``certified=False``.
+        Cap on the live cubes of the search (default: what fits in 512 MiB
+        of warm-start state); exceeded -> ``certified=False``.
     workers : int
         Threads for the evaluations of one depth (1 inside collection runs).
 

@@ -86,9 +86,9 @@ _CHUNK = 256
 RESOLUTION = 1e-8
 #: Below this half-edge (radians) cubes no longer resolve distinct rotations.
 _MIN_HALF_EDGE = 1e-9
-#: Default memory for the live cubes' warm-start state (bytes); ``max_boxes``
+#: Default memory (512 MiB) for the live cubes' warm-start state (bytes); ``max_boxes``
 #: follows from it and the cloud size.
-FRONTIER_MEMORY = 1 << 30
+FRONTIER_MEMORY = 1 << 29
 
 
 @dataclass(frozen=True)
@@ -442,6 +442,8 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
     else:
         cube_bound = make_bound(bound, P3, Q3, dimension=dimension)
     problem = RigidBijectiveProblem(P3, Q3, basis, components, cube_bound, options, workers, planar=d == 2)
+    # The assignment kernel certifies F to about 2e-9 (||P||^2 + ||Q||^2):
+    # below this gap the bounds cannot make progress.
     floor = RESOLUTION * max(problem.sum_sq, 1e-300)
     atol = floor if atol is None else float(atol)
 
@@ -462,19 +464,62 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
     result = search(problem, rtol=rtol, atol=atol, max_evaluations=None if max_evaluations is None else
                     max(max_evaluations - seeded, 0), deadline=deadline,
                     max_boxes=default_max_boxes(n) if max_boxes is None else max_boxes,
-                    min_half_width=_MIN_HALF_EDGE, chunk=_CHUNK, park=options.park_settled, incumbent=incumbent,
-                    incumbent_state=incumbent_state)
+                    min_half_width=_MIN_HALF_EDGE, chunk=_CHUNK, park=options.park_settled, resolution=floor,
+                    incumbent=incumbent, incumbent_state=incumbent_state)
     energy = float(result.upper[0])
     if np.isfinite(energy):
-        rotation = result.best_state["rotation"][0][:d, :d].copy()
+        rotation = result.best_state["rotation"][0].copy()
         permutation = result.best_state["permutation"][0].copy()
     else:
-        rotation, permutation = np.eye(d), np.arange(n, dtype=np.int64)
+        rotation, permutation = np.eye(3), np.arange(n, dtype=np.int64)
+    lower = float(min(max(result.lower[0], 0.0), energy))
+    certified = bool(result.certified[0])
+    stop_reason = result.stop_reason[0]
+    evaluations = seeded + result.evaluations
+    if np.isfinite(energy) and energy - lower > rtol * energy and stop_reason != "evaluation budget":
+        # Not certified, or certified only by the absolute floor: the bounds
+        # cannot close the gap further (or a budget ran out), and the
+        # incumbent may still sit in a slightly worse basin than the best.
+        # Alternating refinement from it and from the most promising live
+        # cubes lands on their basins' optima: near a zero optimum (a copy)
+        # that closes the gap exactly, since the lower bound is then 0.  (An
+        # evaluation budget is a budget: nothing runs beyond it.)
+        polished = _polish_frontier(problem, result, rotation, deadline)
+        evaluations += polished[3]
+        if polished[0] < energy:
+            energy, rotation, permutation = polished[0], polished[1], polished[2]
+            if energy - lower <= max(atol, rtol * energy):
+                certified, stop_reason = True, "certified"
     history = [(seeded + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
-    return QbnbSearch(rotation=rotation, permutation=permutation, energy=energy,
-                      lower_bound=float(min(max(result.lower[0], 0.0), energy)),
-                      certified=bool(result.certified[0]), evaluations=seeded + result.evaluations,
+    return QbnbSearch(rotation=rotation[:d, :d].copy(), permutation=permutation, energy=energy,
+                      lower_bound=min(lower, energy), certified=certified, evaluations=evaluations,
                       evaluations_per_depth=list(result.evaluations_per_round), history=history,
-                      stop_reason=result.stop_reason[0], screened=result.screened,
+                      stop_reason=stop_reason, screened=result.screened,
                       tolerance=max(atol, rtol * energy) if np.isfinite(energy) else np.inf,
                       live_boxes=result.live_boxes)
+
+
+#: Live cubes refined after a search that stopped uncertified.
+_POLISHED_CUBES = 8
+
+
+def _polish_frontier(problem: RigidBijectiveProblem, result, incumbent: np.ndarray, deadline: float | None):
+    """``(energy, rotation (3, 3), permutation, evaluations)``: the best refinement of the incumbent and of
+    the live cubes of lowest bound."""
+    d = 2 if problem.planar else 3
+    starts = [incumbent]
+    if result.frontier is not None and len(result.frontier) and "rotation" in result.frontier_state:
+        order = np.lexsort((np.arange(len(result.frontier_lower)), result.frontier_lower))[:_POLISHED_CUBES]
+        starts += [result.frontier_state["rotation"][k] for k in order]
+    best = (np.inf, None, None)
+    evaluations = 0
+    for start in starts:
+        if deadline is not None and time.perf_counter() > deadline:
+            break
+        refined = refine(problem.P[:, :d], problem.Q[:, :d], start[:d, :d], max_iterations=50, deadline=deadline)
+        evaluations += refined.evaluations
+        rotation = embed_rotation(refined.rotation)
+        energy = float(matched_energy(problem.P, problem.Q, rotation[None], refined.permutation[None])[0])
+        if energy < best[0]:
+            best = (energy, rotation, refined.permutation)
+    return best + (evaluations,)

@@ -44,7 +44,9 @@ for cubes) or ``"longest"`` (two children bisecting the longest edge).
 Budgets.  ``max_evaluations`` (as counted by the problem), ``time_limit``
 (seconds), ``max_boxes`` (live boxes, which bounds memory) and
 ``max_depth`` end the search uncertified; boxes whose edges are all below
-``min_half_width`` are not split (``"resolution"``).  When a budget stops a
+``min_half_width`` are not split, and a group whose gap is below
+``resolution`` (the precision of the problem's own bounds) stops, both
+with the reason ``"resolution"``.  When a budget stops a
 round half way, the boxes not yet evaluated keep their parent's lower
 bound, which is valid for them (the parent contained them).
 
@@ -192,6 +194,9 @@ class SearchResult:
     rounds : int
     live_boxes : int
         Boxes alive when the search stopped (not counting parked ones).
+    frontier : Boxes
+        Those boxes, with ``frontier_lower`` and ``frontier_state`` (e.g. to
+        polish the incumbent from the most promising ones).
     """
 
     upper: np.ndarray
@@ -207,6 +212,9 @@ class SearchResult:
     history: list[tuple[int, np.ndarray, np.ndarray]]
     rounds: int
     live_boxes: int
+    frontier: Boxes | None = None
+    frontier_lower: np.ndarray | None = None
+    frontier_state: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def tolerance_of(upper: np.ndarray, rtol: float, atol: np.ndarray) -> np.ndarray:
@@ -266,7 +274,8 @@ def _group_min(values: np.ndarray, group: np.ndarray, groups: int) -> np.ndarray
 def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: int | None = None,
            time_limit: float | None = None, deadline: float | None = None, max_boxes: int | None = None,
            max_depth: int | None = None, min_half_width: float = 0.0, selection: str = "breadth",
-           split: str = "all", batch: int = 1, chunk: int = 256, park: bool = True, stop_above=None,
+           split: str = "all", batch: int = 1, chunk: int = 256, park: bool = True, resolution=0.0,
+           stop_above=None,
            incumbent=None, incumbent_state: dict[str, np.ndarray] | None = None) -> SearchResult:
     """Minimise a problem's ``F`` by branch and bound over boxes (see the module docstring).
 
@@ -304,6 +313,10 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         checked between calls).
     park : bool
         Park settled boxes (keep only their bound) instead of splitting them.
+    resolution : float or ndarray, shape (G,)
+        A group whose gap ``ub - lb`` is at most this (but above its
+        tolerance) stops with ``"resolution"``: its bounds are not precise
+        enough to close the gap further.
     stop_above : float or ndarray, shape (G,), optional
         A group stops (``"decided"``) once its lower bound exceeds this.
     incumbent : float or ndarray, shape (G,), optional
@@ -324,6 +337,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     G = int(problem.groups)
     D = int(problem.dimension)
     atol = np.broadcast_to(np.asarray(atol, dtype=np.float64), (G,)).copy()
+    resolution = np.broadcast_to(np.asarray(resolution, dtype=np.float64), (G,)).copy()
     stop_above = None if stop_above is None else np.broadcast_to(np.asarray(stop_above, np.float64), (G,)).copy()
     admissible = getattr(problem, "admissible", None)
     polish = getattr(problem, "polish", None)
@@ -430,13 +444,18 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
 
         frontier_lower = np.minimum(_group_min(all_lower, all_boxes.group, G), parked)
         # A group without boxes has ruled out everything but its incumbent.
-        lower = np.maximum(lower, np.minimum(frontier_lower, upper))
+        # (the bound of a group that has stopped stays as it was when it stopped)
+        lower = np.where(done, lower, np.maximum(lower, np.minimum(frontier_lower, upper)))
         history.append((evaluations, upper.copy(), lower.copy()))
         tolerance = tolerance_of(upper, rtol, atol)
         with np.errstate(invalid="ignore"):
             certified_now = np.isfinite(upper) & (upper - lower <= tolerance)
         for g in np.flatnonzero(certified_now & ~done):
             done[g], reasons[g] = True, "certified"
+        with np.errstate(invalid="ignore"):
+            unresolvable = np.isfinite(upper) & (upper - lower <= resolution) & ~done
+        for g in np.flatnonzero(unresolvable):
+            done[g], reasons[g] = True, "resolution"
         if stop_above is not None:
             for g in np.flatnonzero((lower > stop_above) & ~done):
                 done[g], reasons[g] = True, DECIDED
@@ -493,12 +512,14 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         if not done[g]:
             reasons[g] = budget_reason or "resolution"
     certified = np.array([r == "certified" for r in reasons])
-    remaining = int(np.count_nonzero(all_lower <= upper[all_boxes.group])) if len(all_lower) else 0
+    remaining = all_lower <= upper[all_boxes.group]
     assert all(r in STOP_REASONS or r == DECIDED for r in reasons)
     return SearchResult(upper=upper, lower=lower, certified=certified, stop_reason=reasons,
                         best_state=best_state, best_centre=best_centre, best_component=best_component,
                         evaluations=evaluations, screened=screened, evaluations_per_round=per_round,
-                        history=history, rounds=len(per_round), live_boxes=remaining)
+                        history=history, rounds=len(per_round), live_boxes=int(np.count_nonzero(remaining)),
+                        frontier=all_boxes.take(remaining), frontier_lower=all_lower[remaining],
+                        frontier_state=_take_state(all_state, remaining) if all_state else {})
 
 
 def _stack_states(chunks: list[dict[str, np.ndarray]], missing: int) -> dict[str, np.ndarray]:

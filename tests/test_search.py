@@ -1,0 +1,140 @@
+"""The branch-and-bound engine on problems with known minima (independent of any registration kernel)."""
+
+import numpy as np
+import pytest
+
+from morphoalign.registration.search import Boxes, Evaluation, search, split_boxes
+
+#: A smooth test function on R^D with many local minima; its gradient norm is
+#: at most LIPSCHITZ, so F(c) - LIPSCHITZ * |x - c| is a true lower bound on a box.
+FREQUENCIES = np.array([3.0, 5.0, 7.0])
+LIPSCHITZ = float(np.sqrt(np.sum(FREQUENCIES**2)) + 2.0)
+
+
+def wavy(x: np.ndarray, shift: np.ndarray) -> np.ndarray:
+    """``sum_k sin(w_k (x_k - s_k)) + |x - s|^2 / 2`` on ``[-1, 1]^D`` (rows of ``x``)."""
+    d = x.shape[1]
+    y = x - shift[..., :d]
+    return np.sum(np.sin(FREQUENCIES[:d] * y), axis=1) + 0.5 * np.sum(y * y, axis=1)
+
+
+class WavyProblem:
+    """Minimise :func:`wavy` over ``[-1, 1]^D``, one group per shift."""
+
+    def __init__(self, shifts: np.ndarray, dimension: int):
+        self.shifts = np.atleast_2d(shifts)
+        self.groups = len(self.shifts)
+        self.dimension = dimension
+        self.calls = 0
+
+    def roots(self) -> Boxes:
+        return Boxes.roots(np.zeros((self.groups, self.dimension)), 1.0, group=np.arange(self.groups))
+
+    def evaluate(self, boxes, parent_state, incumbent, tolerance) -> Evaluation:
+        self.calls += 1
+        value = wavy(boxes.centres, self.shifts[boxes.group])
+        # sup of |x - c| over the box, times the Lipschitz constant on [-1, 1]^D.
+        radius = np.linalg.norm(boxes.half_widths, axis=1)
+        return Evaluation(lower=value - LIPSCHITZ * radius, value=value, evaluations=len(boxes),
+                          state={"centre": boxes.centres.copy()})
+
+
+def grid_minimum(shift, dimension, points=801):
+    axes = [np.linspace(-1, 1, points if dimension == 1 else 161)] * dimension
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dimension)
+    values = wavy(grid, shift)
+    return float(values.min()), grid[np.argmin(values)]
+
+
+SHIFTS = np.array([[0.3, -0.2, 0.1], [-0.6, 0.45, 0.0], [0.05, 0.7, -0.3]])
+
+
+@pytest.mark.parametrize("dimension", [1, 2])
+@pytest.mark.parametrize("selection, split", [("breadth", "all"), ("best", "longest"), ("best", "all")])
+def test_certified_minimum_brackets_the_true_minimum(dimension, selection, split):
+    problem = WavyProblem(SHIFTS[:1], dimension)
+    atol = 1e-3 if selection == "breadth" or dimension == 1 else 1e-2
+    result = search(problem, rtol=0.0, atol=atol, selection=selection, split=split, batch=8)
+    truth, _ = grid_minimum(SHIFTS[0], dimension)
+    assert result.certified[0] and result.stop_reason == ["certified"]
+    assert result.lower[0] <= truth + 1e-12
+    assert result.upper[0] - result.lower[0] <= atol
+    # The best state is the centre that gave the upper bound.
+    np.testing.assert_array_equal(result.best_state["centre"][0], result.best_centre[0])
+    assert wavy(result.best_centre[:1], SHIFTS[0])[0] == pytest.approx(result.upper[0], abs=0)
+    assert result.evaluations == sum(result.evaluations_per_round)
+
+
+def test_groups_are_independent_searches():
+    together = search(WavyProblem(SHIFTS, 2), rtol=0.0, atol=1e-3)
+    for g, shift in enumerate(SHIFTS):
+        alone = search(WavyProblem(shift, 2), rtol=0.0, atol=1e-3)
+        assert together.upper[g] == alone.upper[0]
+        assert together.lower[g] == pytest.approx(alone.lower[0], abs=1e-12) or together.lower[g] <= alone.upper[0]
+        assert together.certified[g]
+        truth, _ = grid_minimum(shift, 2)
+        assert together.lower[g] <= truth + 1e-12 and together.upper[g] <= truth + 1e-3
+
+
+def test_budgets_stop_uncertified_with_a_valid_bound():
+    truth, _ = grid_minimum(SHIFTS[1], 2)
+    for kwargs, reason in [(dict(max_evaluations=40), "evaluation budget"), (dict(max_boxes=30), "box limit"),
+                           (dict(time_limit=1e-9), "time limit"), (dict(max_depth=3), "max depth"),
+                           (dict(min_half_width=0.2), "resolution")]:
+        result = search(WavyProblem(SHIFTS[1], 2), rtol=0.0, atol=1e-9, **kwargs)
+        assert result.stop_reason == [reason], kwargs
+        assert not result.certified[0]
+        assert result.lower[0] <= truth + 1e-12
+        if "max_evaluations" in kwargs:
+            assert result.evaluations <= 40
+
+
+def test_stop_above_decides_a_group():
+    # The minima are near -1.8: "is the minimum above -2.5?" is decided once the
+    # lower bound passes -2.5, long before the gap closes; "above 5?" never is.
+    result = search(WavyProblem(SHIFTS[:2], 2), rtol=0.0, atol=1e-4, stop_above=np.array([-2.5, 5.0]))
+    assert result.stop_reason == ["decided", "certified"]
+    assert result.lower[0] > -2.5 and result.upper[0] - result.lower[0] > 1e-4
+    assert result.upper[1] - result.lower[1] <= 1e-4
+
+
+def test_incumbent_and_admissible_boxes():
+    class HalfDomain(WavyProblem):
+        def admissible(self, boxes):
+            # Only boxes reaching x_0 <= 0 (the domain is the left half).
+            return boxes.centres[:, 0] - boxes.half_widths[:, 0] <= 0.0
+
+    problem = HalfDomain(SHIFTS[0], 1)
+    result = search(problem, rtol=0.0, atol=1e-4)
+    axis = np.linspace(-1, 0, 4001)[:, None]
+    truth = float(wavy(axis, SHIFTS[0]).min())
+    assert result.lower[0] <= truth + 1e-12 and result.upper[0] <= truth + 1e-4 + 1e-9
+    seeded = search(HalfDomain(SHIFTS[0], 1), rtol=0.0, atol=1e-4, incumbent=truth - 1e-5,
+                    incumbent_state={"centre": np.zeros((1, 1))})
+    # A better incumbent than any centre is kept; the search only has to prove it.
+    assert seeded.upper[0] == truth - 1e-5 and seeded.certified[0]
+
+
+def test_results_do_not_depend_on_chunk_size():
+    a = search(WavyProblem(SHIFTS[2], 2), rtol=0.0, atol=1e-3, chunk=7)
+    b = search(WavyProblem(SHIFTS[2], 2), rtol=0.0, atol=1e-3, chunk=1000)
+    truth, _ = grid_minimum(SHIFTS[2], 2)
+    for r in (a, b):
+        assert r.certified[0] and r.lower[0] <= truth + 1e-12 and r.upper[0] <= truth + 1e-3
+    again = search(WavyProblem(SHIFTS[2], 2), rtol=0.0, atol=1e-3, chunk=7)
+    assert again.upper[0] == a.upper[0] and again.lower[0] == a.lower[0] and again.evaluations == a.evaluations
+
+
+def test_split_rules():
+    box = Boxes.roots(np.array([[0.0, 0.0]]), np.array([[2.0, 1.0]]))
+    halves = split_boxes(box, "longest")
+    np.testing.assert_array_equal(halves.centres, [[-1.0, 0.0], [1.0, 0.0]])
+    np.testing.assert_array_equal(halves.half_widths, [[1.0, 1.0], [1.0, 1.0]])
+    quarters = split_boxes(box, "all")
+    assert len(quarters) == 4 and np.all(quarters.half_widths == [1.0, 0.5])
+    assert np.all(quarters.depth == 1) and np.all(quarters.parent == 0)
+    # The children tile the parent exactly.
+    lo = quarters.centres - quarters.half_widths
+    hi = quarters.centres + quarters.half_widths
+    assert np.allclose(lo.min(0), [-2, -1]) and np.allclose(hi.max(0), [2, 1])
+    assert np.isclose(np.prod(2 * quarters.half_widths, axis=1).sum(), 8.0)
