@@ -2,16 +2,39 @@
 
 from __future__ import annotations
 
+import warnings
+
 import click
 
 from morphoalign import __version__
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, MorphoalignWarning
 
 
 class _Group(click.Group):
-    """A Click group that turns user errors into one-line messages (exit code 1)."""
+    """A Click group that turns user errors into one-line messages (exit code 1) and prints the
+    library's warnings (:class:`MorphoalignWarning`) once each, as ``warning:`` lines."""
 
     def invoke(self, ctx: click.Context):
+        seen: list[str] = []
+        shown = warnings.showwarning
+
+        def collect(message, category, *args, **kwargs):
+            if issubclass(category, MorphoalignWarning):
+                if str(message) not in seen:
+                    seen.append(str(message))
+            else:
+                shown(message, category, *args, **kwargs)
+
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", MorphoalignWarning)
+            warnings.showwarning = collect
+            try:
+                return self._invoke(ctx)
+            finally:
+                for message in seen:
+                    click.echo(f"warning: {message}", err=True)
+
+    def _invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except MorphoalignError as exc:
@@ -193,7 +216,7 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
     if summary.mirrored:
         click.echo(f"mirrored relative to the reference: {', '.join(summary.mirrored)}")
     if summary.outliers:
-        click.echo(f"inconsistent alignments (check these): {', '.join(summary.outliers)}")
+        click.echo(f"placed against their own pairwise alignments (check these): {', '.join(summary.outliers)}")
     if method == "qbnb" and summary.uncertified:
         click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol (see pairs.csv)")
     if report is not None:

@@ -5,6 +5,10 @@ class MorphoalignError(Exception):
     """A problem the user can fix; the CLI prints it as one line, no traceback."""
 
 
+class MorphoalignWarning(UserWarning):
+    """A result that may be unreliable; the CLI prints it as one ``warning:`` line."""
+
+
 class MeshError(MorphoalignError):
     """A mesh file that cannot be used; the message names the file and the reason."""
 

@@ -62,14 +62,16 @@ def write_copies(
     n: int,
     *,
     mirrored: set[int] = frozenset(),
-    noise: float = 0.002,
+    noise: float | dict[int, float] = 0.002,
     seed: int = 0,
+    prefix: str = "c",
 ) -> dict[str, np.ndarray]:
     """``n`` copies of one mesh under known O(3) transforms plus light vertex noise.
 
     Returns the true transform ``G_i`` of each copy: copy ``i`` has vertices
     ``G_i (v - c) + t_i + noise`` with ``c`` the mesh's vertex mean; ``noise``
-    is relative to the mesh's RMS radius.
+    is relative to the mesh's RMS radius, one value for all copies or one per
+    copy index (copies not named get none). Copy 0 has ``G_0 = I``.
     """
     rng = np.random.default_rng(seed)
     folder.mkdir(parents=True, exist_ok=True)
@@ -79,8 +81,9 @@ def write_copies(
     for k in range(n):
         g = np.eye(3) if k == 0 else random_orthogonal(rng, mirrored=k in mirrored)
         moved = centred @ g.T + rng.normal(size=3) * radius
-        moved = moved + rng.normal(scale=noise * radius, size=moved.shape)
-        name = f"c{k:02d}"
+        level = noise.get(k, 0.0) if isinstance(noise, dict) else noise
+        moved = moved + rng.normal(scale=level * radius, size=moved.shape)
+        name = f"{prefix}{k:02d}"
         write_ply(folder / f"{name}.ply", moved, faces)
         truth[name] = g
     return truth

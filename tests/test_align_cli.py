@@ -193,3 +193,14 @@ def test_out_inside_input_with_recursive_is_refused(folder):
     # Without --recursive sub-folders are not read, so OUT may live there.
     assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0
     assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0
+
+
+def test_synchronisation_warnings_are_printed_once(folder, tmp_path, monkeypatch):
+    import morphoalign.collection.sync as sync
+
+    monkeypatch.setattr(sync, "MIN_CONNECTIVITY", 2.0)  # above any graph's value: always the tree start
+    result = _align(folder, "--out", tmp_path / "out", *FAST, report=True)
+    assert result.exit_code == 0, result.output
+    lines = [ln for ln in result.stderr.splitlines() if ln.startswith("warning: synchronisation:")]
+    assert len(lines) == 1 and "weakly connected" in lines[0]  # the results are read twice, warned once
+    assert "SynchronisationWarning" not in result.output  # no Python warning display

@@ -18,6 +18,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from collection_fixtures import blob, write_copies
+from scipy.spatial.transform import Rotation
 
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.io import load_mesh
@@ -57,3 +58,91 @@ def test_real_tooth_copies(tmp_path, shared_data):
                      reference="c00")
     for sync in ("spectral", "mst"):
         _check_frames(tmp_path / "out", truth, sync)
+
+
+# -- synchronisation never drops a specimen (issue 8) ---------------------------------------------------------------
+#
+# Near-duplicate copies of one shape: every copy but one is sampled identically (pair energies ~1e-14), the
+# last one a little differently (energies ~1e-4 against each of the others). The distance-weighted graph of
+# such a collection is extremely uneven; the last copy must still come out in its true frame, to the
+# precision of its own pairwise alignments.
+
+
+def _angle(m: np.ndarray) -> float:
+    """Geodesic angle in degrees of an orthogonal matrix (180 for a reflection: no rotation reaches it)."""
+    if np.linalg.det(m) < 0:
+        return 180.0
+    return float(np.degrees(Rotation.from_matrix(m).magnitude()))
+
+
+def _pairwise_errors(result, truth):
+    """Angle in degrees between each pair's alignment R_ab and the true G_b G_a^T, keyed by both ends."""
+    errors = {}
+    for (a, b), p in result.pairs.items():
+        errors[(a, b)] = errors[(b, a)] = _angle(p.rotation.T @ (truth[b] @ truth[a].T))
+    return errors
+
+
+def _check_recovered(result, truth, groups):
+    """Every specimen's frame is its truth (up to one orthogonal matrix per group) to the precision of its
+    alignment with the group's first member, and every pair agrees with the synchronised frames."""
+    pairwise = _pairwise_errors(result, truth)
+    for group in groups:
+        first = group[0]
+        common = result.sync.transforms[first] @ truth[first]
+        for name in group:
+            error = _angle((result.sync.transforms[name] @ truth[name]).T @ common)
+            allowed = 0.0 if name == first else pairwise[(name, first)]
+            assert error <= allowed + 1e-3, (name, error, allowed)
+    for (a, b), p in result.pairs.items():
+        # x_ref = T_a x_a = T_b R_ab x_a
+        disagreement = _angle(result.sync.transforms[a].T @ result.sync.transforms[b] @ p.rotation)
+        assert disagreement < 0.05, (a, b, disagreement)
+    assert result.sync.outliers == []
+
+
+def _near_copies(folder, vertices, faces):
+    return write_copies(folder, vertices, faces, 6, mirrored={2, 4}, noise={**dict.fromkeys(range(5), 1e-7), 5: 1e-4},
+                        seed=0)
+
+
+def _two_groups(folder, first, second):
+    truth = write_copies(folder, *first, 5, mirrored={1, 3}, noise=1e-7, seed=0, prefix="a")
+    truth.update(write_copies(folder, *second, 2, mirrored={1}, noise=1e-7, seed=1, prefix="b"))
+    return truth
+
+
+def _align_copies(tmp_path, truth, points=40):
+    align_collection(tmp_path / "in", tmp_path / "out", points=points, method="local", workers=1, quiet=True,
+                     reference=sorted(truth)[0])
+    return read_results(tmp_path / "out")
+
+
+def test_near_duplicate_copies_one_sampled_differently(tmp_path):
+    truth = _near_copies(tmp_path / "in", *blob(np.random.default_rng(3), wobble=0.1))
+    result = _align_copies(tmp_path, truth)
+    energies = sorted(p.energy for p in result.pairs.values())
+    assert energies[9] < 1e-10 < 1e-6 < energies[10]  # five copies sampled alike, one apart
+    _check_recovered(result, truth, [sorted(truth)])
+    assert {n for n, m in result.sync.mirrored.items() if m} == {"c02", "c04"}
+
+
+def test_real_molar_near_duplicate_copies(tmp_path, shared_data):
+    tooth = load_mesh(shared_data / "teeth15" / "meshes" / "001.off")
+    truth = _near_copies(tmp_path / "in", tooth.vertices, tooth.faces)
+    result = _align_copies(tmp_path, truth, points=50)
+    _check_recovered(result, truth, [sorted(truth)])
+
+
+def test_two_groups_of_copies(tmp_path):
+    shapes = [blob(np.random.default_rng(3), wobble=0.1), blob(np.random.default_rng(8), wobble=0.3)]
+    truth = _two_groups(tmp_path / "in", *shapes)
+    result = _align_copies(tmp_path, truth)
+    _check_recovered(result, truth, [[n for n in sorted(truth) if n[0] == g] for g in "ab"])
+
+
+def test_real_molars_two_groups_of_copies(tmp_path, shared_data):
+    teeth = [load_mesh(shared_data / "teeth15" / "meshes" / f"{i}.off") for i in ("001", "002")]
+    truth = _two_groups(tmp_path / "in", *[(t.vertices, t.faces) for t in teeth])
+    result = _align_copies(tmp_path, truth, points=50)
+    _check_recovered(result, truth, [[n for n in sorted(truth) if n[0] == g] for g in "ab"])

@@ -5,16 +5,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from collection_fixtures import random_orthogonal
+from scipy.spatial.transform import Rotation
 
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.sync import (
+    MIN_CONNECTIVITY,
+    OUTLIER_FLOOR_DEGREES,
+    SynchronisationWarning,
+    algebraic_connectivity,
     alignment_graph,
     consistency_residuals,
     edge_permutation,
+    edge_residuals,
     edge_rotation,
+    edge_weights,
     flag_outliers,
     minimum_spanning_tree,
+    outlier_threshold,
     project_orthogonal,
+    rotation_angle,
     synchronise,
 )
 from morphoalign.errors import MorphoalignError
@@ -132,20 +141,93 @@ def test_residuals_and_outliers_point_at_a_bad_specimen():
 
 
 def test_flag_outliers_robust_threshold_and_floor():
-    assert flag_outliers({"a": 0.1, "b": 0.11, "c": 0.09, "d": 0.1, "e": 0.9}) == ["e"]
-    # Far above the others in relative terms but under the absolute floor.
-    assert flag_outliers({"a": 0.001, "b": 0.0011, "c": 0.0009, "d": 0.001, "e": 0.01}) == []
-    assert flag_outliers({"a": 0.5, "b": 0.5, "c": 0.5}) == []
+    assert flag_outliers({"a": 3.0, "b": 3.3, "c": 2.7, "d": 3.0, "e": 40.0}) == ["e"]
+    # Far above the others in relative terms but under the absolute floor (degrees).
+    assert flag_outliers({"a": 0.01, "b": 0.011, "c": 0.009, "d": 0.01, "e": 5.0}) == []
+    assert flag_outliers({"a": 20.0, "b": 20.0, "c": 20.0}) == []
+    assert outlier_threshold({"a": 0.0, "b": 0.0, "c": 0.0}) == OUTLIER_FLOOR_DEGREES
 
 
-def test_consistency_residual_formula():
+def test_residuals_are_degrees_and_blame_the_misplaced_specimen():
     ids, world, _, pairs = synthetic_pairs(4, seed=4)
     graph = alignment_graph(ids, pairs)
     transforms = {i: world["x00"].T @ world[i] for i in ids}
-    transforms["x02"] = -transforms["x02"]  # off by -I: ||T - (-T)|| = 2 sqrt(3) on its 3 edges
+    turn = Rotation.from_rotvec([0.0, 0.0, np.radians(30.0)]).as_matrix()
+    transforms["x02"] = transforms["x02"] @ turn  # x02 placed 30 degrees off its three edges
+    per_edge = edge_residuals(graph, transforms)
+    for (a, b), angle in per_edge.items():
+        assert angle == pytest.approx(30.0 if "x02" in (a, b) else 0.0, abs=1e-9)
     residuals = consistency_residuals(graph, transforms)
-    assert residuals["x02"] == pytest.approx(2 * np.sqrt(3))
-    assert residuals["x00"] == pytest.approx(2 * np.sqrt(3) / 3)
+    # the median over each specimen's own edges: x02 disagrees with all of its edges,
+    # the others with one of three
+    assert residuals["x02"] == pytest.approx(30.0)
+    assert all(residuals[i] == pytest.approx(0.0, abs=1e-9) for i in ("x00", "x01", "x03"))
+    transforms["x02"] = -transforms["x02"]  # now mirrored against its edges: no rotation reaches it
+    assert consistency_residuals(graph, transforms)["x02"] == 180.0
+
+
+def test_rotation_angle_against_scipy():
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        r = Rotation.random(random_state=rng)
+        assert rotation_angle(r.as_matrix()) == pytest.approx(np.degrees(r.magnitude()), abs=1e-9)
+    assert rotation_angle(np.eye(3)) == 0.0
+    assert rotation_angle(np.diag([1.0, 1.0, -1.0])) == 180.0
+    tiny = Rotation.from_rotvec([1e-9, 0.0, 0.0]).as_matrix()
+    assert rotation_angle(tiny) == pytest.approx(np.degrees(1e-9), rel=1e-6)  # no arccos precision loss
+
+
+def test_weights_keep_every_tree_edge_in_play():
+    """Distances spread over twelve orders of magnitude: no weight vanishes, tree edges keep >= 1/2."""
+    ids, _, _, pairs = synthetic_pairs(6, seed=9)
+    for (a, b), p in pairs.items():
+        p.energy = 3e-5 if "x05" in (a, b) else 1e-12
+    graph = alignment_graph(ids, pairs)
+    weights = edge_weights(graph)
+    assert min(weights.values()) > 0
+    for u, v in minimum_spanning_tree(graph).edges:
+        assert weights.get((u, v), weights.get((v, u))) >= 0.5
+
+
+def _uneven(pairs, groups, inside=1e-12, between=3e-5):
+    for (a, b), p in pairs.items():
+        p.energy = inside if groups(a) == groups(b) else between
+    return pairs
+
+
+@pytest.mark.parametrize("odd", [{"x05"}, {"x05", "x06"}])
+def test_uneven_distances_lose_no_specimen(odd):
+    """Copies sampled alike (energies ~1e-12) beside one or two sampled apart (energies ~3e-5): the
+    Gaussian distance kernel gave the odd ones zero weight, and their frames were arbitrary."""
+    ids, world, _, pairs = synthetic_pairs(7, seed=10, mirrored={2, 5})
+    pairs = _uneven(pairs, lambda i: i in odd)
+    result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    assert max(_frame_errors(result.transforms, world, "x00").values()) < 1e-9
+    assert result.outliers == [] and result.warnings == []
+    assert max(result.edge_residuals.values()) < 1e-6
+
+
+def test_algebraic_connectivity():
+    nodes = ["a", "b", "c", "d"]
+    complete = [(u, v) for k, u in enumerate(nodes) for v in nodes[k + 1:]]
+    assert algebraic_connectivity(nodes, complete, np.ones(6)) == pytest.approx(4 / 3)
+    assert algebraic_connectivity(nodes, complete[:3], np.ones(3)) > 0  # a star is connected
+    assert algebraic_connectivity(nodes, [("a", "b"), ("c", "d")], np.ones(2)) == pytest.approx(0.0, abs=1e-12)
+    weak = [1.0, 1e-9, 1e-9, 1e-9, 1e-9, 1.0]  # {a, b} and {c, d} joined by tiny weights
+    assert algebraic_connectivity(nodes, complete, np.array(weak)) < 1e-8
+
+
+def test_weak_connectivity_warns_and_starts_from_the_tree():
+    ids, world, _, pairs = synthetic_pairs(8, seed=12, mirrored={3}, noise=0.01)
+    graph = alignment_graph(ids, pairs)
+    with pytest.warns(SynchronisationWarning, match="weakly connected"):
+        forced = synchronise(graph, "x00", "spectral", min_connectivity=2.0)  # above any graph's value
+    assert len(forced.warnings) == 1 and "minimum spanning tree" in forced.warnings[0]
+    normal = synchronise(graph, "x00", "spectral")
+    assert normal.warnings == [] and normal.connectivity >= MIN_CONNECTIVITY
+    # both end at the same refined optimum of the weighted agreement
+    for i in ids:
+        assert np.linalg.norm(forced.transforms[i] - normal.transforms[i]) < 1e-6
 
 
 def test_edge_direction_helpers():

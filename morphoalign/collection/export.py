@@ -53,7 +53,9 @@ TRANSFORM_CONVENTION = (
     "x_common = R @ (x - centroid) / scale maps original mesh coordinates x of a specimen into the "
     "common frame of the reference specimen at unit centroid size; R is orthogonal (determinant -1 "
     "means mirrored relative to the reference). aligned/*.ply and the landmark files hold "
-    "R @ (x - centroid), the common frame at original size."
+    "R @ (x - centroid), the common frame at original size. residual_degrees: median angle by which the "
+    "specimen's certified pairwise alignments disagree with these transforms; above "
+    "outlier_threshold_degrees the specimen is an outlier."
 )
 
 
@@ -167,7 +169,7 @@ def transforms_document(result: CollectionResult) -> dict:
             "mirrored": bool(sync.mirrored[i]),
             "centroid": np.asarray(result.centroids[i], dtype=float).tolist(),
             "scale": float(result.scales[i]),
-            "residual": float(sync.residuals[i]),
+            "residual_degrees": float(sync.residuals[i]),
             "outlier": i in sync.outliers,
             "mesh": result.mesh_paths[i],
         }
@@ -175,6 +177,8 @@ def transforms_document(result: CollectionResult) -> dict:
         "convention": TRANSFORM_CONVENTION,
         "reference": sync.reference,
         "sync": sync.method,
+        "outlier_threshold_degrees": float(sync.threshold),
+        "warnings": list(sync.warnings),
         "specimens": specimens,
     }
 

@@ -26,10 +26,21 @@ class SyncResult:
     mirrored : dict of str -> bool
         True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
     residuals : dict of str -> float
-        Mean over edges ``(i, j)`` of ``||R_i - R_j R_ij||_F`` with the
-        pairwise ``R_ij`` (taking ``i`` onto ``j``) and synchronised ``R_i``.
+        Degrees: the median over specimen ``i``'s certified edges (all its
+        edges when none is) of the edge residuals.
     outliers : list of str
-        Specimens whose residual is unusually large.
+        Specimens whose residual exceeds ``threshold``.
+    edge_residuals : dict of (str, str) -> float
+        Degrees, per pair ``(a, b)``, ``a < b``: the geodesic angle of
+        ``T_a^T T_b R_ab`` (the pairwise ``R_ab`` takes ``a`` onto ``b``),
+        180 when the pair and the frames disagree on mirroring.
+    threshold : float
+        Degrees: residuals above it make an outlier.
+    connectivity : float
+        Algebraic connectivity of the weighted graph of the spectral method
+        (NaN for ``"mst"``).
+    warnings : list of str
+        One line per problem found (weak connectivity, outliers).
     """
 
     method: str
@@ -38,6 +49,10 @@ class SyncResult:
     mirrored: dict[str, bool]
     residuals: dict[str, float]
     outliers: list[str] = field(default_factory=list)
+    edge_residuals: dict[tuple[str, str], float] = field(default_factory=dict)
+    threshold: float = float("nan")
+    connectivity: float = float("nan")
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass

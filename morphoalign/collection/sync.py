@@ -26,24 +26,65 @@ Two methods:
     ``3N x 3N`` block matrix ``H_ji = w_ij Q_ij`` (``H = Y Y^T`` for consistent
     data, with block ``j`` of ``Y`` equal to ``Q_j^T``), each ``3 x 3`` block
     projected onto SO(3) by SVD, then refined by block coordinate ascent
-    (each specimen in turn takes the sign and the rotation that best agree
-    with its weighted neighbours). Weights ``w_ij = exp(-d_ij^2 / median(d)^2)``
-    favour close pairs, whose alignments are the most reliable; a few
-    reweighted solves then discount edges that disagree with the rest.
+    (each specimen in turn takes the orthogonal matrix that best agrees with
+    its weighted neighbours). A few reweighted solves then discount edges that
+    disagree with the rest.
+
+Weights and connectivity
+------------------------
+The distance weights ``w_ij = 1 / (1 + (d_ij / s)^2)`` favour close pairs,
+whose alignments are the most reliable. The kernel is heavy-tailed and its
+scale ``s`` is at least the longest edge of the minimum spanning tree (the
+distance at which the collection first becomes connected), so every tree edge
+keeps a weight of at least 1/2 and no specimen can lose all its weight, however
+unevenly the distances are spread (near-duplicate copies beside one odd
+copy; two well-separated taxa). For consistent data the spectral gap of the
+normalised block matrix is the algebraic connectivity ``lambda_2`` of the
+weighted graph (the second-smallest eigenvalue of its normalised Laplacian
+``I - D^-1/2 W D^-1/2``), which bounds how well the eigenvectors pin the
+relative frames of weakly linked parts down. Below
+:data:`MIN_CONNECTIVITY` the eigenvector start is not trusted: a warning is
+recorded and the refinement starts from the composition along the minimum
+spanning tree instead.
+
+Residuals
+---------
+Each edge's disagreement with the frames is the geodesic angle, in degrees,
+of ``T_i^T T_j R_ij`` (180 when it is a reflection: no rotation reaches it).
+A specimen's residual is the (lower) median over its certified edges (all its
+edges when none is certified), so a specimen placed against most of its own
+edges is blamed, not the neighbours whose other edges agree; it is flagged as an
+outlier above ``max(median + 3 MAD, OUTLIER_FLOOR_DEGREES)`` over the
+collection.
 """
 
 from __future__ import annotations
 
+import warnings
+from dataclasses import dataclass
 from typing import Iterable, Mapping
 
 import networkx as nx
 import numpy as np
 
 from morphoalign.collection.result import SyncResult
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, MorphoalignWarning
 from morphoalign.registration.result import PairAlignment
 
 SYNC_METHODS = ("spectral", "mst")
+
+#: Algebraic connectivity of the weighted graph below which the eigenvector
+#: start is not trusted (the spectral gap of consistent data is this value;
+#: a complete graph of equal weights has ``N / (N - 1)``).
+MIN_CONNECTIVITY = 0.05
+
+#: Smallest median disagreement, in degrees, that can make a specimen an
+#: outlier: sampling alone moves pairwise optima by a few degrees.
+OUTLIER_FLOOR_DEGREES = 10.0
+
+
+class SynchronisationWarning(MorphoalignWarning):
+    """The frames may be unreliable: a weakly connected graph, or specimens placed against their edges."""
 
 
 def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], PairAlignment]) -> nx.Graph:
@@ -51,8 +92,8 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
 
     Edge attributes: ``source`` (the specimen the stored alignment starts
     from), ``rotation`` (3x3, taking ``source`` onto the other end),
-    ``permutation`` (same direction), ``energy`` and ``distance`` (``sqrt``
-    of the energy). Nodes and edges are inserted in sorted order so that
+    ``permutation`` (same direction), ``energy``, ``distance`` (``sqrt``
+    of the energy) and ``certified``. Nodes and edges are inserted in sorted order so that
     tree algorithms break ties the same way every time.
     """
     graph = nx.Graph()
@@ -68,6 +109,7 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
             permutation=np.asarray(alignment.permutation, dtype=np.int64),
             energy=energy,
             distance=float(np.sqrt(energy)),
+            certified=bool(alignment.certified),
         )
     return graph
 
@@ -154,38 +196,65 @@ def synchronise_mst(graph: nx.Graph, reference: str) -> dict[str, np.ndarray]:
 
 
 def edge_weights(graph: nx.Graph) -> dict[tuple[str, str], float]:
-    """``w_ij = exp(-d_ij^2 / median(d)^2)`` for every edge (1 when all distances are 0)."""
+    """``w_ij = 1 / (1 + (d_ij / s)^2)`` for every edge, keyed as ``graph.edges`` lists them.
+
+    ``s`` is the larger of the median distance and the longest edge of the
+    minimum spanning tree, so that every tree edge has ``w >= 1/2``: the
+    weighted graph stays connected whatever the spread of distances. All
+    weights are 1 when every distance is 0. Cost ``O(E log E)``.
+    """
     distances = np.array([d for _, _, d in graph.edges(data="distance")], dtype=float)
     scale = float(np.median(distances)) if distances.size else 0.0
+    if graph.number_of_edges() and nx.is_connected(graph):
+        tree = minimum_spanning_tree(graph)
+        scale = max(scale, max((d for _, _, d in tree.edges(data="distance")), default=0.0))
     weights = {}
     for i, j, d in graph.edges(data="distance"):
-        weights[(i, j)] = float(np.exp(-((d / scale) ** 2))) if scale > 0 else 1.0
+        weights[(i, j)] = 1.0 / (1.0 + (d / scale) ** 2) if scale > 0 else 1.0
     return weights
 
 
-def _spectral_frames(
-    nodes: list[str], edges: list[tuple[str, str, np.ndarray]], weights: np.ndarray
-) -> dict[str, np.ndarray]:
-    """One spectral solve: ``T_i = s_i Q_i`` in an arbitrary common gauge.
+def algebraic_connectivity(nodes: list[str], edges: list[tuple[str, str]], weights: np.ndarray) -> float:
+    """Second-smallest eigenvalue of the normalised Laplacian ``I - D^-1/2 W D^-1/2``.
 
-    ``edges`` holds ``(i, j, R_ij)``, ``weights`` one non-negative weight per edge.
+    ``lambda_2`` lies in ``[0, N / (N - 1)]``: 0 exactly when the weighted
+    graph falls apart, ``N / (N - 1)`` for a complete graph of equal weights.
+    It is the spectral gap of the synchronisation matrices for consistent
+    data. Cost ``O(N^3)``.
     """
-    index = {v: k for k, v in enumerate(nodes)}
     n = len(nodes)
+    if n < 2:
+        return 1.0
+    index = {v: k for k, v in enumerate(nodes)}
+    w = np.zeros((n, n))
+    for (i, j), weight in zip(edges, weights):
+        w[index[i], index[j]] = w[index[j], index[i]] = weight
+    degree = w.sum(axis=1)
+    if np.any(degree <= 0):
+        return 0.0
+    inv_sqrt = 1.0 / np.sqrt(degree)
+    laplacian = np.eye(n) - w * inv_sqrt[:, None] * inv_sqrt[None, :]
+    return float(np.linalg.eigvalsh(laplacian)[1])
+
+
+def _spectral_frames(index: np.ndarray, rotations: np.ndarray, weights: np.ndarray, n: int) -> np.ndarray:
+    """One spectral solve: ``T_i = s_i Q_i`` in an arbitrary common gauge, shape (N, 3, 3).
+
+    ``index`` (E, 2) holds each edge's ends ``(i, j)`` as node positions,
+    ``rotations`` (E, 3, 3) its ``R_ij`` and ``weights`` (E,) a positive weight.
+    """
+    a, b = index[:, 0], index[:, 1]
+    s_ij = np.where(np.linalg.det(rotations) > 0, 1.0, -1.0)
+    # Sign synchronisation: s_i s_j ~ det(R_ij).
     signs_matrix = np.zeros((n, n))
-    blocks = np.zeros((3 * n, 3 * n))
-    degree = np.zeros(n)
-    for (i, j, r_ij), w in zip(edges, weights):
-        s_ij = 1.0 if np.linalg.det(r_ij) > 0 else -1.0
-        a, b = index[i], index[j]
-        # Sign synchronisation: s_i s_j ~ det(R_ij).
-        signs_matrix[a, b] = signs_matrix[b, a] = w * s_ij
-        q_ij = s_ij * r_ij  # in SO(3)
-        # H_ji = Q_j^T Q_i = Q_ij, H_ij = Q_ij^T.
-        blocks[3 * b : 3 * b + 3, 3 * a : 3 * a + 3] = w * q_ij
-        blocks[3 * a : 3 * a + 3, 3 * b : 3 * b + 3] = w * q_ij.T
-        degree[a] += w
-        degree[b] += w
+    signs_matrix[a, b] = signs_matrix[b, a] = weights * s_ij
+    degree = np.bincount(a, weights, n) + np.bincount(b, weights, n)
+    # H_ji = Q_j^T Q_i = Q_ij with Q_ij = det(R_ij) R_ij in SO(3), H_ij = Q_ij^T.
+    q = (weights * s_ij)[:, None, None] * rotations
+    blocks = np.zeros((n, 3, n, 3))
+    blocks[b, :, a, :] = q
+    blocks[a, :, b, :] = q.transpose(0, 2, 1)
+    blocks = blocks.reshape(3 * n, 3 * n)
     # Symmetric normalisation keeps well and poorly connected specimens on
     # one scale; it rescales eigenvector blocks by positive factors, which
     # neither the signs nor the polar projection see.
@@ -197,116 +266,228 @@ def _spectral_frames(
     scale3 = np.repeat(inv_sqrt, 3)
     blocks = blocks * scale3[:, None] * scale3[None, :]
     _, vectors = np.linalg.eigh(blocks)
-    top = vectors[:, -3:].copy()
+    top = vectors[:, -3:].reshape(n, 3, 3).copy()
     # The eigenvectors recover Y up to one orthogonal O; if det O = -1 every
     # block is improper, so flip one column to make them proper together.
-    dets = np.array([np.linalg.det(top[3 * k : 3 * k + 3]) for k in range(n)])
-    if np.sum(dets) < 0:
-        top[:, 0] *= -1
-    frames = [signs[k] * project_orthogonal(top[3 * k : 3 * k + 3], proper=True).T for k in range(n)]
-    return dict(zip(nodes, _refine_frames(n, [(index[i], index[j], r, w) for (i, j, r), w in
-                                                 zip(edges, weights)], frames)))
+    if np.sum(np.linalg.det(top)) < 0:
+        top[:, :, 0] *= -1
+    proper = np.stack([project_orthogonal(block, proper=True).T for block in top])
+    return signs[:, None, None] * proper
 
 
-def _refine_frames(n: int, edges: list, frames: list[np.ndarray], *, sweeps: int = 50) -> list[np.ndarray]:
-    """Block coordinate ascent on ``sum_ij w_ij <T_i, T_j R_ij>`` from a spectral start.
+def _refine_frames(
+    index: np.ndarray, rotations: np.ndarray, weights: np.ndarray, frames: np.ndarray, *, sweeps: int = 50
+) -> np.ndarray:
+    """Block coordinate ascent on ``sum_ij w_ij <T_i, T_j R_ij>`` from a start ``frames`` (N, 3, 3).
 
     The leading eigenvectors localise on the most tightly knit group when a
     collection holds several weakly linked groups (species), and then the
     other groups' signs and rotations are noise. Sweeping over specimens and
     giving each the orthogonal matrix nearest to ``M_i = sum_j w_ij T_j R_ij``
-    (the sign first, ``s_i = sign`` of the agreement of ``+Q`` vs ``-Q``)
-    never lowers the objective, so each specimen ends up agreeing with its
-    closest neighbours. Deterministic: fixed sweep order, at most ``sweeps``.
+    (its polar factor, the maximiser of ``<T, M_i>`` over all of O(3), so the
+    sign comes with it) never lowers the objective, so each specimen ends up
+    agreeing with its closest neighbours. Only the ratios of a specimen's own
+    weights matter to its update, so a specimen whose every edge is weak is
+    placed as well as one whose edges are strong. Deterministic: fixed sweep
+    order, at most ``sweeps``. Cost ``O(E)`` per sweep.
     """
-    neighbours: list[list[tuple[int, np.ndarray, float]]] = [[] for _ in range(n)]
-    for a, b, r_ab, w in edges:
-        neighbours[a].append((b, r_ab, w))  # T_a ~ T_b R_ab
-        neighbours[b].append((a, r_ab.T, w))  # T_b ~ T_a R_ab^T
-    frames = [f.copy() for f in frames]
+    frames = np.array(frames, dtype=float, copy=True)
+    n = len(frames)
+    # Both directions of every edge: T_a ~ T_b R_ab and T_b ~ T_a R_ab^T.
+    own = np.concatenate([index[:, 0], index[:, 1]])
+    other = np.concatenate([index[:, 1], index[:, 0]])
+    oriented = np.concatenate([rotations, rotations.transpose(0, 2, 1)])
+    both = np.concatenate([weights, weights])
+    order = np.argsort(own, kind="stable")
+    starts = np.searchsorted(own[order], np.arange(n + 1))
+    packed = []
+    for a in range(n):
+        rows = order[starts[a] : starts[a + 1]]
+        w = both[rows]
+        packed.append((other[rows], oriented[rows], w / w.max() if len(w) else w))
     for _ in range(sweeps):
         changed = 0.0
-        for a in range(n):
-            if not neighbours[a]:
+        for a, (others, rs, w) in enumerate(packed):
+            if not len(others):
                 continue
-            m = sum(w * frames[b] @ r for b, r, w in neighbours[a])
-            # best of the two components of O(3): argmax <T, M> over det = +-1
-            plus = project_orthogonal(m, proper=True)
-            minus = project_orthogonal(m, proper=False)
-            best = plus if np.sum(plus * m) >= np.sum(minus * m) else minus
-            changed = max(changed, float(np.linalg.norm(best - frames[a])))
+            m = np.einsum("k,kab,kbc->ac", w, frames[others], rs)
+            u, _, vt = np.linalg.svd(m)
+            best = u @ vt
+            changed = max(changed, float(np.abs(best - frames[a]).max()))
             frames[a] = best
         if changed < 1e-12:
             break
     return frames
 
 
-def synchronise_spectral(graph: nx.Graph, reference: str, *, reweightings: int = 4) -> dict[str, np.ndarray]:
+def _disagreements(frames: np.ndarray, index: np.ndarray, rotations: np.ndarray) -> np.ndarray:
+    """Degrees, per edge: :func:`rotation_angle` of ``T_i^T T_j R_ij``, shape (E,)."""
+    m = np.einsum("kba,kbc,kcd->kad", frames[index[:, 0]], frames[index[:, 1]], rotations)
+    half = np.linalg.norm(m - np.eye(3), axis=(1, 2)) / (2.0 * np.sqrt(2.0))
+    angles = np.degrees(2.0 * np.arcsin(np.minimum(half, 1.0)))
+    return np.where(np.linalg.det(m) < 0, 180.0, angles)
+
+
+@dataclass
+class _Solution:
+    frames: dict[str, np.ndarray]
+    connectivity: float
+    warnings: list[str]
+
+
+def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, min_connectivity: float) -> _Solution:
+    nodes = sorted(graph.nodes)
+    position = {v: k for k, v in enumerate(nodes)}
+    distance_weights = edge_weights(graph)
+    pairs = list(distance_weights)
+    index = np.array([(position[i], position[j]) for i, j in pairs], dtype=np.int64).reshape(-1, 2)
+    rotations = np.array([edge_rotation(graph, i, j) for i, j in pairs]).reshape(-1, 3, 3)
+    base = np.array([distance_weights[p] for p in pairs])
+    messages: list[str] = []
+    connectivity = algebraic_connectivity(nodes, pairs, base)
+    weights = base
+    if connectivity >= min_connectivity:
+        frames = _spectral_frames(index, rotations, weights, len(nodes))
+    else:
+        messages.append(
+            f"the distance-weighted alignment graph is weakly connected (algebraic connectivity "
+            f"{connectivity:.2g} < {min_connectivity:g}): frames start from the minimum spanning tree"
+        )
+        tree = synchronise_mst(graph, reference)
+        frames = np.stack([tree[v] for v in nodes])
+    frames = _refine_frames(index, rotations, weights, frames)
+    for _ in range(reweightings):
+        r = np.radians(_disagreements(frames, index, rotations))
+        # Edges that agree to within a degree are never played off against each other.
+        sigma = max(2.0 * float(np.median(r)), np.radians(1.0))
+        weights = base / (1.0 + (r / sigma) ** 2)
+        # A reweighted graph that falls apart keeps the frames it has: the
+        # refinement below needs no connectivity to improve them.
+        if algebraic_connectivity(nodes, pairs, weights) >= min_connectivity:
+            frames = _spectral_frames(index, rotations, weights, len(nodes))
+        frames = _refine_frames(index, rotations, weights, frames)
+    return _Solution(frames=dict(zip(nodes, frames)), connectivity=connectivity, warnings=messages)
+
+
+def synchronise_spectral(
+    graph: nx.Graph, reference: str, *, reweightings: int = 4, min_connectivity: float | None = None
+) -> dict[str, np.ndarray]:
     """O(3) synchronisation of all edges at once (sign, then SO(3), by eigenvectors).
 
     The first solve uses the distance weights of :func:`edge_weights`.
     Each of ``reweightings`` further solves multiplies them by a Cauchy
-    factor ``1 / (1 + (r_ij / sigma)^2)`` of the edge's residual
-    ``r_ij = ||T_i - T_j R_ij||_F`` under the previous solution, with
-    ``sigma = 2 median(r)``: a wrong pairwise alignment (a local minimum, a
-    flipped symmetric shape) then stops pulling on its two specimens even
-    when it is a close pair, as long as most edges agree.
+    factor ``1 / (1 + (r_ij / sigma)^2)`` of the edge's disagreement
+    ``r_ij`` (the angle of ``T_i^T T_j R_ij``) under the previous solution,
+    with ``sigma = max(2 median(r), 1 degree)``: a wrong pairwise alignment
+    (a local minimum, a flipped symmetric shape) then stops pulling on its two
+    specimens even when it is a close pair, as long as most edges agree.
+    Each solve is refined by block coordinate ascent (see the module notes
+    on weights and connectivity, and ``min_connectivity``, default
+    :data:`MIN_CONNECTIVITY`).
 
     Returns ``T_i`` into ``reference``'s frame. Cost per solve: one ``N x N``
     and one ``3N x 3N`` symmetric eigendecomposition, ``O(N^3)``.
     """
+    return _gauge(_spectral(graph, reference, reweightings, min_connectivity).frames, reference)
+
+
+def _spectral(graph: nx.Graph, reference: str, reweightings: int, min_connectivity: float | None) -> _Solution:
     _check_reference(graph, reference)
     if not nx.is_connected(graph):
         raise MorphoalignError("the alignment graph is not connected; some pairs are missing")
-    nodes = sorted(graph.nodes)
-    distance_weights = edge_weights(graph)
-    edges = [(i, j, edge_rotation(graph, i, j)) for i, j in distance_weights]
-    base = np.array([distance_weights[(i, j)] for i, j, _ in edges])
-    frames = _spectral_frames(nodes, edges, base)
-    for _ in range(reweightings):
-        r = np.array([np.linalg.norm(frames[i] - frames[j] @ r_ij) for i, j, r_ij in edges])
-        sigma = max(2.0 * float(np.median(r)), 1e-9)
-        frames = _spectral_frames(nodes, edges, base / (1.0 + (r / sigma) ** 2))
+    threshold = MIN_CONNECTIVITY if min_connectivity is None else float(min_connectivity)
+    return _spectral_solution(graph, reference, reweightings=reweightings, min_connectivity=threshold)
+
+
+def _gauge(frames: Mapping[str, np.ndarray], reference: str) -> dict[str, np.ndarray]:
     # Gauge T_ref = I: T_i <- T_ref^T T_i. The reference is set to I exactly
     # (ref.T @ ref is I only to rounding) so that its exported transform is the identity.
     ref = frames[reference]
-    transforms = {v: ref.T @ frames[v] for v in nodes}
+    transforms = {v: ref.T @ frames[v] for v in sorted(frames)}
     transforms[reference] = np.eye(3)
     return transforms
 
 
+def rotation_angle(matrix: np.ndarray) -> float:
+    """Geodesic angle in degrees of an orthogonal 3x3 ``matrix`` from the identity.
+
+    For a rotation by ``theta``, ``||M - I||_F = 2 sqrt(2) sin(theta / 2)``,
+    so ``theta = 2 arcsin(||M - I||_F / (2 sqrt 2))``, in ``[0, 180]``: unlike
+    ``arccos((tr M - 1) / 2)`` it keeps full precision near 0. 180 for a
+    reflection (``det M < 0``), which no rotation reaches.
+    """
+    m = np.asarray(matrix, dtype=float)
+    if np.linalg.det(m) < 0:
+        return 180.0
+    half = np.linalg.norm(m - np.eye(3)) / (2.0 * np.sqrt(2.0))
+    return float(np.degrees(2.0 * np.arcsin(min(1.0, half))))
+
+
+def edge_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dict[tuple[str, str], float]:
+    """Disagreement in degrees of every edge with the frames: the angle of ``T_i^T T_j R_ij``.
+
+    Keyed ``(i, j)`` with ``i < j``, sorted; 0 when ``T_i = T_j R_ij``
+    exactly, 180 when the edge and the frames disagree on mirroring.
+    """
+    nodes = sorted(graph.nodes)
+    position = {v: k for k, v in enumerate(nodes)}
+    pairs = sorted((min(i, j), max(i, j)) for i, j in graph.edges)
+    index = np.array([(position[a], position[b]) for a, b in pairs], dtype=np.int64).reshape(-1, 2)
+    rotations = np.array([edge_rotation(graph, a, b) for a, b in pairs]).reshape(-1, 3, 3)
+    frames = np.array([transforms[v] for v in nodes], dtype=float).reshape(-1, 3, 3)
+    return dict(zip(pairs, (float(x) for x in _disagreements(frames, index, rotations))))
+
+
 def consistency_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Mean over each specimen's edges of ``||T_i - T_j R_ij||_F`` (in [0, 2 sqrt(3)])."""
-    totals = {v: 0.0 for v in graph.nodes}
-    counts = {v: 0 for v in graph.nodes}
-    for i, j in graph.edges:
-        r = float(np.linalg.norm(transforms[i] - transforms[j] @ edge_rotation(graph, i, j)))
-        totals[i] += r
-        totals[j] += r
-        counts[i] += 1
-        counts[j] += 1
-    return {v: totals[v] / counts[v] if counts[v] else 0.0 for v in sorted(graph.nodes)}
+    """Each specimen's residual in degrees: the (lower) median disagreement of its certified edges.
+
+    All of a specimen's edges count when none of them is certified. The
+    median blames the specimen that is placed against most of its own edges,
+    not its neighbours, whose other edges agree with them; of an even number
+    of edges the lower of the two middle values is taken.
+    """
+    return _specimen_residuals(graph, edge_residuals(graph, transforms))
 
 
-def flag_outliers(residuals: Mapping[str, float], *, mads: float = 3.0, floor: float = 0.25) -> list[str]:
-    """Specimens whose residual exceeds ``median + mads * MAD`` and ``floor``.
+def _specimen_residuals(graph: nx.Graph, residuals: Mapping[tuple[str, str], float]) -> dict[str, float]:
+    out = {}
+    for v in sorted(graph.nodes):
+        own = [(residuals[(min(v, u), max(v, u))], bool(graph.edges[v, u].get("certified", True)))
+               for u in graph.neighbors(v)]
+        certified = [r for r, ok in own if ok]
+        chosen = np.sort(certified or [r for r, _ in own])
+        # The lower median: a specimen scores high only when most of its own
+        # edges, not just half of them, disagree with its frame.
+        out[v] = float(chosen[(len(chosen) - 1) // 2]) if len(chosen) else 0.0
+    return out
+
+
+def outlier_threshold(residuals: Mapping[str, float], *, mads: float = 3.0, floor: float | None = None) -> float:
+    """``max(median + mads * MAD, floor)`` over the residuals, in degrees.
 
     ``MAD`` is the median absolute deviation scaled by 1.4826 (the normal
-    standard deviation). The absolute ``floor`` (Frobenius units; 0.25 is
-    about a 10 degree disagreement) keeps a tightly consistent collection
-    from having outliers at the level of rounding noise.
+    standard deviation). The absolute ``floor`` (default
+    :data:`OUTLIER_FLOOR_DEGREES`) keeps a tightly consistent collection from
+    having outliers at the level of rounding noise.
     """
-    ids = sorted(residuals)
-    values = np.array([residuals[i] for i in ids], dtype=float)
+    values = np.array(list(residuals.values()), dtype=float)
+    floor = OUTLIER_FLOOR_DEGREES if floor is None else float(floor)
     if values.size == 0:
-        return []
+        return floor
     median = float(np.median(values))
     mad = 1.4826 * float(np.median(np.abs(values - median)))
-    threshold = max(median + mads * mad, floor)
-    return [i for i, v in zip(ids, values) if v > threshold]
+    return max(median + mads * mad, floor)
 
 
-def synchronise(graph: nx.Graph, reference: str, method: str = "spectral") -> SyncResult:
+def flag_outliers(residuals: Mapping[str, float], *, mads: float = 3.0, floor: float | None = None) -> list[str]:
+    """Specimens whose residual exceeds :func:`outlier_threshold`, sorted."""
+    threshold = outlier_threshold(residuals, mads=mads, floor=floor)
+    return [i for i in sorted(residuals) if residuals[i] > threshold]
+
+
+def synchronise(
+    graph: nx.Graph, reference: str, method: str = "spectral", *, min_connectivity: float | None = None
+) -> SyncResult:
     """Synchronise the graph into ``reference``'s frame and report per specimen.
 
     Parameters
@@ -316,28 +497,59 @@ def synchronise(graph: nx.Graph, reference: str, method: str = "spectral") -> Sy
     reference : str
         The specimen whose frame everything is expressed in.
     method : {"spectral", "mst"}
+    min_connectivity : float, optional
+        Algebraic connectivity of the weighted graph below which the spectral
+        start is replaced by the tree composition (default
+        :data:`MIN_CONNECTIVITY`).
 
     Returns
     -------
     SyncResult
         Transforms ``T_i`` (3x3 orthogonal, ``x_ref = T_i x_i``), whether each
-        is mirrored (``det T_i < 0``), consistency residuals and outliers.
+        is mirrored (``det T_i < 0``), residuals in degrees (per edge and per
+        specimen), the outlier threshold and outliers, the algebraic
+        connectivity and any warning.
+
+    Warns
+    -----
+    SynchronisationWarning
+        When the weighted graph is weakly connected (the frames then start
+        from the minimum spanning tree) or a specimen is an outlier; the same
+        lines are in ``SyncResult.warnings``.
     """
+    connectivity = float("nan")
+    messages: list[str] = []
     if method == "spectral":
-        transforms = synchronise_spectral(graph, reference)
+        solution = _spectral(graph, reference, 4, min_connectivity)
+        transforms = _gauge(solution.frames, reference)
+        connectivity, messages = solution.connectivity, list(solution.warnings)
     elif method == "mst":
         transforms = synchronise_mst(graph, reference)
     else:
         raise MorphoalignError(f"--sync must be one of {', '.join(SYNC_METHODS)}, not {method!r}")
     transforms = {v: transforms[v] for v in sorted(transforms)}
-    residuals = consistency_residuals(graph, transforms)
+    per_edge = edge_residuals(graph, transforms)
+    residuals = _specimen_residuals(graph, per_edge)
+    threshold = outlier_threshold(residuals)
+    outliers = flag_outliers(residuals)
+    if outliers:
+        messages.append(
+            "placed against their own pairwise alignments (median disagreement above "
+            f"{threshold:.3g} degrees): " + ", ".join(f"{i} ({residuals[i]:.3g} degrees)" for i in outliers)
+        )
+    for message in messages:
+        warnings.warn(f"synchronisation: {message}", SynchronisationWarning, stacklevel=2)
     return SyncResult(
         method=method,
         reference=reference,
         transforms=transforms,
         mirrored={v: bool(np.linalg.det(t) < 0) for v, t in transforms.items()},
         residuals=residuals,
-        outliers=flag_outliers(residuals),
+        outliers=outliers,
+        edge_residuals=per_edge,
+        threshold=threshold,
+        connectivity=connectivity,
+        warnings=messages,
     )
 
 

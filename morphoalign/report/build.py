@@ -461,7 +461,7 @@ def build_report(
     specimen_rows = [[s, s == reference, mirrored[k], float(residuals.get(s, float("nan"))),
                       s in result.sync.outliers, float(result.scales[s]), str(result.mesh_paths.get(s, ""))]
                      for k, s in enumerate(ids)]
-    specimen_header = ["specimen", "reference", "mirrored", "sync_residual", "outlier", "centroid_size", "mesh"]
+    specimen_header = ["specimen", "reference", "mirrored", "sync_residual_degrees", "outlier", "centroid_size", "mesh"]
     tables = [report_dir / "pairs.csv", report_dir / "specimens.csv"]
     _write_csv(tables[0], pair_header, pair_rows)
     _write_csv(tables[1], specimen_header, specimen_rows)
@@ -477,10 +477,12 @@ def build_report(
         Table("Pairs by gap", gap_columns, [pair_rows[r][:12] for r in shown],
               [not pair_rows[r][7] for r in shown],
               f"Largest gaps first ({len(shown)} of {len(pair_rows)} pairs; all in pairs.csv)."),
-        Table("Specimens", ["specimen", "reference", "mirrored", "sync residual", "outlier", "centroid size"],
+        Table("Specimens", ["specimen", "reference", "mirrored", "sync residual (degrees)", "outlier", "centroid size"],
               [row[:6] for row in specimen_rows], [row[2] or row[4] for row in specimen_rows],
-              "Synchronisation residual: mean over a specimen's edges of ||R_i - R_j R_ij||_F. Mirrored: "
-              "the specimen's transform to the common frame is a reflection."),
+              "Synchronisation residual (degrees): median, over a specimen's certified pairs, of the angle by "
+              "which the pair's alignment disagrees with the synchronised frames (the angle of T_i^T T_j R_ij); "
+              f"above {result.sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the specimen's "
+              "transform to the common frame is a reflection."),
     ]
     seconds = [result.pairs[k].seconds for k in keys]
     evaluations = [result.pairs[k].evaluations for k in keys]
@@ -496,7 +498,9 @@ def build_report(
         ("mirrored specimens", ", ".join(s for s, m in zip(ids, mirrored) if m) or "none"),
         ("synchronisation outliers", ", ".join(result.sync.outliers) or "none"),
         ("largest synchronisation residual",
-         f"{max(residuals.values()):.3g}" if residuals else "-"),
+         f"{max(residuals.values()):.3g} degrees (outliers above {result.sync.threshold:.3g} degrees)"
+         if residuals else "-"),
+        ("synchronisation warnings", "; ".join(result.sync.warnings) or "none"),
         ("pair solving time (sum over pairs)", f"{sum(seconds):.2f} s"),
         ("pair solving time (mean / max per pair)",
          f"{np.mean(seconds):.3f} s / {max(seconds):.3f} s" if seconds else "-"),
