@@ -29,11 +29,11 @@ sys.path.insert(0, str(Path(__file__).parent))
 from machine import describe  # noqa: E402
 
 from morphoalign.collection.result import CollectionResult, SyncResult  # noqa: E402
+from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
 from morphoalign.io import load_mesh  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
 from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
-from morphoalign.report.geometry import spanning_tree_edges  # noqa: E402
 from morphoalign.sampling import sample_specimen  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "report.txt"
@@ -73,7 +73,7 @@ def collection(files: list[Path], k: int = 200) -> CollectionResult:
             history = [(int(e), energy * (1 + 0.3 * 0.5**d), energy * (1 - 0.5**d)) for d, e in enumerate(evals)]
             pairs[(ids[a], ids[b])] = PairAlignment(
                 rotation=np.eye(3), translation=np.zeros(3), permutation=np.arange(k), energy=energy,
-                lower_bound=history[-1][2], gap=energy - history[-1][2], certified=True, reflection=False,
+                lower_bound=history[-1][2], gap=energy - history[-1][2], certified=True, is_reflection=False,
                 evaluations=int(evals[-1]), evaluations_per_depth=per_depth, seconds=0.3, method="qbnb",
                 bound="tight", history=history,
             )
@@ -86,7 +86,8 @@ def collection(files: list[Path], k: int = 200) -> CollectionResult:
         distances=distances,
         sync=SyncResult(method="spectral", reference=ids[0], transforms=transforms,
                         mirrored={s: False for s in ids}, residuals={s: 0.01 for s in ids}),
-        landmarks=clouds, mst_edges=[(ids[i], ids[j]) for i, j in spanning_tree_edges(distances)],
+        landmarks=clouds,
+        mst_edges=sorted(tuple(sorted(e)) for e in minimum_spanning_tree(alignment_graph(ids, pairs)).edges),
     )
 
 

@@ -1,18 +1,69 @@
-"""Command-line interface: thin Click wrappers over the library functions."""
+"""Command-line interface: thin Click wrappers over the library functions.
+
+Options that several commands share are declared once, below, as decorators
+(``@points_option``, ``@sampling_option`` ...); their choice lists are the
+library's own constants, so a new method, bound, sampling mode or export
+format appears here without an edit. Library errors name parameters
+(``points``); :data:`FLAGS` turns them into the flags a user typed.
+"""
 
 from __future__ import annotations
 
+import re
 import warnings
+from typing import Any
 
 import click
 
 from morphoalign import __version__
-from morphoalign.errors import MorphoalignError, MorphoalignWarning
+from morphoalign.collection.export import FORMATS
+from morphoalign.collection.sync import SYNC_METHODS
+from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError, StoredResultsMismatch
+from morphoalign.registration.bounds import BOUND_NAMES
+from morphoalign.registration.pair import METHODS
+from morphoalign.sampling import SAMPLING_MODES
+
+#: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
+FLAGS = {"formats": "--format", "reflection": "--no-reflection", "mode": "--sampling", "directory": "DIR",
+         "time_limit": "--time-limit"}
+
+
+def flag(parameter: str) -> str:
+    """The command-line flag of a library parameter (``time_limit`` -> ``--time-limit``)."""
+    return FLAGS.get(parameter, "--" + parameter.replace("_", "-"))
+
+
+def flag_value(parameter: str, value: Any) -> str:
+    """A stored parameter value as the user would have typed it (``--no-reflection``, ``no --time-limit``)."""
+    if parameter == "reflection":
+        return "reflections allowed" if value else "--no-reflection"
+    if value is None:
+        return f"no {flag(parameter)}"
+    return f"{flag(parameter)} {value}"
+
+
+class UsageProblem(click.ClickException):
+    """A bad option value found by the library: one line, exit code 2 (as Click's own usage errors)."""
+
+    exit_code = 2
+
+
+def cli_message(exc: MorphoalignError) -> str:
+    """The message of a library error, speaking of flags instead of parameters."""
+    if isinstance(exc, ParameterError):
+        return exc.render(flag(exc.parameter))
+    if isinstance(exc, StoredResultsMismatch):
+        reason = exc.reason
+        if exc.parameter is not None:
+            reason = (f"existing results were computed with {flag_value(exc.parameter, exc.stored)}, "
+                      f"not {flag_value(exc.parameter, exc.requested)}")
+        return f"{exc.out}: {reason}; use a new --out folder or --overwrite"
+    return str(exc)
 
 
 class _Group(click.Group):
-    """A Click group that turns user errors into one-line messages (exit code 1) and prints the
-    library's warnings (:class:`MorphoalignWarning`) once each, as ``warning:`` lines."""
+    """A Click group that turns user errors into one-line messages (exit code 1, 2 for a bad option value)
+    and prints the library's warnings (:class:`MorphoalignWarning`) once each, as ``warning:`` lines."""
 
     def invoke(self, ctx: click.Context):
         seen: list[str] = []
@@ -38,13 +89,82 @@ class _Group(click.Group):
         try:
             return super().invoke(ctx)
         except MorphoalignError as exc:
-            raise click.ClickException(str(exc)) from None
+            if isinstance(exc, ParameterError) and exc.usage:
+                raise UsageProblem(cli_message(exc)) from None
+            raise click.ClickException(cli_message(exc)) from None
         except OSError as exc:
             # A folder that cannot be created or written (read-only, a file in
             # the way, full disk) is the user's to fix: name the path, no traceback.
             if exc.filename is None:
                 raise click.ClickException(str(exc)) from None
             raise click.ClickException(f"{exc.filename}: {exc.strerror or exc}") from None
+
+
+class SizeType(click.ParamType):
+    """``WxH`` in inches (``8x6``, ``7.5x5``) -> ``(W, H)``."""
+
+    name = "WxH"
+
+    def convert(self, value, param, ctx):
+        if isinstance(value, tuple):
+            return value
+        match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*[xX\u00d7]\s*(\d+(?:\.\d*)?)\s*", str(value))
+        if not match:
+            self.fail(f"expected WIDTHxHEIGHT in inches such as 8x6, got {value!r}", param, ctx)
+        return float(match.group(1)), float(match.group(2))
+
+
+# -- options shared by several commands (declared once) ----------------------------------------------
+
+
+def points_option(help: str = "Points per specimen."):
+    return click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
+                        help=help)
+
+
+sampling_option = click.option(
+    "--sampling", type=click.Choice(SAMPLING_MODES), default=SAMPLING_MODES[0], show_default=True,
+    help="FPS over an area-weighted surface sample, or over the mesh vertices.")
+seed_option = click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
+recursive_option = click.option("--recursive", is_flag=True, help="Also read meshes in sub-folders.")
+strict_option = click.option("--strict", is_flag=True, help="Stop at the first bad file instead of skipping it.")
+method_option = click.option(
+    "--method", type=click.Choice(METHODS), default=METHODS[0], show_default=True,
+    help="qbnb: certified global optimum (quasi branch and bound); local: auto3dgm's principal-axis starts "
+         "(fast, no certificate).")
+bound_option = click.option("--bound", type=click.Choice(BOUND_NAMES), default=BOUND_NAMES[0], show_default=True,
+                            help="Cube bound of the qBnB search.")
+rtol_option = click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
+                           help="Certified when energy - lower bound <= max(atol, rtol * energy).")
+atol_option = click.option(
+    "--atol", type=click.FloatRange(min=0.0), default=None,
+    help="Absolute tolerance on the gap (units of the normalised energy, in [0, 4]) [default: the assignment "
+         "kernel's resolution, 1e-8 (|P|^2 + |Q|^2)].")
+no_reflection_option = click.option("--no-reflection", "no_reflection", is_flag=True,
+                                    help="Rotations only (det +1); by default mirror images are allowed (O(3)).")
+
+
+def time_limit_option(help: str):
+    return click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
+                        help=help)
+
+
+def workers_option(default: int | None, help: str):
+    return click.option("--workers", type=click.IntRange(min=1), default=default, show_default=default is not None,
+                        help=help)
+
+
+def quiet_option(help: str = "Print nothing but errors."):
+    return click.option("--quiet", "-q", is_flag=True, help=help)
+
+
+def _options(*decorators):
+    """Apply ``decorators`` in the order they are listed (first = first in ``--help``)."""
+    def apply(function):
+        for decorator in reversed(decorators):
+            function = decorator(function)
+        return function
+    return apply
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -63,8 +183,6 @@ def cli() -> None:
 
 def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet: bool = False):
     """Load specimens for a command, printing one warning line per skipped file."""
-    import warnings
-
     from morphoalign.io import load_specimens
 
     with warnings.catch_warnings():
@@ -76,28 +194,24 @@ def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet:
     return report
 
 
-def echo_skipped(report) -> None:
+def echo_skipped(problems) -> None:
     """Repeat the skipped files in a command's closing summary."""
-    if report.problems:
-        click.echo(f"skipped {len(report.problems)} file(s):")
-        for problem in report.problems:
+    if problems:
+        click.echo(f"skipped {len(problems)} file(s):")
+        for problem in problems:
             click.echo(f"  {problem}")
 
 
 @cli.command("sample", short_help="Farthest-point sample every mesh into a normalised cloud.")
 @click.argument("source", type=click.Path(path_type=str))
-@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
-              help="Points per specimen.")
-@click.option("--out", "-o", "out", type=click.Path(dir_okay=False, path_type=str), required=True,
-              help="Output .npz file (ids, points, centroids, scales).")
-@click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=str), default=None,
-              help="Also write the clouds as long-form CSV to this file.")
-@click.option("--sampling", type=click.Choice(["surface", "vertices"]), default="surface", show_default=True,
-              help="FPS over an area-weighted surface sample, or over the mesh vertices.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
-@click.option("--recursive", is_flag=True, help="Also read meshes in sub-folders.")
-@click.option("--strict", is_flag=True, help="Stop at the first bad file instead of skipping it.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_options(
+    points_option(),
+    click.option("--out", "-o", "out", type=click.Path(dir_okay=False, path_type=str), required=True,
+                 help="Output .npz file (ids, points, centroids, scales)."),
+    click.option("--csv", "csv_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+                 help="Also write the clouds as long-form CSV to this file."),
+    sampling_option, seed_option, recursive_option, strict_option, quiet_option(),
+)
 def sample_command(source, points, out, csv_path, sampling, seed, recursive, strict, quiet):
     """Farthest-point sample every mesh in SOURCE (a folder or one file).
 
@@ -116,15 +230,12 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     import numpy as np
 
     from morphoalign.io import write_clouds_csv, write_clouds_npz
-    from morphoalign.sampling import sample_specimen
+    from morphoalign.sampling import check_sample_size, required_vertices, sample_specimens
 
-    report = load_input(source, recursive=recursive, strict=strict, min_vertices=points, quiet=quiet)
-    clouds = []
-    for s in report.specimens:
-        try:
-            clouds.append(sample_specimen(s, points, mode=sampling, seed=seed))
-        except ValueError as exc:
-            raise MorphoalignError(f"{s.path}: cannot sample {points} points ({exc})") from None
+    check_sample_size(points, sampling)
+    report = load_input(source, recursive=recursive, strict=strict,
+                        min_vertices=required_vertices(points, sampling), quiet=quiet)
+    clouds = sample_specimens(report.specimens, points, mode=sampling, seed=seed)
     ids = report.ids
     stacked = np.stack([c.points for c in clouds])
     centroids = np.stack([c.centroid for c in clouds])
@@ -137,43 +248,31 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     if not quiet:
         click.echo(f"sampled {len(ids)} specimens at {points} points ({sampling}) -> {out}"
                    + (f" and {csv_path}" if csv_path else ""))
-        echo_skipped(report)
+        echo_skipped(report.problems)
 
 
 @cli.command("align", short_help="Align all pairs of a folder of meshes into one frame.")
 @click.argument("directory", type=click.Path(path_type=str))
-@click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
-              help="Output folder: results store and exports (resumed when it exists).")
-@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
-              help="Points per specimen.")
-@click.option("--method", type=click.Choice(["qbnb", "local"]), default="qbnb", show_default=True,
-              help="Certified global alignment (quasi branch and bound) or auto3dgm-style local alignment.")
-@click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
-              help="Relative optimality gap at which a pair counts as certified.")
-@click.option("--no-reflection", "no_reflection", is_flag=True,
-              help="Rotations only (SO(3)); by default mirror images are allowed (O(3)).")
-@click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid].")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
-@click.option("--sampling", type=click.Choice(["surface", "vertices"]), default="surface", show_default=True,
-              help="FPS over an area-weighted surface sample, or over the mesh vertices.")
-@click.option("--recursive", is_flag=True, help="Also read meshes in sub-folders.")
-@click.option("--strict", is_flag=True, help="Stop at the first bad file instead of skipping it.")
-@click.option("--workers", type=click.IntRange(min=1), default=None,
-              help="Local worker processes [default: all cores].")
-@click.option("--scheduler", default=None, metavar="ADDRESS",
-              help="Run the pairs on this Dask distributed scheduler (needs morphoalign[dask]).")
-@click.option("--sync", type=click.Choice(["spectral", "mst"]), default="spectral", show_default=True,
-              help="Synchronisation of the pairwise transforms into one frame.")
-@click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help="Seconds per pair; a pair that runs out is kept uncertified (its result then "
-                   "depends on machine speed).")
-@click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh.")
-@click.option("--report/--no-report", "with_report", default=True, show_default=True,
-              help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`).")
-@click.option("--quiet", "-q", is_flag=True,
-              help="No progress or summary; only errors and skipped-file warnings.")
-def align_command(directory, out, points, method, rtol, no_reflection, reference, seed, sampling, recursive,
-                  strict, workers, scheduler, sync, time_limit, overwrite, with_report, quiet):
+@_options(
+    click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
+                 help="Output folder: results store and exports (resumed when it exists)."),
+    points_option(), method_option, bound_option, rtol_option, atol_option, no_reflection_option,
+    click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid]."),
+    seed_option, sampling_option, recursive_option, strict_option,
+    workers_option(None, "Local worker processes [default: all cores]."),
+    click.option("--scheduler", default=None, metavar="ADDRESS",
+                 help="Run the pairs on this Dask distributed scheduler (needs morphoalign[dask])."),
+    click.option("--sync", type=click.Choice(SYNC_METHODS), default=SYNC_METHODS[0], show_default=True,
+                 help="Synchronisation of the pairwise transforms into one frame."),
+    time_limit_option("Seconds per pair; a pair that runs out is kept uncertified (its result then depends on "
+                      "machine speed)."),
+    click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh."),
+    click.option("--report/--no-report", "with_report", default=True, show_default=True,
+                 help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`)."),
+    quiet_option("No progress or summary; only errors and warnings."),
+)
+def align_command(directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
+                  recursive, strict, workers, scheduler, sync, time_limit, overwrite, with_report, quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -192,9 +291,9 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
     from morphoalign.collection.run import align_collection
 
     summary = align_collection(
-        directory, out, points=points, method=method, rtol=rtol, reflection=not no_reflection,
-        reference=reference, seed=seed, sampling=sampling, recursive=recursive, strict=strict,
-        workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
+        directory, out, points=points, method=method, bound=bound, rtol=rtol, atol=atol,
+        reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
+        strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
         time_limit=time_limit,
     )
     for problem in summary.skipped:
@@ -221,18 +320,16 @@ def align_command(directory, out, points, method, rtol, no_reflection, reference
         click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol (see pairs.csv)")
     if report is not None:
         click.echo(f"report: {report.index}")
-    if summary.skipped:
-        click.echo(f"skipped {len(summary.skipped)} file(s):")
-        for problem in summary.skipped:
-            click.echo(f"  {problem}")
+    echo_skipped(summary.skipped)
 
 
 @cli.command("export", short_help="Rewrite the exports of an align run from its results store.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
-@click.option("--format", "formats", type=click.Choice(["all", "csv", "transforms", "aligned", "landmarks"]),
-              multiple=True, default=("all",), show_default=True,
-              help="Which exports to regenerate (repeatable).")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_options(
+    click.option("--format", "formats", type=click.Choice(("all",) + FORMATS), multiple=True, default=("all",),
+                 show_default=True, help="Which exports to regenerate (repeatable)."),
+    quiet_option(),
+)
 def export_command(out, formats, quiet):
     """Regenerate the exports in OUT from its results store, without recomputing.
 
@@ -247,7 +344,6 @@ def export_command(out, formats, quiet):
     \b
         morphoalign export teeth_aligned --format landmarks
     """
-    from morphoalign.collection.export import FORMATS
     from morphoalign.collection.run import export_results
 
     chosen = FORMATS if "all" in formats else tuple(f for f in FORMATS if f in formats)
@@ -258,14 +354,16 @@ def export_command(out, formats, quiet):
 
 @cli.command("report", short_help="Re-render the PNG/HTML report of an align run.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
-@click.option("--pair", nargs=2, type=str, default=None, metavar="A B",
-              help="Pair for the correspondence and convergence figures [default: largest gap].")
-@click.option("--dpi", type=click.IntRange(20, 1200), default=150, show_default=True,
-              help="Pixels per inch of the PNG figures.")
-@click.option("--size", "size_text", default="8x6", show_default=True, metavar="WxH",
-              help="Figure width x height in inches (the gallery grows in height).")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors and warnings.")
-def report_command(out, pair, dpi, size_text, quiet):
+@_options(
+    click.option("--pair", nargs=2, type=str, default=None, metavar="A B",
+                 help="Pair for the correspondence and convergence figures [default: largest gap]."),
+    click.option("--dpi", type=click.IntRange(20, 1200), default=150, show_default=True,
+                 help="Pixels per inch of the PNG figures."),
+    click.option("--size", type=SizeType(), default="8x6", show_default=True,
+                 help="Figure width x height in inches (the gallery grows in height)."),
+    quiet_option("Print nothing but errors and warnings."),
+)
+def report_command(out, pair, dpi, size, quiet):
     """Re-render the report of OUT from its results store, without recomputing.
 
     Writes OUT/report/index.html (open it in a browser, no network needed)
@@ -281,9 +379,8 @@ def report_command(out, pair, dpi, size_text, quiet):
         morphoalign report teeth_aligned --pair 001 007 --dpi 200 --size 10x7
     """
     from morphoalign.collection.run import read_results
-    from morphoalign.report.build import build_report, parse_size
+    from morphoalign.report.build import build_report
 
-    size = parse_size(size_text)
     summary = build_report(read_results(out), out, dpi=dpi, size=size, pair=tuple(pair) if pair else None)
     for problem in summary.not_rendered:
         click.echo(f"warning: {problem.title} not rendered: {problem.reason}", err=True)
@@ -300,11 +397,13 @@ def _parse_per_species(ctx, param, value):
 
 @cli.command("make-samples", short_help="Write the synthetic sample collection and its ground truth.")
 @click.argument("out", type=click.Path(file_okay=False, path_type=str))
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Seed of the individual variation, noise and placements.")
-@click.option("--per-species", "per_species", default="4,3,3", show_default=True, metavar="N,N,N",
-              callback=_parse_per_species, help="Specimens of species alpha, beta, gamma.")
-@click.option("--quiet", "-q", is_flag=True, help="Print nothing but errors.")
+@_options(
+    click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+                 help="Seed of the individual variation, noise and placements."),
+    click.option("--per-species", "per_species", default="4,3,3", show_default=True, metavar="N,N,N",
+                 callback=_parse_per_species, help="Specimens of species alpha, beta, gamma."),
+    quiet_option(),
+)
 def make_samples_command(out, seed, per_species, quiet):
     """Write a synthetic collection of tooth-like crowns with known alignments to OUT.
 
@@ -332,28 +431,16 @@ def make_samples_command(out, seed, per_species, quiet):
 @cli.command("pair", short_help="Align two meshes; print the certified Procrustes distance.")
 @click.argument("mesh_a", metavar="A", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
-@click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
-              help="Points sampled from each surface.")
-@click.option("--method", type=click.Choice(["qbnb", "local"]), default="qbnb", show_default=True,
-              help="qbnb: certified global optimum; local: auto3dgm's principal-axis starts (fast, "
-                   "no certificate).")
-@click.option("--bound", type=click.Choice(["tight", "paper", "lipschitz"]), default="tight",
-              show_default=True, help="Cube bound of the qBnB search.")
-@click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
-              help="Stop when energy - lower bound <= max(atol, rtol * energy).")
-@click.option("--atol", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
-              help="Absolute tolerance on the gap (units of the normalised energy, in [0, 4]).")
-@click.option("--no-reflection", "no_reflection", is_flag=True,
-              help="Rotations only (det +1); by default mirror images are allowed.")
-@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
-              help="Also write the full result (rotation, permutation, bounds, history) to this file.")
-@click.option("--seed", type=int, default=0, show_default=True, help="Seed of the dense surface sample.")
-@click.option("--time-limit", "time_limit", type=click.FloatRange(min=0.0, min_open=True), default=None,
-              help="Give up after this many seconds and report the gap reached (not certified).")
-@click.option("--sampling", type=click.Choice(["surface", "vertices"]), default="surface", show_default=True,
-              help="FPS over an area-weighted surface sample, or over the mesh vertices.")
-@click.option("--workers", type=click.IntRange(min=1), default=2, show_default=True,
-              help="Threads sharing the cubes of each depth of the search.")
+@_options(
+    points_option("Points sampled from each surface."), method_option, bound_option, rtol_option, atol_option,
+    no_reflection_option,
+    click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+                 help="Also write the full result (rotation, permutation, bounds, history) to this file."),
+    seed_option,
+    time_limit_option("Give up after this many seconds and report the gap reached (not certified)."),
+    sampling_option,
+    workers_option(2, "Threads sharing the cubes of each depth of the search."),
+)
 def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
                  time_limit, sampling, workers):
     """Align two meshes A and B and print the certified Procrustes distance.
@@ -385,18 +472,11 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
 
     from morphoalign.io import atomic_write_text, load_mesh
     from morphoalign.registration.pair import align_pair
-    from morphoalign.sampling import sample_specimen
+    from morphoalign.sampling import check_sample_size, required_vertices, sample_specimens
 
-    clouds = []
-    for path in (mesh_a, mesh_b):
-        specimen = load_mesh(path)
-        if specimen.vertices.shape[0] < points:
-            raise MorphoalignError(f"{path}: has {specimen.vertices.shape[0]} vertices, fewer than "
-                                   f"--points {points}")
-        try:
-            clouds.append(sample_specimen(specimen, points, mode=sampling, seed=seed))
-        except ValueError as exc:
-            raise MorphoalignError(f"{path}: cannot be sampled: {exc}") from None
+    check_sample_size(points, sampling)
+    specimens = [load_mesh(path, min_vertices=required_vertices(points, sampling)) for path in (mesh_a, mesh_b)]
+    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
                         atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers)
     summary = {

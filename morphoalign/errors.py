@@ -1,8 +1,76 @@
-"""Exceptions for user-facing problems (bad files, bad options, stale results)."""
+"""Exceptions and warnings for user-facing problems (bad files, bad values, stale results).
+
+Library messages name the parameters of the function the caller called
+(``points``, ``reference``), never command-line flags: the CLI renders
+:class:`ParameterError` and :class:`StoredResultsMismatch` with its own
+flags (``--points``, ``--reference``) through their ``parameter`` field.
+"""
+
+from __future__ import annotations
+
+from typing import Any
 
 
 class MorphoalignError(Exception):
     """A problem the user can fix; the CLI prints it as one line, no traceback."""
+
+
+class ParameterError(MorphoalignError):
+    """A bad value of one parameter.
+
+    ``str()`` reads ``"<parameter>: <problem>"``; :meth:`render` puts another
+    name (a command-line flag) in the parameter's place.
+
+    Attributes
+    ----------
+    parameter : str
+        The parameter's name as the function takes it, e.g. ``"points"``.
+    problem : str
+        What is wrong with the value, e.g. ``"must be at least 4, not 2"``.
+    usage : bool
+        The value itself is wrong (a usage error, exit code 2 on the command
+        line); False for a value that is well formed but does not work here
+        (a scheduler that does not answer; exit code 1).
+    """
+
+    def __init__(self, parameter: str, problem: str, *, usage: bool = True):
+        self.parameter = parameter
+        self.problem = problem
+        self.usage = usage
+        super().__init__(self.render(parameter))
+
+    def render(self, name: str) -> str:
+        """The message with ``name`` for the parameter."""
+        return f"{name}: {self.problem}"
+
+
+class StoredResultsMismatch(MorphoalignError):
+    """An output folder holds results that the requested run cannot continue.
+
+    Attributes
+    ----------
+    out : str
+        The output folder.
+    reason : str
+        What differs, in words (when ``parameter`` is None).
+    parameter : str, optional
+        The result-changing parameter that differs.
+    stored, requested
+        Its stored and requested values.
+    """
+
+    ADVICE = "use another output folder or overwrite=True"
+
+    def __init__(self, out, reason: str = "", *, parameter: str | None = None, stored: Any = None,
+                 requested: Any = None):
+        self.out = str(out)
+        self.reason = reason
+        self.parameter = parameter
+        self.stored = stored
+        self.requested = requested
+        if parameter is not None:
+            reason = f"existing results were computed with {parameter}={stored!r}, not {parameter}={requested!r}"
+        super().__init__(f"{self.out}: {reason}; {self.ADVICE}")
 
 
 class MorphoalignWarning(UserWarning):

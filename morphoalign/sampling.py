@@ -21,11 +21,16 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io import Specimen
 
 #: Size of the dense area-weighted surface sample FPS runs on. It does not
 #: depend on the number of points requested, which keeps samples nested.
 DENSE_SURFACE_POINTS = 20000
+
+#: Sampling modes of :func:`sample_specimen`: farthest points over an
+#: area-weighted surface sample, or over the mesh vertices.
+SAMPLING_MODES = ("surface", "vertices")
 
 
 @dataclass
@@ -216,6 +221,33 @@ def normalise(points) -> SampledCloud:
     return SampledCloud(points=centred / scale, centroid=centroid, scale=scale)
 
 
+def check_sample_size(k: int, mode: str) -> None:
+    """Refuse a sample size or mode that no specimen could satisfy.
+
+    ``k`` must be at least 4 (three points span a plane only); surface
+    sampling takes at most :data:`DENSE_SURFACE_POINTS` points, whatever the
+    mesh's vertex count; vertex sampling at most the vertex count (checked
+    per mesh, see :func:`required_vertices`).
+
+    Raises
+    ------
+    ParameterError
+        Naming ``points`` or ``mode``.
+    """
+    if mode not in SAMPLING_MODES:
+        raise ParameterError("mode", f"must be one of {', '.join(SAMPLING_MODES)}, not {mode!r}")
+    if k < 4:
+        raise ParameterError("points", f"must be at least 4, not {k}")
+    if mode == "surface" and k > DENSE_SURFACE_POINTS:
+        raise ParameterError("points", f"surface sampling takes at most {DENSE_SURFACE_POINTS} points, not {k}")
+
+
+def required_vertices(k: int, mode: str) -> int:
+    """Fewest mesh vertices a ``k``-point sample in ``mode`` needs: ``k`` for vertex sampling, none for surface
+    sampling (it samples the triangles, not the vertices)."""
+    return int(k) if mode == "vertices" else 0
+
+
 def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: int = 0) -> SampledCloud:
     """Sample a specimen into a normalised ``k``-point cloud.
 
@@ -231,13 +263,30 @@ def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: 
     Returns
     -------
     SampledCloud
+
+    Raises
+    ------
+    MorphoalignError
+        Naming the mesh file when it cannot give ``k`` points (no faces for
+        surface sampling, too few vertices, zero area).
     """
-    if mode == "surface":
-        if specimen.n_faces == 0:
-            raise ValueError(f"{specimen.path}: surface sampling needs faces")
-        raw = sample_surface(specimen.vertices, specimen.faces, k, seed=seed)
-    elif mode == "vertices":
-        raw = sample_vertices(specimen.vertices, k)
-    else:
-        raise ValueError(f"unknown sampling mode {mode!r} (expected 'surface' or 'vertices')")
-    return normalise(raw)
+    try:
+        if mode == "surface":
+            if specimen.n_faces == 0:
+                raise ValueError("surface sampling needs faces")
+            raw = sample_surface(specimen.vertices, specimen.faces, k, seed=seed)
+        elif mode == "vertices":
+            raw = sample_vertices(specimen.vertices, k)
+        else:
+            raise ParameterError("mode", f"must be one of {', '.join(SAMPLING_MODES)}, not {mode!r}")
+        return normalise(raw)
+    except ValueError as exc:
+        raise MorphoalignError(f"{specimen.path}: cannot sample {k} points ({exc})") from None
+
+
+def sample_specimens(specimens, k: int, *, mode: str = "surface", seed: int = 0) -> list[SampledCloud]:
+    """:func:`sample_specimen` for every specimen, in order (the one loop every command uses).
+
+    Cost ``O(N (F + DENSE_SURFACE_POINTS k))`` for surface sampling.
+    """
+    return [sample_specimen(s, k, mode=mode, seed=seed) for s in specimens]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -66,8 +68,8 @@ def test_reference_and_mst_options(folder, tmp_path):
 
 def test_unknown_reference_is_refused(folder, tmp_path):
     result = _align(folder, "--out", tmp_path / "out", *FAST, "--reference", "s99")
-    assert result.exit_code == 1
-    assert "--reference 's99' is not a specimen" in result.output
+    assert result.exit_code == 2  # a bad option value
+    assert "--reference: 's99' is not a specimen" in result.output
     assert not store_path(tmp_path / "out").exists()
 
 
@@ -99,7 +101,7 @@ def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, chan
     assert refused.output.startswith("Error: ")
     assert len(refused.output.strip().splitlines()) == 1
     assert "--overwrite" in refused.output
-    assert change[0].lstrip("-").replace("no-", "").replace("-", "_") in refused.output
+    assert change[0] in refused.output  # the flag as the user typed it
     redone = _align(folder, "--out", out, *args, "--overwrite", "--quiet")
     assert redone.exit_code == 0, redone.output
     assert redone.stdout == ""
@@ -127,8 +129,7 @@ def test_two_workers_give_the_same_results(folder, tmp_path):
     assert (tmp_path / "one" / "transforms.json").read_bytes() == (tmp_path / "two" / "transforms.json").read_bytes()
     one = read_pairs_csv(tmp_path / "one" / "pairs.csv")
     two = read_pairs_csv(tmp_path / "two" / "pairs.csv")
-    assert [{k: v for k, v in r.items() if k != "seconds"} for r in one] == \
-        [{k: v for k, v in r.items() if k != "seconds"} for r in two]
+    assert [dataclasses.replace(r, seconds=0.0) for r in one] == [dataclasses.replace(r, seconds=0.0) for r in two]
 
 
 def test_qbnb_is_certified_and_never_worse_than_local(folder, tmp_path):
@@ -137,8 +138,8 @@ def test_qbnb_is_certified_and_never_worse_than_local(folder, tmp_path):
     result = _align(folder, "--out", tmp_path / "qbnb", "--points", "12", "--method", "qbnb", "--workers", "1")
     assert result.exit_code == 0, result.output
     rows = read_pairs_csv(tmp_path / "qbnb" / "pairs.csv")
-    assert all(r["certified"] and r["gap"] <= 1e-4 * r["energy"] + 1e-12 for r in rows)
-    assert all(r["lower_bound"] <= r["energy"] for r in rows)
+    assert all(r.certified and r.gap <= 1e-4 * r.energy + 1e-12 for r in rows)
+    assert all(r.lower_bound <= r.energy for r in rows)
     _, global_e = read_matrix_csv(tmp_path / "qbnb" / "energies.csv")
     _, local_e = read_matrix_csv(tmp_path / "local" / "energies.csv")
     assert np.all(global_e <= local_e + 1e-12)
@@ -188,8 +189,8 @@ def test_bad_options_and_input(tmp_path):
 
 def test_out_inside_input_with_recursive_is_refused(folder):
     result = _align(folder, "--out", folder / "results", *FAST, "--recursive")
-    assert result.exit_code == 1
-    assert "is inside" in result.output and "--recursive" in result.output
+    assert result.exit_code == 2
+    assert "--out: " in result.output and "is inside" in result.output and "sub-folders" in result.output
     # Without --recursive sub-folders are not read, so OUT may live there.
     assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0
     assert _align(folder, "--out", folder / "results", *FAST).exit_code == 0

@@ -80,20 +80,18 @@ def test_failed_atomic_write_names_the_file_and_leaves_nothing(tmp_path, monkeyp
 
 
 def test_sample_more_points_than_the_dense_surface_sample(tmp_path):
+    """Surface sampling takes at most DENSE_SURFACE_POINTS points whatever the vertex count: refused at once."""
     from morphoalign.sampling import DENSE_SURFACE_POINTS
 
-    folder = tmp_path / "in"
-    folder.mkdir()
-    for i in range(2):
-        # More vertices than points, so only the dense surface sample is too small.
-        m = trimesh.creation.icosphere(subdivisions=6)
-        assert len(m.vertices) > DENSE_SURFACE_POINTS + 1
-        m.vertices *= [1.0 + i, 1.0, 0.5]
-        m.export(folder / f"s{i}.ply")
+    folder = _meshes(tmp_path / "in")
     points = DENSE_SURFACE_POINTS + 1
     result = CliRunner().invoke(cli, ["sample", str(folder), "-k", str(points), "-q", "-o", str(tmp_path / "x.npz")])
-    _assert_one_line_error(result, str(folder / "s0.ply"), f"cannot sample {points} points")
+    assert result.exit_code == 2 and isinstance(result.exception, SystemExit)  # a bad option value
+    assert result.output.strip() == f"Error: --points: surface sampling takes at most {DENSE_SURFACE_POINTS} points, not {points}"
     assert not (tmp_path / "x.npz").exists()
+    # fewer vertices than points is no reason to refuse a mesh under surface sampling
+    result = CliRunner().invoke(cli, ["sample", str(folder), "-k", "500", "-q", "-o", str(tmp_path / "x.npz")])
+    assert result.exit_code == 0, result.output
 
 
 def test_pair_json_below_a_file(tmp_path, blocker):

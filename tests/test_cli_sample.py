@@ -53,7 +53,10 @@ def test_sample_errors_are_one_line(tmp_path):
     folder.mkdir()
     _folder(folder)
     too_many = CliRunner().invoke(cli, ["sample", str(folder), "-k", "100000", "-o", str(tmp_path / "x.npz")])
-    assert too_many.exit_code == 1 and "fewer than two usable specimens" in too_many.output
+    assert too_many.exit_code == 2 and "--points: surface sampling takes at most 20000 points" in too_many.output
+    too_few = CliRunner().invoke(cli, ["sample", str(folder), "-k", "1000", "--sampling", "vertices",
+                                       "-o", str(tmp_path / "x.npz")])
+    assert too_few.exit_code == 1 and "fewer than two usable specimens" in too_few.output
     bad_option = CliRunner().invoke(cli, ["sample", str(folder), "-k", "0", "-o", str(tmp_path / "x.npz")])
     assert bad_option.exit_code == 2
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 from click.testing import CliRunner
 from collection_fixtures import write_family
@@ -32,7 +34,7 @@ def test_local_cluster_gives_the_local_results(tmp_path):
             assert client.run_on_scheduler(lambda dask_scheduler: len(dask_scheduler.tasks)) == 0
     for name in ("distances.csv", "energies.csv", "transforms.json", "landmarks.csv"):
         assert (tmp_path / "dask" / name).read_bytes() == (tmp_path / "local" / name).read_bytes(), name
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    strip = lambda rows: [dataclasses.replace(r, seconds=0.0) for r in rows]  # noqa: E731
     assert strip(read_pairs_csv(tmp_path / "dask" / "pairs.csv")) == strip(read_pairs_csv(tmp_path / "local" / "pairs.csv"))
 
 
@@ -46,4 +48,4 @@ def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
     result = CliRunner().invoke(cli, ["align", str(tmp_path / "in"), "--out", str(tmp_path / "out"), *ARGS,
                                       "--scheduler", "tcp://127.0.0.1:9"])
     assert result.exit_code == 1
-    assert "--scheduler tcp://127.0.0.1:9: cannot connect" in result.output
+    assert "--scheduler: cannot connect to tcp://127.0.0.1:9" in result.output

@@ -10,6 +10,7 @@ it can be killed reliably inside that phase; the sleep changes no result.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import sqlite3
@@ -31,7 +32,7 @@ SLOW_CLI = """
 import sys, time
 import morphoalign.collection.execution as execution
 import morphoalign.collection.export as export
-import morphoalign.collection.run as run
+import morphoalign.sampling as sampling
 
 def slowed(function):
     def wrapper(*args, **kwargs):
@@ -43,7 +44,7 @@ phase = sys.argv[1]
 if phase == "pairs":
     execution.solve_pair = slowed(execution.solve_pair)
 elif phase == "sampling":
-    run.sample_specimen = slowed(run.sample_specimen)
+    sampling.sample_specimen = slowed(sampling.sample_specimen)
 elif phase == "exports":
     export.atomic_write_text = slowed(export.atomic_write_text)
     export.atomic_write_bytes = slowed(export.atomic_write_bytes)
@@ -125,8 +126,8 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path, phase, kill_after):
     # pairs.csv: byte-identical except the measured solve times, which are
     # per run; every other column must match exactly.
     killed_rows, fresh_rows = read_pairs_csv(killed / "pairs.csv"), read_pairs_csv(fresh / "pairs.csv")
-    assert [r["a"] + r["b"] for r in killed_rows] == [r["a"] + r["b"] for r in fresh_rows]
-    strip = lambda rows: [{k: v for k, v in r.items() if k != "seconds"} for r in rows]  # noqa: E731
+    assert [(r.a, r.b) for r in killed_rows] == [(r.a, r.b) for r in fresh_rows]
+    strip = lambda rows: [dataclasses.replace(r, seconds=0.0) for r in rows]  # noqa: E731
     assert strip(killed_rows) == strip(fresh_rows)
     # The stored times are final: a further run rewrites pairs.csv byte for byte.
     before = (killed / "pairs.csv").read_bytes()

@@ -20,9 +20,9 @@ from morphoalign.collection.export import (
     read_pairs_csv,
     read_tps,
     read_transforms_json,
-    to_common_frame,
     write_exports,
 )
+from morphoalign.collection.result import to_common_frame
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.io import load_mesh
 
@@ -60,12 +60,12 @@ def test_pairs_csv(finished):
     assert (out / "pairs.csv").read_text().splitlines()[0] == ",".join(PAIR_COLUMNS)
     assert len(rows) == len(result.specimens) * (len(result.specimens) - 1) // 2
     for row in rows:
-        p = result.pairs[(row["a"], row["b"])]
-        assert row["a"] < row["b"]
-        assert (row["energy"], row["lower_bound"], row["gap"], row["seconds"]) == (
-            p.energy, p.lower_bound, p.gap, p.seconds)
-        assert row["distance"] == p.distance
-        assert (row["certified"], row["reflection"], row["evaluations"]) == (p.certified, p.is_reflection, p.evaluations)
+        p = result.pairs[(row.a, row.b)]
+        assert row.a < row.b
+        assert (row.energy, row.lower_bound, row.gap, row.seconds) == (p.energy, p.lower_bound, p.gap, p.seconds)
+        assert row.distance == p.distance and row.relative_gap == p.relative_gap and row.tolerance == p.tolerance
+        assert (row.certified, row.reflection, row.evaluations) == (p.certified, p.is_reflection, p.evaluations)
+        assert (row.stop_reason, row.depths, row.method) == (p.stop_reason, len(p.evaluations_per_depth), p.method)
 
 
 def test_transforms_map_original_coordinates_into_the_common_frame(finished):

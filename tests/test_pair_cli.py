@@ -156,7 +156,9 @@ def test_cli_pair_missing_file_is_one_line_error(tmp_path):
 def test_cli_pair_too_few_vertices(tmp_path):
     a = _write_mesh(tmp_path / "a.ply")
     result = CliRunner().invoke(cli, ["pair", str(a), str(a), "--points", "100000"])
-    assert result.exit_code == 1 and "fewer than --points" in result.output
+    assert result.exit_code == 2 and "--points: surface sampling takes at most 20000 points" in result.output
+    result = CliRunner().invoke(cli, ["pair", str(a), str(a), "--points", "5000", "--sampling", "vertices"])
+    assert result.exit_code == 1 and "fewer than the requested sample size 5000" in result.output
     assert len(result.output.strip().splitlines()) == 1
 
 

@@ -16,8 +16,11 @@ import trimesh  # noqa: E402
 from matplotlib.image import imread  # noqa: E402
 from scipy.spatial.distance import cdist  # noqa: E402
 
-from morphoalign.collection.result import CollectionResult, SyncResult  # noqa: E402
-from morphoalign.errors import MorphoalignError  # noqa: E402
+from morphoalign.collection.result import CollectionResult, SyncResult, to_common_frame  # noqa: E402
+from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
+import click  # noqa: E402
+
+from morphoalign.errors import ParameterError  # noqa: E402
 from morphoalign.io import write_ply  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
 from morphoalign.report import build as build_module  # noqa: E402
@@ -29,9 +32,7 @@ from morphoalign.report.geometry import (  # noqa: E402
     cluster_order,
     open_side,
     principal_frame,
-    spanning_tree_edges,
     standard_views,
-    to_common_frame,
 )
 from morphoalign.report.style import FigureStyle  # noqa: E402
 
@@ -118,7 +119,7 @@ def make_collection(folder: Path, n: int = 5, k: int = 60, *, mirrored=(2,), unc
             energies[ia, ib] = energies[ib, ia] = energy
     distances = np.sqrt(energies)
     transforms = {sid: truth[sid].T for sid in ids}
-    edges = [(ids[i], ids[j]) for i, j in spanning_tree_edges(distances)]
+    edges = sorted(tuple(sorted(e)) for e in minimum_spanning_tree(alignment_graph(ids, pairs)).edges)
     sync = SyncResult(
         method="spectral", reference=ids[0], transforms=transforms,
         mirrored={sid: bool(np.linalg.det(t) < 0) for sid, t in transforms.items()},
@@ -265,7 +266,7 @@ def test_to_common_frame_inverts_the_raw_placement():
     x = rng.normal(size=(30, 3))
     g = _orthogonal(rng, mirrored=True)
     raw = x @ g.T * 2.5 + np.array([1.0, -2.0, 3.0])
-    assert np.allclose(to_common_frame(raw, [1.0, -2.0, 3.0], 2.5, g.T), x)
+    assert np.allclose(to_common_frame(raw, g.T, [1.0, -2.0, 3.0], 2.5), x)
 
 
 def test_classical_mds_recovers_euclidean_configurations():
@@ -303,38 +304,21 @@ def test_cluster_order_keeps_groups_together():
     assert np.count_nonzero(np.diff(labels)) == 1
 
 
-def test_spanning_tree_matches_brute_force_minimum():
-    import itertools
-
-    import networkx as nx
-
-    rng = np.random.default_rng(8)
-    points = rng.normal(size=(6, 3))
-    d = cdist(points, points)
-    edges = spanning_tree_edges(d)
-    assert len(edges) == 5
-    weight = sum(d[i, j] for i, j in edges)
-    best = np.inf
-    for subset in itertools.combinations(itertools.combinations(range(6), 2), 5):
-        graph = nx.Graph(subset)
-        if graph.number_of_nodes() == 6 and nx.is_tree(graph):
-            best = min(best, sum(d[i, j] for i, j in subset))
-    assert weight == pytest.approx(best)
-
-
 def test_parse_size_and_bad_options(collection, tmp_path):
-    assert build_module.parse_size("8x6") == (8.0, 6.0)
-    assert build_module.parse_size(" 7.5 X 5 ") == (7.5, 5.0)
+    from morphoalign.cli import SizeType
+
+    assert SizeType().convert("8x6", None, None) == (8.0, 6.0)
+    assert SizeType().convert(" 7.5 X 5 ", None, None) == (7.5, 5.0)
     for bad in ("8", "8x", "x6", "-8x6", "eightxsix"):
-        with pytest.raises(MorphoalignError, match="--size"):
-            build_module.parse_size(bad)
-    with pytest.raises(MorphoalignError, match="--size"):
+        with pytest.raises(click.BadParameter, match="WIDTHxHEIGHT"):
+            SizeType().convert(bad, None, None)
+    with pytest.raises(ParameterError, match="^size: "):
         build_report(collection, tmp_path, size=(0.1, 6), probe=_unavailable)
-    with pytest.raises(MorphoalignError, match="--dpi"):
+    with pytest.raises(ParameterError, match="^dpi: "):
         build_report(collection, tmp_path, dpi=0, probe=_unavailable)
-    with pytest.raises(MorphoalignError, match="--pair: no specimen 'nope'"):
+    with pytest.raises(ParameterError, match="^pair: no specimen 'nope'"):
         build_report(collection, tmp_path, pair=("sp00", "nope"), probe=_unavailable)
-    with pytest.raises(MorphoalignError, match="--pair: needs two different"):
+    with pytest.raises(ParameterError, match="^pair: needs two different"):
         build_report(collection, tmp_path, pair=("sp01", "sp01"), probe=_unavailable)
 
 
@@ -496,8 +480,8 @@ def test_changed_mesh_falls_back_to_the_aligned_export(collection, tmp_path):
     moved = (original.vertices - collection.centroids["sp01"]) @ collection.sync.transforms["sp01"].T
     write_ply(out / "aligned" / "sp01.ply", moved, original.faces)
     vertices, faces, note = build_module._load_surface(collection, out, "sp01")
-    expected = to_common_frame(original.vertices, collection.centroids["sp01"], collection.scales["sp01"],
-                               collection.sync.transforms["sp01"])
+    expected = to_common_frame(original.vertices, collection.sync.transforms["sp01"], collection.centroids["sp01"],
+                               collection.scales["sp01"])
     assert np.allclose(vertices, expected, atol=1e-6) and "aligned/sp01.ply" in note
     _, _, fine = build_module._load_surface(collection, out, "sp00")
     assert fine == ""
@@ -559,9 +543,10 @@ def test_report_command_rerenders_from_the_store(collection, tmp_path, monkeypat
     _assert_picture(out / "report" / "pair_sp02_sp03.png", (200, 160))
     assert "Alignment gallery not rendered" in res.output
     bad = runner.invoke(cli, ["report", str(out), "--size", "big"])
-    assert bad.exit_code == 1 and "--size" in bad.output and len(bad.output.strip().splitlines()) == 1
+    assert bad.exit_code == 2 and "--size" in bad.output and "WIDTHxHEIGHT" in bad.output
     unknown = runner.invoke(cli, ["report", str(out), "--pair", "sp02", "zz"])
-    assert unknown.exit_code == 1 and "--pair: no specimen 'zz'" in unknown.output
+    assert unknown.exit_code == 2 and "--pair: no specimen 'zz'" in unknown.output
+    assert len(unknown.output.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("method", ["qbnb", "local"])
@@ -616,7 +601,7 @@ def test_real_molar_is_centred_in_its_tiles(backend):
     specimen = load_mesh(path)
     cloud = sample_specimen(specimen, 128)
     views = standard_views(principal_frame(cloud.points))
-    vertices = to_common_frame(specimen.vertices, cloud.centroid, cloud.scale, np.eye(3))
+    vertices = to_common_frame(specimen.vertices, np.eye(3), cloud.centroid, cloud.scale)
     half = 1.12 * float(np.abs(cloud.points @ np.array([v.right for v in views] + [v.up for v in views]).T).max())
     (row,) = render_tiles([TileMesh(vertices, specimen.faces)], views, parallel_scale=half, sizes=[(150, 150)] * 3)
     for k in range(3):

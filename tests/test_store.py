@@ -158,7 +158,7 @@ def test_each_result_parameter_change_is_refused(key):
         check_compatible("OUT", PARAMS, specimens, changed, hashes)
     message = str(info.value)
     assert "\n" not in message and message.startswith("OUT:")
-    assert key in message and "--overwrite" in message
+    assert key in message and "overwrite" in message and "--" not in message  # parameters, not flags
 
 
 def test_specimen_set_and_content_changes_are_refused():
@@ -177,3 +177,15 @@ def test_update_parameters_rejects_result_parameters(tmp_path):
         assert store.parameters()["reference"] == "sp1"
         with pytest.raises(ValueError):
             store.update_parameters({"points": 9})
+
+
+@pytest.mark.parametrize("read_only", [False, True])
+def test_a_store_from_a_newer_version_is_refused(tmp_path, read_only):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise(PARAMS, _specimens())
+    db = sqlite3.connect(tmp_path / "r.sqlite")
+    db.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    db.commit()
+    db.close()
+    with pytest.raises(MorphoalignError, match=r"r.sqlite: written by a newer morphoalign \(results store schema 99"):
+        ResultsStore(tmp_path / "r.sqlite", read_only=read_only)

@@ -118,7 +118,8 @@ def test_spectral_survives_corrupted_edges_that_break_the_tree():
     tree_edges = {tuple(sorted(e)) for e in minimum_spanning_tree(graph).edges}
     assert set(corrupted) <= tree_edges
 
-    mst = synchronise(graph, "x00", "mst")
+    with pytest.warns(SynchronisationWarning, match="placed against"):  # the composed bad edges show
+        mst = synchronise(graph, "x00", "mst")
     spectral = synchronise(graph, "x00", "spectral")
     mst_errors = _frame_errors(mst.transforms, world, "x00")
     spectral_errors = _frame_errors(spectral.transforms, world, "x00")
@@ -135,7 +136,8 @@ def test_residuals_and_outliers_point_at_a_bad_specimen():
     for key in list(pairs):
         if "x06" in key:  # every alignment of x06 is wrong
             pairs[key] = _alignment(random_orthogonal(rng), pairs[key].permutation, 0.03)
-    result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    with pytest.warns(SynchronisationWarning, match="x06"):
+        result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
     assert result.outliers == ["x06"]
     assert result.residuals["x06"] == max(result.residuals.values())
 
@@ -259,12 +261,12 @@ def test_tree_correspondences_give_one_landmark_order():
 
 def test_unknown_reference_and_disconnected_graph_are_user_errors():
     ids, _, _, pairs = synthetic_pairs(4, seed=7)
-    with pytest.raises(MorphoalignError, match="--reference 'nope'"):
+    with pytest.raises(MorphoalignError, match="reference: 'nope' is not a specimen"):
         synchronise(alignment_graph(ids, pairs), "nope", "spectral")
     partial = {k: v for k, v in pairs.items() if "x03" not in k}
     with pytest.raises(MorphoalignError, match="not connected"):
         synchronise(alignment_graph(ids, partial), "x00", "spectral")
-    with pytest.raises(MorphoalignError, match="--sync"):
+    with pytest.raises(MorphoalignError, match="method: must be one of spectral, mst"):
         synchronise(alignment_graph(ids, pairs), "x00", "svd")
 
 
@@ -278,3 +280,24 @@ def test_project_orthogonal_determinants():
     # The projection of an orthogonal matrix is itself.
     r = random_orthogonal(rng, mirrored=True)
     assert np.allclose(project_orthogonal(r), r)
+
+
+def test_minimum_spanning_tree_matches_brute_force():
+    import itertools
+
+    import networkx as nx
+
+    ids, _, _, pairs = synthetic_pairs(6, seed=13)
+    graph = alignment_graph(ids, pairs)
+    tree = minimum_spanning_tree(graph)
+    weight = sum(graph.edges[e]["distance"] for e in tree.edges)
+    best = np.inf
+    for subset in itertools.combinations(graph.edges, 5):
+        candidate = nx.Graph(subset)
+        if candidate.number_of_nodes() == 6 and nx.is_tree(candidate):
+            best = min(best, sum(graph.edges[e]["distance"] for e in subset))
+    assert tree.number_of_edges() == 5 and weight == pytest.approx(best)
+    # identical specimens (zero distances) stay edges of the tree
+    for p in pairs.values():
+        p.energy = 0.0
+    assert minimum_spanning_tree(alignment_graph(ids, pairs)).number_of_edges() == 5

@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Mapping, TextIO
 
 import numpy as np
 
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.registration.result import PairAlignment
 
 ResultCallback = Callable[[str, str, PairAlignment], None]
@@ -34,7 +34,7 @@ class PairOptions:
     method: str = "qbnb"
     bound: str = "tight"
     rtol: float = 1e-4
-    atol: float = 0.0
+    atol: float | None = None
     reflection: bool = True
     time_limit: float | None = None
 
@@ -195,7 +195,7 @@ def run_pairs(
     if workers is None:
         workers = default_workers()
     if workers < 1:
-        raise MorphoalignError(f"--workers must be at least 1, not {workers}")
+        raise ParameterError("workers", f"must be at least 1, not {workers}")
     workers = min(workers, len(pairs))
     if workers == 1:
         for a, b in pairs:
@@ -277,12 +277,13 @@ def _run_dask(
         from dask.distributed import Client, as_completed
     except ImportError:
         raise MorphoalignError(
-            "--scheduler needs dask.distributed, which is not installed; pip install 'morphoalign[dask]'"
+            "scheduler: running on a Dask cluster needs dask.distributed, which is not installed; "
+            "pip install 'morphoalign[dask]'"
         ) from None
     try:
         client = Client(address, timeout=30, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
-        raise MorphoalignError(f"--scheduler {address}: cannot connect ({exc})") from None
+        raise ParameterError("scheduler", f"cannot connect to {address} ({exc})", usage=False) from None
     try:
         n_workers = max(1, len(client.scheduler_info().get("workers", {})))
         # One broadcast puts the clouds in every worker's memory once; tasks

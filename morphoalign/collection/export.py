@@ -20,29 +20,105 @@ import csv
 import io as _io
 import json
 import re
+from dataclasses import astuple, dataclass, fields
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 
 from morphoalign.collection.result import CollectionResult
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
+from morphoalign.registration.result import PairAlignment
 
-FORMATS = ("csv", "transforms", "aligned", "landmarks")
+#: Every file an ``align`` run writes in OUT, by export group (``--format``).
+OUTPUT_FILES = {
+    "csv": ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv"),
+    "transforms": ("transforms.json",),
+    "aligned": (),
+    "landmarks": ("landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"),
+}
+#: Folders of one file per specimen, by export group: ``(folder, suffix)``.
+OUTPUT_FOLDERS = {"aligned": ("aligned", ".ply"), "landmarks": ("landmarks", ".mrk.json")}
+#: The export groups, in the order they are written.
+FORMATS = tuple(OUTPUT_FILES)
 
-PAIR_COLUMNS = (
-    "a",
-    "b",
-    "energy",
-    "distance",
-    "lower_bound",
-    "gap",
-    "certified",
-    "reflection",
-    "evaluations",
-    "seconds",
-)
+
+@dataclass(frozen=True)
+class PairRecord:
+    """One row of ``pairs.csv``: a pair's certificate and work (the columns are the fields, in order).
+
+    ``a < b``; the alignment takes specimen ``a``'s cloud onto ``b``'s.
+    ``relative_gap`` is :func:`morphoalign.registration.result.relative_gap`,
+    ``tolerance`` the gap the certificate was asked for, ``depths`` the
+    rounds of the search, ``seconds`` the solve time stored when the pair
+    finished.
+    """
+
+    a: str
+    b: str
+    energy: float
+    distance: float
+    lower_bound: float
+    gap: float
+    relative_gap: float
+    tolerance: float
+    certified: bool
+    stop_reason: str
+    reflection: bool
+    evaluations: int
+    depths: int
+    seconds: float
+    method: str
+    bound: str
+
+    @classmethod
+    def of(cls, a: str, b: str, p: PairAlignment) -> "PairRecord":
+        return cls(a=a, b=b, energy=float(p.energy), distance=float(p.distance), lower_bound=float(p.lower_bound),
+                   gap=float(p.gap), relative_gap=float(p.relative_gap), tolerance=float(p.tolerance),
+                   certified=bool(p.certified), stop_reason=str(p.stop_reason), reflection=bool(p.is_reflection),
+                   evaluations=int(p.evaluations), depths=len(p.evaluations_per_depth), seconds=float(p.seconds),
+                   method=str(p.method), bound=str(p.bound))
+
+
+@dataclass(frozen=True)
+class SpecimenRecord:
+    """One row of the specimens table: a specimen's place in the common frame.
+
+    ``residual_degrees`` is its synchronisation residual (see
+    :class:`SyncResult`); ``centroid_size`` the scale of its sample in mesh
+    units; ``mesh`` the path of its mesh file.
+    """
+
+    specimen: str
+    reference: bool
+    mirrored: bool
+    residual_degrees: float
+    outlier: bool
+    centroid_size: float
+    mesh: str
+
+
+#: Columns of ``pairs.csv`` and of the specimens table.
+PAIR_COLUMNS = tuple(f.name for f in fields(PairRecord))
+SPECIMEN_COLUMNS = tuple(f.name for f in fields(SpecimenRecord))
+
+
+def pair_records(result: CollectionResult) -> list[PairRecord]:
+    """One :class:`PairRecord` per stored pair, in sorted ``(a, b)`` order."""
+    return [PairRecord.of(a, b, p) for (a, b), p in sorted(result.pairs.items())]
+
+
+def specimen_records(result: CollectionResult) -> list[SpecimenRecord]:
+    """One :class:`SpecimenRecord` per specimen, in the result's order."""
+    sync = result.sync
+    return [
+        SpecimenRecord(specimen=s, reference=s == sync.reference, mirrored=bool(sync.mirrored[s]),
+                       residual_degrees=float(sync.residuals[s]), outlier=s in sync.outliers,
+                       centroid_size=float(result.scales[s]), mesh=str(result.mesh_paths.get(s, "")))
+        for s in result.specimens
+    ]
+
 
 MARKUPS_SCHEMA = (
     "https://raw.githubusercontent.com/slicer/slicer/master/Modules/Loadable/Markups/"
@@ -68,11 +144,45 @@ def _bool(value: bool) -> str:
     return "true" if value else "false"
 
 
+def _parse_bool(text: str) -> bool:
+    return text.strip().lower() == "true"
+
+
+def _cell(value) -> str:
+    if isinstance(value, bool):
+        return _bool(value)
+    if isinstance(value, float):
+        return fmt(value)
+    return str(value)
+
+
 def _csv_text(rows: Iterable[Sequence[str]]) -> str:
     buffer = _io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerows(rows)
     return buffer.getvalue()
+
+
+def write_records_csv(path: str | Path, records: Sequence) -> None:
+    """A CSV of dataclass records: a header of the field names, one row per record.
+
+    Floats are written exactly (``repr``), booleans as ``true``/``false``.
+    """
+    if not records:
+        raise ValueError("records: nothing to write")
+    header = [f.name for f in fields(records[0])]
+    atomic_write_text(path, _csv_text([header] + [[_cell(v) for v in astuple(r)] for r in records]))
+
+
+def read_records_csv(path: str | Path, kind: type) -> list:
+    """Inverse of :func:`write_records_csv` for the dataclass ``kind`` (values typed by its fields)."""
+    columns = {f.name: f.type for f in fields(kind)}
+    with open(path, newline="", encoding="utf-8") as fh:
+        reader = csv.DictReader(fh)
+        if tuple(reader.fieldnames or ()) != tuple(columns):
+            raise MorphoalignError(f"{path}: unexpected columns {reader.fieldnames}")
+        parse = {"bool": _parse_bool, "int": int, "float": float, "str": str}
+        return [kind(**{k: parse[columns[k]](r[k]) for k in columns}) for r in reader]
 
 
 # -- matrices -------------------------------------------------------------------
@@ -110,48 +220,13 @@ def write_npy(path: str | Path, matrix: np.ndarray) -> None:
 
 
 def write_pairs_csv(path: str | Path, result: CollectionResult) -> None:
-    """Long form, one row per unordered pair ``a < b`` (columns :data:`PAIR_COLUMNS`).
-
-    ``seconds`` is the solve time stored when the pair first finished.
-    """
-    rows: list[list[str]] = [list(PAIR_COLUMNS)]
-    for (a, b), p in sorted(result.pairs.items()):
-        rows.append(
-            [
-                a,
-                b,
-                fmt(p.energy),
-                fmt(p.distance),
-                fmt(p.lower_bound),
-                fmt(p.gap),
-                _bool(p.certified),
-                _bool(p.is_reflection),
-                str(int(p.evaluations)),
-                fmt(p.seconds),
-            ]
-        )
-    atomic_write_text(path, _csv_text(rows))
+    """Long form, one row per unordered pair ``a < b`` (columns :data:`PAIR_COLUMNS`)."""
+    write_records_csv(path, pair_records(result))
 
 
-def read_pairs_csv(path: str | Path) -> list[dict]:
-    """Rows of ``pairs.csv`` with typed values."""
-    with open(path, newline="", encoding="utf-8") as fh:
-        reader = csv.DictReader(fh)
-        if tuple(reader.fieldnames or ()) != PAIR_COLUMNS:
-            raise MorphoalignError(f"{path}: unexpected columns {reader.fieldnames}")
-        rows = []
-        for r in reader:
-            rows.append(
-                {
-                    "a": r["a"],
-                    "b": r["b"],
-                    **{k: float(r[k]) for k in ("energy", "distance", "lower_bound", "gap", "seconds")},
-                    "certified": r["certified"] == "true",
-                    "reflection": r["reflection"] == "true",
-                    "evaluations": int(r["evaluations"]),
-                }
-            )
-    return rows
+def read_pairs_csv(path: str | Path) -> list[PairRecord]:
+    """Rows of ``pairs.csv`` as :class:`PairRecord` objects."""
+    return read_records_csv(path, PairRecord)
 
 
 # -- transforms -----------------------------------------------------------------
@@ -197,15 +272,10 @@ def read_transforms_json(path: str | Path) -> dict:
     return doc
 
 
-def to_common_frame(points: np.ndarray, rotation: np.ndarray, centroid: np.ndarray, scale: float) -> np.ndarray:
-    """``R (x - centroid) / scale`` for each row ``x`` of ``points`` (shape (m, 3))."""
-    return (np.asarray(points, dtype=float) - centroid) @ np.asarray(rotation).T / scale
-
-
 # -- aligned meshes -------------------------------------------------------------
 
 
-def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> list[Path]:
+def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
     """``folder/ID.ply``: each mesh as ``R (x - centroid)`` (common frame, original size).
 
     Raises
@@ -215,7 +285,6 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> list[P
     """
     folder = Path(folder)
     hashes = result.parameters.get("sha256", {})
-    written = []
     for i in result.specimens:
         path = Path(result.mesh_paths[i])
         if not path.exists():
@@ -223,11 +292,9 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> list[P
         specimen = load_mesh(path)
         if i in hashes and specimen.sha256 != hashes[i]:
             raise MorphoalignError(f"{path}: mesh of specimen {i} changed since alignment; re-run align")
-        vertices = (specimen.vertices - result.centroids[i]) @ np.asarray(result.sync.transforms[i]).T
+        vertices = result.common_frame(i, specimen.vertices, original_size=True)
         target = folder / f"{i}.ply"
         write_ply(target, vertices, specimen.faces)
-        written.append(target)
-    return written
 
 
 # -- landmarks ------------------------------------------------------------------
@@ -379,12 +446,11 @@ def _remove_partial_files(out: Path) -> None:
     Atomic writes go through ``.NAME.<random>`` beside ``NAME``; only such
     names of this module's own outputs are removed.
     """
-    names = ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv", "transforms.json",
-             "landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv")
-    for name in names:
-        for leftover in out.glob(f".{name}.*"):
-            leftover.unlink(missing_ok=True)
-    for folder, suffix in (("aligned", ".ply"), ("landmarks", ".mrk.json")):
+    for names in OUTPUT_FILES.values():
+        for name in names:
+            for leftover in out.glob(f".{name}.*"):
+                leftover.unlink(missing_ok=True)
+    for folder, suffix in OUTPUT_FOLDERS.values():
         if (out / folder).is_dir():
             for leftover in (out / folder).glob(f".*{suffix}.*"):
                 leftover.unlink(missing_ok=True)
@@ -402,28 +468,38 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     formats = set(formats)
     unknown = formats - set(FORMATS)
     if unknown:
-        raise MorphoalignError(f"--format: unknown {', '.join(sorted(unknown))} (choose from all, {', '.join(FORMATS)})")
+        raise ParameterError("formats", f"unknown {', '.join(sorted(unknown))} (choose from {', '.join(FORMATS)})")
     ids = list(result.specimens)
     _remove_partial_files(out)
-    written: list[Path] = []
     if "csv" in formats:
-        write_matrix_csv(out / "distances.csv", ids, result.distances)
-        write_matrix_csv(out / "energies.csv", ids, result.energies)
-        write_npy(out / "distances.npy", result.distances)
-        atomic_write_text(out / "specimens.txt", "".join(f"{i}\n" for i in ids))
-        write_pairs_csv(out / "pairs.csv", result)
-        written += [out / n for n in ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv")]
+        distances, energies, matrix, order, pairs = (out / n for n in OUTPUT_FILES["csv"])
+        write_matrix_csv(distances, ids, result.distances)
+        write_matrix_csv(energies, ids, result.energies)
+        write_npy(matrix, result.distances)
+        atomic_write_text(order, "".join(f"{i}\n" for i in ids))
+        write_pairs_csv(pairs, result)
     if "transforms" in formats:
-        write_transforms_json(out / "transforms.json", result)
-        written.append(out / "transforms.json")
+        (transforms,) = (out / n for n in OUTPUT_FILES["transforms"])
+        write_transforms_json(transforms, result)
     if "landmarks" in formats:
         coords = landmark_coordinates(result)
-        write_morphologika(out / "landmarks.morphologika.txt", ids, coords)
-        write_tps(out / "landmarks.tps", ids, coords)
-        write_landmarks_csv(out / "landmarks.csv", ids, coords)
-        write_markups(out / "landmarks", ids, coords)
-        written += [out / "landmarks.morphologika.txt", out / "landmarks.tps", out / "landmarks.csv"]
-        written += [out / "landmarks" / f"{i}.mrk.json" for i in ids]
+        morphologika, tps, wide = (out / n for n in OUTPUT_FILES["landmarks"])
+        write_morphologika(morphologika, ids, coords)
+        write_tps(tps, ids, coords)
+        write_landmarks_csv(wide, ids, coords)
+        write_markups(out / OUTPUT_FOLDERS["landmarks"][0], ids, coords)
     if "aligned" in formats:
-        written += write_aligned_meshes(out / "aligned", result)
-    return written
+        write_aligned_meshes(out / OUTPUT_FOLDERS["aligned"][0], result)
+    return output_paths(out, ids, [g for g in FORMATS if g in formats])
+
+
+def output_paths(out: str | Path, ids: Sequence[str], formats: Iterable[str] = FORMATS) -> list[Path]:
+    """Every path the export groups ``formats`` write in ``out`` for specimens ``ids``."""
+    out = Path(out)
+    paths: list[Path] = []
+    for group in formats:
+        paths += [out / name for name in OUTPUT_FILES[group]]
+        if group in OUTPUT_FOLDERS:
+            folder, suffix = OUTPUT_FOLDERS[group]
+            paths += [out / folder / f"{i}{suffix}" for i in ids]
+    return paths

@@ -1,4 +1,10 @@
-"""Typed results of aligning a collection, as read back from a results store."""
+"""Typed results of aligning a collection, as read back from a results store, and the frame convention.
+
+The common frame: a specimen's original mesh coordinates ``x`` map into the
+reference's frame at unit centroid size by ``x_common = R (x - centroid) /
+scale`` (:func:`to_common_frame`), with ``R`` its synchronised orthogonal
+transform and ``centroid``, ``scale`` those of its sample.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,27 @@ from typing import Any
 import numpy as np
 
 from morphoalign.registration.result import PairAlignment
+
+
+def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarray:
+    """``R (x - centroid) / scale`` for each row ``x`` of ``points``, shape (m, 3).
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 3)
+        Original coordinates (mesh units).
+    rotation : array_like, shape (3, 3)
+        The specimen's synchronised orthogonal transform ``R``.
+    centroid : array_like, shape (3,)
+        Centroid of its sample.
+    scale : float
+        Its centroid size; 1 keeps the original size (the aligned meshes and
+        landmark files).
+
+    Cost ``O(m)``.
+    """
+    centred = np.asarray(points, dtype=float) - np.asarray(centroid, dtype=float)
+    return centred @ np.asarray(rotation, dtype=float).T / float(scale)
 
 
 @dataclass
@@ -100,3 +127,9 @@ class CollectionResult:
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def common_frame(self, specimen: str, points, *, original_size: bool = False) -> np.ndarray:
+        """:func:`to_common_frame` of ``points`` (original coordinates of ``specimen``), at unit centroid
+        size, or at the specimen's own size with ``original_size``."""
+        scale = 1.0 if original_size else self.scales[specimen]
+        return to_common_frame(points, self.sync.transforms[specimen], self.centroids[specimen], scale)

@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Iterable, TextIO
 
 from morphoalign.collection.execution import PairOptions, Progress, default_workers, run_pairs
-from morphoalign.collection.export import FORMATS, write_exports
+from morphoalign.collection.export import FORMATS, OUTPUT_FILES, OUTPUT_FOLDERS, write_exports
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, pair_matrices, pending_pairs
 from morphoalign.collection.result import CollectionResult
@@ -29,26 +29,11 @@ from morphoalign.collection.store import (
     store_path,
 )
 from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, synchronise
-from morphoalign.errors import MeshError, MorphoalignError
+from morphoalign.errors import MeshError, MorphoalignError, ParameterError
 from morphoalign.io import load_specimens
-from morphoalign.sampling import sample_specimen
-
-METHODS = ("qbnb", "local")
-SAMPLING_MODES = ("surface", "vertices")
-
-# Files and folders ``--overwrite`` removes from OUT (nothing else is touched).
-_OUTPUT_FILES = (
-    "distances.csv",
-    "energies.csv",
-    "distances.npy",
-    "specimens.txt",
-    "pairs.csv",
-    "transforms.json",
-    "landmarks.morphologika.txt",
-    "landmarks.tps",
-    "landmarks.csv",
-)
-_OUTPUT_FOLDERS = ("aligned", "landmarks")
+from morphoalign.registration.bounds import BOUND_NAMES
+from morphoalign.registration.pair import METHODS
+from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_specimens
 
 
 @dataclass
@@ -97,7 +82,7 @@ def result_parameters(
     sampling: str,
     time_limit: float | None,
     bound: str = "tight",
-    atol: float = 0.0,
+    atol: float | None = None,
 ) -> dict[str, Any]:
     """The parameters that determine the pairwise results (see ``store.RESULT_PARAMETERS``)."""
     return {
@@ -105,7 +90,7 @@ def result_parameters(
         "method": method,
         "bound": bound,
         "rtol": float(rtol),
-        "atol": float(atol),
+        "atol": None if atol is None else float(atol),
         "reflection": bool(reflection),
         "seed": int(seed),
         "sampling": sampling,
@@ -113,29 +98,32 @@ def result_parameters(
     }
 
 
-def _validate(points: int, method: str, rtol: float, sampling: str, sync: str, time_limit: float | None) -> None:
-    if points < 4:
-        raise MorphoalignError(f"--points must be at least 4, not {points}")
-    if method not in METHODS:
-        raise MorphoalignError(f"--method must be one of {', '.join(METHODS)}, not {method!r}")
+def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
+              time_limit: float | None) -> None:
+    """Refuse bad values before anything is read or written (each error names its parameter)."""
+    choices = (("sampling", sampling, SAMPLING_MODES), ("method", method, METHODS), ("bound", bound, BOUND_NAMES),
+               ("sync", sync, SYNC_METHODS))
+    for name, value, allowed in choices:
+        if value not in allowed:
+            raise ParameterError(name, f"must be one of {', '.join(allowed)}, not {value!r}")
+    check_sample_size(points, sampling)
     if not rtol >= 0:
-        raise MorphoalignError(f"--rtol must be non-negative, not {rtol}")
-    if sampling not in SAMPLING_MODES:
-        raise MorphoalignError(f"--sampling must be one of {', '.join(SAMPLING_MODES)}, not {sampling!r}")
-    if sync not in SYNC_METHODS:
-        raise MorphoalignError(f"--sync must be one of {', '.join(SYNC_METHODS)}, not {sync!r}")
+        raise ParameterError("rtol", f"must be non-negative, not {rtol}")
+    if atol is not None and not atol >= 0:
+        raise ParameterError("atol", f"must be non-negative, not {atol}")
     if time_limit is not None and not time_limit > 0:
-        raise MorphoalignError(f"--time-limit must be positive, not {time_limit}")
+        raise ParameterError("time_limit", f"must be positive, not {time_limit}")
 
 
 def _clear_outputs(out: Path) -> None:
     for name in (STORE_NAME, STORE_NAME + "-wal", STORE_NAME + "-shm", STORE_NAME + "-journal"):
         (out / name).unlink(missing_ok=True)
-    for name in _OUTPUT_FILES:
-        (out / name).unlink(missing_ok=True)
-    for name in _OUTPUT_FOLDERS:
-        if (out / name).is_dir():
-            shutil.rmtree(out / name)
+    for names in OUTPUT_FILES.values():
+        for name in names:
+            (out / name).unlink(missing_ok=True)
+    for folder, _ in OUTPUT_FOLDERS.values():
+        if (out / folder).is_dir():
+            shutil.rmtree(out / folder)
 
 
 def align_collection(
@@ -144,7 +132,9 @@ def align_collection(
     *,
     points: int = 200,
     method: str = "qbnb",
+    bound: str = "tight",
     rtol: float = 1e-4,
+    atol: float | None = None,
     reflection: bool = True,
     reference: str | None = None,
     seed: int = 0,
@@ -171,8 +161,12 @@ def align_collection(
         Cloud size ``k`` per specimen.
     method : {"qbnb", "local"}
         Certified global (quasi branch and bound) or local pairwise alignment.
-    rtol : float
-        Relative optimality gap at which a pair is certified.
+    bound : {"tight", "paper", "lipschitz"}
+        Cube bound of the qBnB search.
+    rtol, atol : float
+        A pair is certified when ``energy - lower_bound <= max(atol, rtol *
+        energy)``; ``atol=None`` is the assignment kernel's resolution (see
+        :func:`morphoalign.registration.pair.align_pair`).
     reflection : bool
         Search all of O(3); False restricts to rotations.
     reference : str, optional
@@ -212,28 +206,29 @@ def align_collection(
     ``workers > 1`` must do so under ``if __name__ == "__main__":``.
     """
     started = time.monotonic()
-    _validate(points, method, rtol, sampling, sync, time_limit)
+    _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
+              time_limit=time_limit)
     directory = Path(directory)
     out = Path(out)
     if directory.is_file():
         raise MorphoalignError(f"{directory}: align needs a folder of at least two meshes, not a file")
     if recursive and directory.is_dir() and out.resolve().is_relative_to(directory.resolve()):
         # The aligned meshes written into OUT would be read back as specimens.
-        raise MorphoalignError(f"--out {out} is inside {directory}; with --recursive choose a folder outside it")
+        raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
+                                    "choose a folder outside it")
     with warnings.catch_warnings():
         # Skipped files are reported in the summary instead.
         warnings.simplefilter("ignore")
-        report = load_specimens(
-            directory, recursive=recursive, strict=strict, min_vertices=points
-        )
+        report = load_specimens(directory, recursive=recursive, strict=strict,
+                                min_vertices=required_vertices(points, sampling))
     specimens = report.specimens
     ids = [s.id for s in specimens]
     if reference is not None and reference not in ids:
-        raise MorphoalignError(f"--reference {reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
+        raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
     hashes = {s.id: s.sha256 for s in specimens}
     parameters = result_parameters(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
-        time_limit=time_limit,
+        time_limit=time_limit, bound=bound, atol=atol,
     )
     if out.exists() and not out.is_dir():
         raise MorphoalignError(f"{out}: exists and is not a folder")
@@ -246,22 +241,11 @@ def align_collection(
             check_compatible(out, store.parameters(), store.specimens(), parameters, hashes)
             store.update_parameters({"reference": reference, "sync": sync})
         else:
-            stored = []
-            for s in specimens:
-                try:
-                    cloud = sample_specimen(s, points, mode=sampling, seed=seed)
-                except ValueError as exc:
-                    raise MorphoalignError(f"{s.path}: cannot sample {points} points ({exc})") from None
-                stored.append(
-                    StoredSpecimen(
-                        id=s.id,
-                        mesh_path=str(Path(s.path).resolve()),
-                        sha256=s.sha256,
-                        cloud=cloud.points,
-                        centroid=cloud.centroid,
-                        scale=cloud.scale,
-                    )
-                )
+            stored = [
+                StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
+                               centroid=cloud.centroid, scale=cloud.scale)
+                for s, cloud in zip(specimens, sample_specimens(specimens, points, mode=sampling, seed=seed))
+            ]
             store.initialise(
                 {
                     **parameters,
@@ -283,7 +267,8 @@ def align_collection(
             run_pairs(
                 clouds,
                 todo,
-                PairOptions(method=method, rtol=rtol, reflection=reflection, time_limit=time_limit),
+                PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
+                            time_limit=time_limit),
                 store.add_pair,
                 workers=workers if workers is not None else default_workers(),
                 scheduler=scheduler,

@@ -28,11 +28,14 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, StoredResultsMismatch
 from morphoalign.registration.result import PairAlignment
 
 STORE_NAME = "results.sqlite"
+#: Version of the tables below; a store of an older version is migrated when
+#: opened for writing (``MIGRATIONS[v]`` takes version ``v`` to ``v + 1``).
 SCHEMA_VERSION = 1
+MIGRATIONS: dict[int, Any] = {}
 
 # Parameters whose change changes the pairwise results; a stored run with
 # other values for any of them cannot be resumed.
@@ -141,6 +144,7 @@ class ResultsStore:
             )
         if read_only:
             self._db = self._connect_read_only()
+            self.schema_version = self._check_version(migrate=False)
             return
         try:
             self._db = sqlite3.connect(str(self.path), isolation_level=None)
@@ -151,6 +155,36 @@ class ResultsStore:
             self._db.executescript(_SCHEMA)
         except sqlite3.DatabaseError as exc:
             raise MorphoalignError(f"{self.path}: not a usable results store ({exc})") from None
+        self.schema_version = self._check_version(migrate=True)
+
+    def _check_version(self, *, migrate: bool) -> int:
+        """The store's schema version, after migrating an older one (when writable).
+
+        A store written by a newer version of morphoalign is refused: its
+        tables may hold what this version would misread or drop.
+        """
+        try:
+            row = self._db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise MorphoalignError(f"{self.path}: not a usable results store ({exc})") from None
+        if row is None:  # empty: initialise() writes the current version
+            return SCHEMA_VERSION
+        try:
+            version = int(row[0])
+        except ValueError:
+            raise MorphoalignError(f"{self.path}: not a usable results store (schema version {row[0]!r})") from None
+        if version > SCHEMA_VERSION:
+            raise MorphoalignError(
+                f"{self.path}: written by a newer morphoalign (results store schema {version}; this version reads "
+                f"schemas up to {SCHEMA_VERSION}); upgrade morphoalign to read or continue it"
+            )
+        if version < SCHEMA_VERSION and migrate:
+            with self._transaction():
+                for step in range(version, SCHEMA_VERSION):
+                    MIGRATIONS[step](self._db)
+                self._db.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'", (str(SCHEMA_VERSION),))
+            version = SCHEMA_VERSION
+        return version
 
     def _connect_read_only(self) -> sqlite3.Connection:
         # A WAL database needs its -shm file even to read; on read-only media
@@ -355,17 +389,14 @@ def check_compatible(
 
     Raises
     ------
-    MorphoalignError
+    StoredResultsMismatch
         One line naming the first difference found and telling the user to
-        pick a new output folder or pass ``--overwrite``.
+        pick another output folder or overwrite.
     """
-    advice = "use a new --out folder or --overwrite"
     for key in RESULT_PARAMETERS:
         old, new = stored_parameters.get(key), parameters.get(key)
         if old != new:
-            raise MorphoalignError(
-                f"{out}: existing results were computed with {key}={old!r}, not {key}={new!r}; {advice}"
-            )
+            raise StoredResultsMismatch(out, parameter=key, stored=old, requested=new)
     stored = {s.id: s.sha256 for s in stored_specimens}
     added = sorted(set(hashes) - set(stored))
     removed = sorted(set(stored) - set(hashes))
@@ -375,11 +406,7 @@ def check_compatible(
             parts.append("new: " + ", ".join(added))
         if removed:
             parts.append("missing: " + ", ".join(removed))
-        raise MorphoalignError(
-            f"{out}: existing results cover a different set of specimens ({'; '.join(parts)}); {advice}"
-        )
+        raise StoredResultsMismatch(out, f"existing results cover a different set of specimens ({'; '.join(parts)})")
     changed = sorted(i for i in hashes if hashes[i] != stored[i])
     if changed:
-        raise MorphoalignError(
-            f"{out}: mesh content changed since the results were stored ({', '.join(changed)}); {advice}"
-        )
+        raise StoredResultsMismatch(out, f"mesh content changed since the results were stored ({', '.join(changed)})")

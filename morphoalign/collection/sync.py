@@ -68,8 +68,8 @@ import networkx as nx
 import numpy as np
 
 from morphoalign.collection.result import SyncResult
-from morphoalign.errors import MorphoalignError, MorphoalignWarning
-from morphoalign.registration.result import PairAlignment
+from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError
+from morphoalign.registration.result import PairAlignment, inverse_permutation
 
 SYNC_METHODS = ("spectral", "mst")
 
@@ -123,11 +123,7 @@ def edge_rotation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
 def edge_permutation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
     """``pi_ij``: point ``k`` of ``i`` corresponds to point ``pi_ij[k]`` of ``j``."""
     data = graph.edges[i, j]
-    if data["source"] == i:
-        return data["permutation"]
-    inverse = np.empty_like(data["permutation"])
-    inverse[data["permutation"]] = np.arange(len(data["permutation"]))
-    return inverse
+    return data["permutation"] if data["source"] == i else inverse_permutation(data["permutation"])
 
 
 def minimum_spanning_tree(graph: nx.Graph) -> nx.Graph:
@@ -526,7 +522,7 @@ def synchronise(
     elif method == "mst":
         transforms = synchronise_mst(graph, reference)
     else:
-        raise MorphoalignError(f"--sync must be one of {', '.join(SYNC_METHODS)}, not {method!r}")
+        raise ParameterError("method", f"must be one of {', '.join(SYNC_METHODS)}, not {method!r}")
     transforms = {v: transforms[v] for v in sorted(transforms)}
     per_edge = edge_residuals(graph, transforms)
     residuals = _specimen_residuals(graph, per_edge)
@@ -555,6 +551,4 @@ def synchronise(
 
 def _check_reference(graph: nx.Graph, reference: str) -> None:
     if reference not in graph:
-        raise MorphoalignError(
-            f"--reference {reference!r} is not a specimen (have: {', '.join(sorted(map(str, graph.nodes)))})"
-        )
+        raise ParameterError("reference", f"{reference!r} is not a specimen (have: {', '.join(sorted(map(str, graph.nodes)))})")

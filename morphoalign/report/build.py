@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import math
 import os
 import re
 import shutil
@@ -13,37 +11,40 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Union
 
 import numpy as np
 
+from morphoalign.collection.export import (
+    OUTPUT_FOLDERS,
+    PairRecord,
+    SpecimenRecord,
+    pair_records,
+    specimen_records,
+    write_records_csv,
+)
 from morphoalign.collection.result import CollectionResult
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.registration.result import PairAlignment
 from morphoalign.report import figures as fig
 from morphoalign.report.backend import RenderBackend, probe_offscreen
 from morphoalign.report.geometry import (
+    Clustering,
+    MDSResult,
     View,
     classical_mds,
     cluster_order,
     open_side,
     principal_frame,
-    spanning_tree_edges,
     standard_views,
-    to_common_frame,
 )
 from morphoalign.report.html import MAX_PAIR_ROWS, Table, write_index
 from morphoalign.report.style import FigureStyle
 
 #: Folder of the report inside a run's output folder.
 REPORT_FOLDER = "report"
-#: Files of earlier reports removed before writing a new one, so the page
-#: never shows a stale figure.
+#: Staging folder of a report being drawn (moved into place when complete).
 _STAGING_FOLDER = ".report-staging"
-_OWN_PATTERNS = ("gallery.png", "overlay.png", "distances.png", "mds.png", "convergence_summary.png",
-                 "pair_*.png", "convergence_*.png", "pairs.csv", "specimens.csv", "index.html")
-#: Order of the figures in the page.
-_PAGE_ORDER = ("gallery", "overlay", "pair", "distances", "mds", "convergence_pair", "convergence_summary")
 #: Margin around the largest sampled extent when framing the gallery tiles:
 #: farthest-point samples contain the mesh's extreme points up to a small
 #: fraction of its size.
@@ -116,29 +117,15 @@ def safe_name(text: str) -> str:
     return re.sub(r"[^A-Za-z0-9._-]", "_", text)
 
 
-def parse_size(text: str) -> tuple[float, float]:
-    """``"WxH"`` (inches, e.g. ``"8x6"`` or ``"7.5x5"``) -> ``(W, H)``.
-
-    Raises
-    ------
-    MorphoalignError
-        Naming ``--size`` when the text is not two positive numbers joined by ``x``.
-    """
-    match = re.fullmatch(r"\s*(\d+(?:\.\d*)?)\s*[xX\u00d7]\s*(\d+(?:\.\d*)?)\s*", str(text))
-    if not match:
-        raise MorphoalignError(f"--size: expected WIDTHxHEIGHT in inches such as 8x6, got {text!r}")
-    return float(match.group(1)), float(match.group(2))
-
-
 def _check_options(result: CollectionResult, dpi, size, pair) -> tuple[FigureStyle, tuple[str, str] | None]:
     if not isinstance(dpi, (int, np.integer)) or not 20 <= int(dpi) <= 1200:
-        raise MorphoalignError(f"--dpi: expected a whole number from 20 to 1200, got {dpi!r}")
+        raise ParameterError("dpi", f"expected a whole number from 20 to 1200, got {dpi!r}")
     try:
         width, height = (float(v) for v in size)
     except (TypeError, ValueError):
-        raise MorphoalignError(f"--size: expected WIDTHxHEIGHT in inches, got {size!r}") from None
+        raise ParameterError("size", f"expected (width, height) in inches, got {size!r}") from None
     if not (1.0 <= width <= 60.0 and 1.0 <= height <= 60.0):
-        raise MorphoalignError(f"--size: width and height must be between 1 and 60 inches, got {width:g}x{height:g}")
+        raise ParameterError("size", f"width and height must be between 1 and 60 inches, got {width:g}x{height:g}")
     if len(result.specimens) < 2:
         raise MorphoalignError("report: the results hold fewer than two specimens")
     chosen = None
@@ -146,9 +133,9 @@ def _check_options(result: CollectionResult, dpi, size, pair) -> tuple[FigureSty
         a, b = (str(s) for s in pair)
         for s in (a, b):
             if s not in result.specimens:
-                raise MorphoalignError(f"--pair: no specimen {s!r} in the results (have: {', '.join(result.specimens)})")
+                raise ParameterError("pair", f"no specimen {s!r} in the results (have: {', '.join(result.specimens)})")
         if a == b:
-            raise MorphoalignError(f"--pair: needs two different specimens, got {a!r} twice")
+            raise ParameterError("pair", f"needs two different specimens, got {a!r} twice")
         chosen = (a, b)
     return FigureStyle(dpi=int(dpi), size=(width, height)), chosen
 
@@ -160,7 +147,7 @@ def pair_alignment(result: CollectionResult, a: str, b: str) -> PairAlignment:
         return result.pairs[(a, b)]
     if (b, a) in result.pairs:
         return result.pairs[(b, a)].reversed()
-    raise MorphoalignError(f"--pair: the results hold no alignment of {a} and {b}")
+    raise ParameterError("pair", f"the results hold no alignment of {a} and {b}")
 
 
 def default_pair(result: CollectionResult) -> tuple[str, str]:
@@ -183,7 +170,6 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
     from morphoalign.io import load_mesh
 
     transform = np.asarray(result.sync.transforms[sid], dtype=float)
-    centroid = np.asarray(result.centroids[sid], dtype=float)
     scale = float(result.scales[sid])
     expected = result.parameters.get("sha256", {}) if isinstance(result.parameters.get("sha256"), dict) else {}
     problem = ""
@@ -196,18 +182,19 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
             if sid in expected and mesh.sha256 != expected[sid]:
                 problem = "mesh file changed since alignment"
             else:
-                return to_common_frame(mesh.vertices, centroid, scale, transform), mesh.faces, ""
+                return result.common_frame(sid, mesh.vertices), mesh.faces, ""
         except MorphoalignError as exc:
             problem = f"mesh unreadable ({getattr(exc, 'reason', exc)})"
     else:
         problem = "no mesh path stored"
-    aligned = out_dir / "aligned" / f"{sid}.ply"
+    folder, suffix = OUTPUT_FOLDERS["aligned"]
+    aligned = out_dir / folder / f"{sid}{suffix}"
     if aligned.exists():
         try:
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 mesh = load_mesh(aligned)
-            return mesh.vertices / scale, mesh.faces, f"{problem}; drawn from aligned/{sid}.ply"
+            return mesh.vertices / scale, mesh.faces, f"{problem}; drawn from {folder}/{sid}{suffix}"
         except MorphoalignError:
             pass
     cloud = np.asarray(result.clouds[sid], dtype=float) @ transform.T
@@ -259,19 +246,384 @@ def _publish(staging: Path, report_dir: Path) -> None:
     new_files = sorted(p.name for p in staging.iterdir() if p.is_file())
     for name in sorted(new_files, key=lambda n: n == "index.html"):
         os.replace(staging / name, report_dir / name)
-    for pattern in _OWN_PATTERNS:
+    patterns = [spec.pattern or spec.filename for spec in FIGURES] + [name for name, _ in _TABLE_FILES] + ["index.html"]
+    for pattern in patterns:
         for old in report_dir.glob(pattern):
             if old.is_file() and old.name not in new_files:
                 old.unlink()
     shutil.rmtree(staging, ignore_errors=True)
 
 
-def _write_csv(path: Path, header: list[str], rows: list[list]) -> None:
-    with open(path, "w", newline="", encoding="utf-8") as handle:
-        writer = csv.writer(handle, lineterminator="\n")
-        writer.writerow(header)
-        for row in rows:
-            writer.writerow([repr(float(v)) if isinstance(v, float) else v for v in row])
+# ---------------------------------------------------------------- the report's data, computed once
+
+
+@dataclass
+class ChosenPair:
+    """The pair shown in the correspondence and convergence figures, and why.
+
+    Attributes
+    ----------
+    a, b : str
+        The alignment takes ``a``'s cloud onto ``b``'s.
+    alignment : PairAlignment
+    reason : str
+        Why this pair (shown in the captions).
+    """
+
+    a: str
+    b: str
+    alignment: PairAlignment
+    reason: str
+
+
+@dataclass
+class ReportData:
+    """Everything the report shows, computed once from a :class:`CollectionResult`.
+
+    Attributes
+    ----------
+    result : CollectionResult
+    out_dir : Path
+        The run's output folder.
+    ids : list of str
+    reference : str
+    mirrored : list of bool
+        Per specimen, in ``ids`` order.
+    rtol : float or None
+        The run's relative tolerance (None when zero or unknown).
+    pair : ChosenPair
+    pairs : list of PairRecord
+        Every pair, in specimen order (the pairs table).
+    specimens : list of SpecimenRecord
+        Every specimen (the specimens table).
+    frame : _Frame
+        Views and framing of the cloud figures and the gallery.
+    clustering : Clustering
+    mds : MDSResult
+    tree : list of (int, int)
+        Minimum spanning tree edges as positions in ``ids``.
+    notes : list of str
+        Specimen-level remarks gathered while drawing (a mesh gone, ...).
+    """
+
+    result: CollectionResult
+    out_dir: Path
+    ids: list[str]
+    reference: str
+    mirrored: list[bool]
+    rtol: float | None
+    pair: ChosenPair
+    pairs: list[PairRecord]
+    specimens: list[SpecimenRecord]
+    frame: _Frame
+    clustering: Clustering
+    mds: MDSResult
+    tree: list[tuple[int, int]]
+    notes: list[str] = field(default_factory=list)
+
+
+def report_data(result: CollectionResult, out_dir: Path, pair: tuple[str, str] | None = None) -> ReportData:
+    """Compute the report's data; ``pair`` as checked by :func:`_check_options` (None: the default pair)."""
+    ids = list(result.specimens)
+    if pair is None:
+        a, b = default_pair(result)
+        reason = "the pair with the largest optimality gap"
+    else:
+        a, b = pair
+        reason = "the pair asked for"
+    rtol = result.parameters.get("rtol")
+    position = {s: k for k, s in enumerate(ids)}
+    distances = np.asarray(result.distances, dtype=float)
+    return ReportData(
+        result=result,
+        out_dir=Path(out_dir),
+        ids=ids,
+        reference=result.sync.reference,
+        mirrored=[bool(result.sync.mirrored.get(s, False)) for s in ids],
+        rtol=float(rtol) if isinstance(rtol, (int, float)) and rtol > 0 else None,
+        pair=ChosenPair(a, b, pair_alignment(result, a, b), reason),
+        pairs=sorted(pair_records(result), key=lambda r: (position[r.a], position[r.b])),
+        specimens=specimen_records(result),
+        frame=_frame(result, Path(out_dir)),
+        clustering=cluster_order(distances),
+        mds=classical_mds(distances, 2),
+        tree=sorted((min(position[u], position[v]), max(position[u], position[v])) for u, v in result.mst_edges),
+    )
+
+
+# ---------------------------------------------------------------- figures as data
+
+
+Text = Union[str, Callable[[ReportData], str]]
+
+
+@dataclass(frozen=True)
+class FigureSpec:
+    """One figure of the report.
+
+    Attributes
+    ----------
+    name : str
+        Key, e.g. ``"gallery"``; the list :data:`FIGURES` gives the page order.
+    filename, title, caption : str or callable
+        Text, or a function of the :class:`ReportData` giving it.
+    draw : callable
+        ``draw(data, style, path)`` writes the PNG.
+    needs_rendering : bool
+        Needs the off-screen OpenGL backend (drawn last, after the probe).
+    pattern : str
+        Glob of this figure's files whatever the data (when ``filename`` is
+        a function), so that a new report replaces an old one's.
+    """
+
+    name: str
+    filename: Text
+    title: Text
+    caption: Text
+    draw: Callable[[ReportData, FigureStyle, Path], None]
+    needs_rendering: bool = False
+    pattern: str = ""
+
+    def text(self, attribute: str, data: ReportData) -> str:
+        value = getattr(self, attribute)
+        return value(data) if callable(value) else value
+
+
+def _draw_gallery(data: ReportData, style: FigureStyle, path: Path) -> None:
+    from morphoalign.report.render import TileMesh, render_tiles
+
+    frame = data.frame
+    layout = fig.gallery_layout(len(data.ids), frame.half_widths, frame.half_height, style)
+    tile_notes: list[str] = []
+
+    def tiles():
+        for s, m in zip(data.ids, data.mirrored):
+            vertices, faces, note = _load_surface(data.result, data.out_dir, s)
+            tile_notes.append("points only" if faces is None else "")
+            if note:
+                data.notes.append(f"{s}: {note.lstrip('; ')}")
+            yield TileMesh(vertices=vertices, faces=faces, mirrored=m)
+
+    rows = render_tiles(tiles(), frame.views, parallel_scale=frame.half_height, sizes=layout.sizes)
+    fig.gallery_figure(rows, data.ids, data.mirrored, tile_notes, [v.name for v in frame.views], data.reference,
+                       layout, style, path)
+
+
+def _draw_overlay(data: ReportData, style: FigureStyle, path: Path) -> None:
+    fig.overlay_figure([data.frame.common_clouds[s] for s in data.ids], data.ids, data.reference, data.frame.views,
+                       data.frame.half_extent, style, path)
+
+
+def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
+    result, chosen = data.result, data.pair
+    tb = np.asarray(result.sync.transforms[chosen.b], dtype=float)
+    p = np.asarray(result.clouds[chosen.a], dtype=float)
+    q = np.asarray(result.clouds[chosen.b], dtype=float)
+    moved = chosen.alignment.apply(p) @ tb.T
+    matched = q[np.asarray(chosen.alignment.permutation)] @ tb.T
+    fig.pair_figure(moved, matched, (chosen.a, chosen.b), chosen.alignment, data.frame.views[:2], style, path)
+
+
+def _draw_distances(data: ReportData, style: FigureStyle, path: Path) -> None:
+    fig.distance_figure(np.asarray(data.result.distances, dtype=float), data.ids, data.clustering, style, path)
+
+
+def _draw_mds(data: ReportData, style: FigureStyle, path: Path) -> None:
+    fig.mds_figure(data.mds, data.ids, data.tree, data.reference, data.mirrored, style, path)
+
+
+def _draw_convergence_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
+    fig.convergence_pair_figure(data.pair.alignment, (data.pair.a, data.pair.b), data.rtol, style, path)
+
+
+def _draw_convergence_summary(data: ReportData, style: FigureStyle, path: Path) -> None:
+    keys = [(r.a, r.b) for r in data.pairs]
+    fig.convergence_summary_figure([data.result.pairs[k] for k in keys], data.rtol, style, path)
+
+
+def _pair_file(prefix: str) -> Callable[[ReportData], str]:
+    return lambda data: f"{prefix}_{safe_name(data.pair.a)}_{safe_name(data.pair.b)}.png"
+
+
+#: The report's figures, in page order.
+FIGURES = (
+    FigureSpec(
+        "gallery", "gallery.png", "Alignment gallery",
+        "Every specimen's mesh in the common frame (unit centroid size), seen along the reference's three "
+        "principal axes with the same scale and lighting. Mirrored specimens (reflected relative to the reference) "
+        "are labelled in vermillion with a dashed frame; the reference is in bold.",
+        _draw_gallery, needs_rendering=True),
+    FigureSpec(
+        "overlay", "overlay.png", "Sampled clouds in the common frame",
+        "All sampled point clouds after synchronisation, superimposed and coloured by specimen (reference in "
+        "black), projected along the reference's principal axes.",
+        _draw_overlay),
+    FigureSpec(
+        "pair", _pair_file("pair"), lambda d: f"Correspondences of {d.pair.a} and {d.pair.b}",
+        lambda d: f"{d.pair.a} aligned onto {d.pair.b} by the pairwise optimum (left) beside {d.pair.b} (right), "
+                  f"{d.pair.reason}; each line joins a point to its match and is coloured by the residual distance "
+                  "(viridis: dark = small).",
+        _draw_pair, pattern="pair_*.png"),
+    FigureSpec(
+        "distances", "distances.png", "Distance matrix",
+        "Procrustes distances sqrt(E) between all specimens, rows and columns ordered by average-linkage "
+        "hierarchical clustering (dendrogram on the left).",
+        _draw_distances),
+    FigureSpec(
+        "mds", "mds.png", "Classical MDS",
+        "Classical multidimensional scaling of the distance matrix with the minimum spanning tree (grey) used for "
+        "the landmark correspondences.",
+        _draw_mds),
+    FigureSpec(
+        "convergence_pair", _pair_file("convergence"), lambda d: f"Convergence of {d.pair.a} and {d.pair.b}",
+        lambda d: "Upper bound (best energy found) and certified lower bound against the cumulative number of "
+                  "evaluations of F(R) = min over permutations of E(R, pi); the relative gap; and evaluations per "
+                  f"breadth-first depth (as in Figure 1 of Dym and Kovalsky, 2019), for {d.pair.reason}.",
+        _draw_convergence_pair, pattern="convergence_*_*.png"),
+    FigureSpec(
+        "convergence_summary", "convergence_summary.png", "Certificates over all pairs",
+        "Relative gap against evaluations for every pair (uncertified in vermillion), evaluations per depth "
+        "(median in blue) and each pair's final gap against its total work.",
+        _draw_convergence_summary),
+)
+
+
+def _draw_figures(
+    data: ReportData, style: FigureStyle, folder: Path, specs, backend: Callable[[], RenderBackend]
+) -> tuple[list[Figure], list[FigureProblem]]:
+    """Draw every spec into ``folder``: a figure that fails is reported, never raised.
+
+    Specs that need rendering are drawn last, so that ``backend()`` (which
+    waits for the probe) is called as late as possible.
+    """
+    written: list[Figure] = []
+    problems: list[FigureProblem] = []
+    order = sorted(specs, key=lambda spec: spec.needs_rendering)
+    for spec in order:
+        title = spec.text("title", data)
+        if spec.needs_rendering:
+            found = backend()
+            if not found.available:
+                problems.append(FigureProblem(spec.name, title, found.reason))
+                continue
+        path = folder / spec.text("filename", data)
+        try:
+            spec.draw(data, style, path)
+        except Exception as exc:  # one broken figure must not cost the others
+            if path.exists():
+                path.unlink()
+            problems.append(FigureProblem(spec.name, title, f"{type(exc).__name__}: {exc}".splitlines()[0][:300]))
+            continue
+        written.append(Figure(spec.name, path, title, spec.text("caption", data)))
+    page = [spec.name for spec in specs]
+    written.sort(key=lambda f: page.index(f.name))
+    problems.sort(key=lambda p: page.index(p.name))
+    return written, problems
+
+
+# ---------------------------------------------------------------- the page
+
+
+#: Columns of the page's pair tables: ``(PairRecord field, heading)``.
+_PAIR_TABLE = (("a", "a"), ("b", "b"), ("energy", "energy E"), ("distance", "distance"),
+               ("lower_bound", "lower bound"), ("gap", "gap"), ("relative_gap", "relative gap"),
+               ("certified", "certified"), ("reflection", "reflection"), ("evaluations", "evaluations"),
+               ("depths", "depths"), ("seconds", "seconds"))
+_SPECIMEN_TABLE = (("specimen", "specimen"), ("reference", "reference"), ("mirrored", "mirrored"),
+                   ("residual_degrees", "sync residual (degrees)"), ("outlier", "outlier"),
+                   ("centroid_size", "centroid size"))
+
+
+def _rows(records, columns) -> list[list]:
+    return [[getattr(r, name) for name, _ in columns] for r in records]
+
+
+def page_tables(data: ReportData) -> list[Table]:
+    """The page's tables: uncertified pairs, pairs by gap (at most ``MAX_PAIR_ROWS``), specimens."""
+    by_gap = sorted(data.pairs, key=lambda r: -r.gap)
+    shown = by_gap[:MAX_PAIR_ROWS]
+    uncertified = [r for r in by_gap if not r.certified]
+    headings = [heading for _, heading in _PAIR_TABLE]
+    sync = data.result.sync
+    return [
+        Table("Uncertified pairs", headings, _rows(uncertified, _PAIR_TABLE), [True] * len(uncertified),
+              "Pairs whose optimality gap did not reach the tolerance: their energy is an upper bound only."),
+        Table("Pairs by gap", headings, _rows(shown, _PAIR_TABLE), [not r.certified for r in shown],
+              f"Largest gaps first ({len(shown)} of {len(data.pairs)} pairs; all in pairs.csv)."),
+        Table("Specimens", [heading for _, heading in _SPECIMEN_TABLE], _rows(data.specimens, _SPECIMEN_TABLE),
+              [r.mirrored or r.outlier for r in data.specimens],
+              "Synchronisation residual (degrees): the (lower) median, over a specimen's certified pairs, of the "
+              "angle by which the pair's alignment disagrees with the synchronised frames (the angle of "
+              f"T_i^T T_j R_ij); above {sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the "
+              "specimen's transform to the common frame is a reflection."),
+    ]
+
+
+def page_summary(data: ReportData) -> list[tuple[str, object]]:
+    """The key numbers shown first on the page, as ``(label, value)``."""
+    records, sync = data.pairs, data.result.sync
+    uncertified = sum(not r.certified for r in records)
+    worst = max(records, key=lambda r: r.gap, default=None)
+    seconds = [r.seconds for r in records]
+    residuals = sync.residuals
+    return [
+        ("specimens", len(data.ids)),
+        ("pairs", len(records)),
+        ("certified pairs", f"{len(records) - uncertified} of {len(records)}"
+         + (f" ({uncertified} NOT certified)" if uncertified else "")),
+        ("largest gap", f"{worst.gap:.3g} ({worst.a}, {worst.b})" if worst else "-"),
+        ("reference", data.reference),
+        ("synchronisation", sync.method),
+        ("mirrored specimens", ", ".join(s for s, m in zip(data.ids, data.mirrored) if m) or "none"),
+        ("synchronisation outliers", ", ".join(sync.outliers) or "none"),
+        ("largest synchronisation residual",
+         f"{max(residuals.values()):.3g} degrees (outliers above {sync.threshold:.3g} degrees)" if residuals else "-"),
+        ("synchronisation warnings", "; ".join(sync.warnings) or "none"),
+        ("pair solving time (sum over pairs)", f"{sum(seconds):.2f} s"),
+        ("pair solving time (mean / max per pair)",
+         f"{np.mean(seconds):.3f} s / {max(seconds):.3f} s" if seconds else "-"),
+        ("evaluations of F (total)", int(sum(r.evaluations for r in records))),
+    ]
+
+
+def page_parameters(parameters: dict) -> dict:
+    """The run's parameters for the page (the file digests summarised)."""
+    shown = {k: v for k, v in parameters.items() if k != "sha256"}
+    if isinstance(parameters.get("sha256"), dict):
+        shown["sha256"] = f"{len(parameters['sha256'])} mesh file digests (checked when re-rendering)"
+    return shown
+
+
+#: CSV tables written beside the page: ``(file, description)``.
+_TABLE_FILES = (("pairs.csv", "every pair's energy, bounds, gap and work"),
+                ("specimens.csv", "mirroring, synchronisation residual and centroid size of each specimen"))
+
+
+def _write_page(data: ReportData, figures: list[Figure], problems: list[FigureProblem], folder: Path) -> list[Path]:
+    """Write the CSV tables and ``index.html`` into ``folder``; returns the tables' paths."""
+    tables = [folder / name for name, _ in _TABLE_FILES]
+    write_records_csv(tables[0], data.pairs)
+    write_records_csv(tables[1], data.specimens)
+    entries = [(f.path.name, f.title, f.caption) for f in figures if f.path.exists()]
+    if data.notes:
+        entries = [(n, t, c + " Notes: " + "; ".join(data.notes) + ".") if n == "gallery.png" else (n, t, c)
+                   for n, t, c in entries]
+    write_index(
+        folder / "index.html",
+        title="morphoalign report",
+        lead=f"{len(data.ids)} specimens, {len(data.pairs)} pairs, common frame of {data.reference}. "
+             "Energies are on normalised clouds (unit centroid size), so E lies in [0, 4] and distance = sqrt(E).",
+        summary=page_summary(data),
+        figures=entries,
+        not_rendered=[(p.title, p.reason) for p in problems],
+        tables=page_tables(data),
+        parameters=page_parameters(data.result.parameters),
+        downloads=list(_TABLE_FILES),
+    )
+    return tables
+
+
+# ---------------------------------------------------------------- the driver
 
 
 def build_report(
@@ -285,13 +637,14 @@ def build_report(
 ) -> ReportSummary:
     """Write the report of a finished run to ``out_dir/report``.
 
-    Figures (PNG): the alignment gallery (meshes rendered off-screen, needs
-    OpenGL), the overlay of all sampled clouds, one pair with correspondence
-    lines, the clustered distance heatmap with its dendrogram, the classical
-    MDS with the minimum spanning tree, the convergence of one pair and over
-    all pairs. Tables (CSV and in the page): every pair's bounds and gap,
-    every specimen's mirroring and synchronisation residual. ``index.html``
-    shows all of it and names each figure that could not be made, and why.
+    Figures (PNG, :data:`FIGURES`): the alignment gallery (meshes rendered
+    off-screen, needs OpenGL), the overlay of all sampled clouds, one pair
+    with correspondence lines, the clustered distance heatmap with its
+    dendrogram, the classical MDS with the minimum spanning tree, the
+    convergence of one pair and over all pairs. Tables (CSV and in the
+    page): every pair's bounds and gap, every specimen's mirroring and
+    synchronisation residual. ``index.html`` shows all of it and names each
+    figure that could not be made, and why.
 
     Parameters
     ----------
@@ -316,229 +669,51 @@ def build_report(
 
     Raises
     ------
-    MorphoalignError
+    ParameterError
         Bad ``dpi``, ``size`` or ``pair``. A figure that fails to draw is
         reported in the summary and the page, never raised.
 
     Notes
     -----
-    Cost: ``O(N^2)`` table rows plus one render per specimen and view;
-    a few seconds for ten specimens.
+    Everything is drawn in a staging folder and moved into place at the end
+    (:func:`_publish`), so an interrupted run leaves the previous report
+    whole. Cost: ``O(N^2)`` table rows plus one render per specimen and
+    view; a few seconds for ten specimens.
     """
     started = time.perf_counter()
     style, chosen = _check_options(result, dpi, size, pair)
     out_dir = Path(out_dir)
     final_dir = out_dir / REPORT_FOLDER
-    # Everything is drawn in a staging folder and moved into place at the end,
-    # so an interrupted run leaves the previous report whole.
-    report_dir = out_dir / _STAGING_FOLDER
+    staging = out_dir / _STAGING_FOLDER
     try:
-        shutil.rmtree(report_dir, ignore_errors=True)
-        report_dir.mkdir(parents=True)
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir(parents=True)
         final_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise MorphoalignError(f"{final_dir}: cannot create the report folder ({exc.strerror or exc})") from None
-    a, b = chosen or default_pair(result)
-    alignment = pair_alignment(result, a, b)
-    ids = list(result.specimens)
-    reference = result.sync.reference
-    mirrored = [bool(result.sync.mirrored.get(s, False)) for s in ids]
-    rtol = result.parameters.get("rtol")
-    rtol = float(rtol) if isinstance(rtol, (int, float)) and rtol > 0 else None
-    frame = _frame(result, out_dir)
-    probe_pool = ThreadPoolExecutor(max_workers=1)
-    pending_probe = probe_pool.submit(probe or probe_offscreen)
-    written: list[Figure] = []
-    problems: list[FigureProblem] = []
-    notes: list[str] = []
+    # The probe (a child process) runs while the figures that need no OpenGL are drawn.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(probe or probe_offscreen)
 
-    def attempt(name: str, filename: str, title: str, caption: str, draw: Callable[[Path], None]) -> None:
-        path = report_dir / filename
-        try:
-            draw(path)
-        except Exception as exc:  # one broken figure must not cost the others
-            if path.exists():
-                path.unlink()
-            problems.append(FigureProblem(name, title, f"{type(exc).__name__}: {exc}".splitlines()[0][:300]))
-            return
-        written.append(Figure(name, path, title, caption))
+        def backend() -> RenderBackend:
+            try:
+                return pending.result()
+            except Exception as exc:  # a custom probe that fails means: no rendering
+                return RenderBackend(available=False, window="",
+                                     reason=f"rendering probe failed ({type(exc).__name__}: {exc})")
 
-    # overlay of all clouds, and one pair
-    attempt("overlay", "overlay.png", "Sampled clouds in the common frame",
-            "All sampled point clouds after synchronisation, superimposed and coloured by specimen "
-            "(reference in black), projected along the reference's principal axes.",
-            lambda path: fig.overlay_figure([frame.common_clouds[s] for s in ids], ids, reference,
-                                            frame.views, frame.half_extent, style, path))
-    pair_file = f"pair_{safe_name(a)}_{safe_name(b)}.png"
-
-    def draw_pair(path: Path) -> None:
-        tb = np.asarray(result.sync.transforms[b], dtype=float)
-        p = np.asarray(result.clouds[a], dtype=float)
-        q = np.asarray(result.clouds[b], dtype=float)
-        moved = (p @ np.asarray(alignment.rotation).T + np.asarray(alignment.translation)) @ tb.T
-        matched = q[np.asarray(alignment.permutation)] @ tb.T
-        fig.pair_figure(moved, matched, (a, b), alignment, frame.views[:2], style, path)
-
-    attempt("pair", pair_file, f"Correspondences of {a} and {b}",
-            f"{a} aligned onto {b} by the pairwise optimum (left) beside {b} (right); each line joins a point "
-            "to its match and is coloured by the residual distance (viridis: dark = small).", draw_pair)
-
-    # distances
-    distances = np.asarray(result.distances, dtype=float)
-    clustering = cluster_order(distances)
-    attempt("distances", "distances.png", "Distance matrix",
-            "Procrustes distances sqrt(E) between all specimens, rows and columns ordered by average-linkage "
-            "hierarchical clustering (dendrogram on the left).",
-            lambda path: fig.distance_figure(distances, ids, clustering, style, path))
-    index_of = {s: k for k, s in enumerate(ids)}
-    tree = sorted((min(index_of[u], index_of[v]), max(index_of[u], index_of[v]))
-                  for u, v in result.mst_edges if u in index_of and v in index_of)
-    if len(tree) != len(ids) - 1:
-        tree = spanning_tree_edges(distances)
-    attempt("mds", "mds.png", "Classical MDS",
-            "Classical multidimensional scaling of the distance matrix with the minimum spanning tree "
-            "(grey) used for the landmark correspondences.",
-            lambda path: fig.mds_figure(classical_mds(distances, 2), ids, tree, reference, mirrored, style, path))
-
-    # certificates
-    attempt("convergence_pair", f"convergence_{safe_name(a)}_{safe_name(b)}.png", f"Convergence of {a} and {b}",
-            "Upper bound (best energy found) and certified lower bound against the cumulative number of "
-            "evaluations of F(R) = min over permutations of E(R, pi); the relative gap; and evaluations per "
-            "breadth-first depth (as in Figure 1 of Dym and Kovalsky, 2019).",
-            lambda path: fig.convergence_pair_figure(alignment, (a, b), rtol, style, path))
-    keys = sorted(result.pairs, key=lambda k: (index_of.get(k[0], 0), index_of.get(k[1], 0)))
-    attempt("convergence_summary", "convergence_summary.png", "Certificates over all pairs",
-            "Relative gap against evaluations for every pair (uncertified in vermillion), evaluations per "
-            "depth (median in blue) and each pair's final gap against its total work.",
-            lambda path: fig.convergence_summary_figure([result.pairs[k] for k in keys], rtol, style, path))
-
-    # gallery, the only figure that needs OpenGL: drawn last, so that the
-    # probe (a child process) runs while the other figures are drawn
-    gallery_title = "Alignment gallery"
-    try:
-        backend = pending_probe.result()
-    except Exception as exc:  # a custom probe that fails means: no rendering
-        backend = RenderBackend(available=False, window="", reason=f"rendering probe failed ({type(exc).__name__}: {exc})")
-    probe_pool.shutdown()
-    if backend.available:
-        def draw_gallery(path: Path) -> None:
-            from morphoalign.report.render import TileMesh, render_tiles
-
-            layout = fig.gallery_layout(len(ids), frame.half_widths, frame.half_height, style)
-            tile_notes = []
-
-            def tiles():
-                for s, m in zip(ids, mirrored):
-                    vertices, faces, note = _load_surface(result, out_dir, s)
-                    tile_notes.append("points only" if faces is None else "")
-                    if note:
-                        notes.append(f"{s}: {note.lstrip('; ')}")
-                    yield TileMesh(vertices=vertices, faces=faces, mirrored=m)
-
-            rows = render_tiles(tiles(), frame.views, parallel_scale=frame.half_height, sizes=layout.sizes)
-            fig.gallery_figure(rows, ids, mirrored, tile_notes, [v.name for v in frame.views], reference,
-                               layout, style, path)
-
-        attempt("gallery", "gallery.png", gallery_title,
-                "Every specimen's mesh in the common frame (unit centroid size), seen along the reference's "
-                "three principal axes with the same scale and lighting. Mirrored specimens (reflected relative "
-                "to the reference) are labelled in vermillion with a dashed frame; the reference is in bold.",
-                draw_gallery)
-    else:
-        problems.append(FigureProblem("gallery", gallery_title, backend.reason))
-
-    # tables
-    pair_rows = []
-    for k in keys:
-        al = result.pairs[k]
-        rel = al.gap / al.energy if al.energy > 0 else (0.0 if al.gap <= 0 else math.inf)
-        pair_rows.append([k[0], k[1], float(al.energy), float(al.distance), float(al.lower_bound), float(al.gap),
-                          float(rel), bool(al.certified), bool(al.is_reflection), int(al.evaluations),
-                          len(al.evaluations_per_depth), float(al.seconds), al.method, al.bound])
-    pair_header = ["a", "b", "energy", "distance", "lower_bound", "gap", "relative_gap", "certified", "reflection",
-                   "evaluations", "depths", "seconds", "method", "bound"]
-    residuals = result.sync.residuals
-    specimen_rows = [[s, s == reference, mirrored[k], float(residuals.get(s, float("nan"))),
-                      s in result.sync.outliers, float(result.scales[s]), str(result.mesh_paths.get(s, ""))]
-                     for k, s in enumerate(ids)]
-    specimen_header = ["specimen", "reference", "mirrored", "sync_residual_degrees", "outlier", "centroid_size", "mesh"]
-    tables = [report_dir / "pairs.csv", report_dir / "specimens.csv"]
-    _write_csv(tables[0], pair_header, pair_rows)
-    _write_csv(tables[1], specimen_header, specimen_rows)
-
-    by_gap = sorted(range(len(pair_rows)), key=lambda r: (-pair_rows[r][5], r))
-    shown = by_gap[:MAX_PAIR_ROWS]
-    uncertified = [r for r in by_gap if not pair_rows[r][7]]
-    gap_columns = ["a", "b", "energy E", "distance", "lower bound", "gap", "relative gap", "certified",
-                   "reflection", "evaluations", "depths", "seconds"]
-    page_tables = [
-        Table("Uncertified pairs", gap_columns, [pair_rows[r][:12] for r in uncertified], [True] * len(uncertified),
-              "Pairs whose optimality gap did not reach the tolerance: their energy is an upper bound only."),
-        Table("Pairs by gap", gap_columns, [pair_rows[r][:12] for r in shown],
-              [not pair_rows[r][7] for r in shown],
-              f"Largest gaps first ({len(shown)} of {len(pair_rows)} pairs; all in pairs.csv)."),
-        Table("Specimens", ["specimen", "reference", "mirrored", "sync residual (degrees)", "outlier", "centroid size"],
-              [row[:6] for row in specimen_rows], [row[2] or row[4] for row in specimen_rows],
-              "Synchronisation residual (degrees): median, over a specimen's certified pairs, of the angle by "
-              "which the pair's alignment disagrees with the synchronised frames (the angle of T_i^T T_j R_ij); "
-              f"above {result.sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the specimen's "
-              "transform to the common frame is a reflection."),
-    ]
-    seconds = [result.pairs[k].seconds for k in keys]
-    evaluations = [result.pairs[k].evaluations for k in keys]
-    n_unc = len(uncertified)
-    worst = pair_rows[by_gap[0]] if by_gap else None
-    summary = [
-        ("specimens", len(ids)),
-        ("pairs", len(keys)),
-        ("certified pairs", f"{len(keys) - n_unc} of {len(keys)}" + (f" ({n_unc} NOT certified)" if n_unc else "")),
-        ("largest gap", f"{worst[5]:.3g} ({worst[0]}, {worst[1]})" if worst else "-"),
-        ("reference", reference),
-        ("synchronisation", result.sync.method),
-        ("mirrored specimens", ", ".join(s for s, m in zip(ids, mirrored) if m) or "none"),
-        ("synchronisation outliers", ", ".join(result.sync.outliers) or "none"),
-        ("largest synchronisation residual",
-         f"{max(residuals.values()):.3g} degrees (outliers above {result.sync.threshold:.3g} degrees)"
-         if residuals else "-"),
-        ("synchronisation warnings", "; ".join(result.sync.warnings) or "none"),
-        ("pair solving time (sum over pairs)", f"{sum(seconds):.2f} s"),
-        ("pair solving time (mean / max per pair)",
-         f"{np.mean(seconds):.3f} s / {max(seconds):.3f} s" if seconds else "-"),
-        ("evaluations of F (total)", int(sum(evaluations))),
-    ]
-    parameters = {k: v for k, v in result.parameters.items() if k != "sha256"}
-    if isinstance(result.parameters.get("sha256"), dict):
-        parameters["sha256"] = f"{len(result.parameters['sha256'])} mesh file digests (checked when re-rendering)"
-    written.sort(key=lambda f: _PAGE_ORDER.index(f.name))
-    problems.sort(key=lambda p: _PAGE_ORDER.index(p.name))
-    not_rendered = [(p.title, p.reason) for p in problems]
-    figure_entries = [(f.path.name, f.title, f.caption) for f in written if f.path.exists()]
-    if notes:
-        figure_entries = [(n, t, c + " Notes: " + "; ".join(notes) + ".") if n == "gallery.png" else (n, t, c)
-                          for n, t, c in figure_entries]
-    index = report_dir / "index.html"
-    write_index(
-        index,
-        title="morphoalign report",
-        lead=f"{len(ids)} specimens, {len(keys)} pairs, common frame of {reference}. "
-             "Energies are on normalised clouds (unit centroid size), so E lies in [0, 4] and distance = sqrt(E).",
-        summary=summary,
-        figures=figure_entries,
-        not_rendered=not_rendered,
-        tables=page_tables,
-        parameters=parameters,
-        downloads=[("pairs.csv", "every pair's energy, bounds, gap and work"),
-                   ("specimens.csv", "mirroring, synchronisation residual and centroid size of each specimen")],
-    )
-    _publish(report_dir, final_dir)
-    written = [dataclasses.replace(f, path=final_dir / f.path.name) for f in written]
+        data = report_data(result, out_dir, chosen)
+        figures, problems = _draw_figures(data, style, staging, FIGURES, backend)
+        found = backend()
+    tables = _write_page(data, figures, problems, staging)
+    _publish(staging, final_dir)
     return ReportSummary(
         report_dir=final_dir,
-        index=final_dir / index.name,
-        figures=written,
+        index=final_dir / "index.html",
+        figures=[dataclasses.replace(f, path=final_dir / f.path.name) for f in figures],
         not_rendered=problems,
         tables=[final_dir / t.name for t in tables],
-        backend=backend,
-        notes=notes,
+        backend=found,
+        notes=data.notes,
         seconds=time.perf_counter() - started,
     )

@@ -10,7 +10,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.cluster import hierarchy
-from scipy.sparse.csgraph import minimum_spanning_tree
 from scipy.spatial.distance import squareform
 
 
@@ -141,20 +140,6 @@ def standard_views(frame: PrincipalFrame) -> list[View]:
     return views
 
 
-def to_common_frame(
-    vertices: np.ndarray, centroid: np.ndarray, scale: float, transform: np.ndarray
-) -> np.ndarray:
-    """Mesh vertices in the collection's common frame.
-
-    ``x = T ((v - c) / s)`` for each raw vertex ``v`` (V, 3), with the
-    specimen's sample centroid ``c`` (3,), centroid size ``s`` (raw units)
-    and synchronised orthogonal ``T`` (3, 3). The result is in normalised
-    units (the sampled cloud has unit centroid size). Cost: O(V).
-    """
-    v = np.asarray(vertices, dtype=float)
-    return ((v - np.asarray(centroid, dtype=float)) / float(scale)) @ np.asarray(transform, dtype=float).T
-
-
 def classical_mds(distances: np.ndarray, dims: int = 2) -> "MDSResult":
     """Classical (Torgerson) multidimensional scaling of a distance matrix.
 
@@ -257,18 +242,3 @@ def cluster_order(distances: np.ndarray) -> Clustering:
     else:
         z = hierarchy.linkage(condensed, method="average", optimal_ordering=True)
     return Clustering(linkage=z, order=np.asarray(hierarchy.leaves_list(z), dtype=int))
-
-
-def spanning_tree_edges(distances: np.ndarray) -> list[tuple[int, int]]:
-    """Edges ``(i, j)``, ``i < j``, of a minimum spanning tree on ``distances`` (N, N).
-
-    Zero off-diagonal distances (identical specimens) are kept as edges by
-    shifting all weights by a tiny constant. Cost: O(N^2 log N).
-    """
-    d = np.asarray(distances, dtype=float)
-    n = d.shape[0]
-    w = 0.5 * (d + d.T) + 1e-12 * max(float(np.abs(d).max()), 1.0)
-    np.fill_diagonal(w, 0.0)
-    tree = minimum_spanning_tree(w).tocoo()
-    edges = sorted((int(min(a, b)), int(max(a, b))) for a, b in zip(tree.row, tree.col))
-    return edges if n > 1 else []
