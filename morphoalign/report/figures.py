@@ -25,7 +25,7 @@ from matplotlib.patches import Rectangle
 from matplotlib.ticker import NullFormatter
 from scipy.cluster import hierarchy
 
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, relative_gap
 from morphoalign.report.geometry import Clustering, MDSResult, View
 from morphoalign.report.style import (
     FLAG_COLOUR,
@@ -544,12 +544,11 @@ def _decades(ax, axes: str = "xy", floor: float | None = None) -> None:
         axis.set_minor_formatter(NullFormatter())
 
 
-def relative_gap(upper, lower) -> np.ndarray:
-    """``(U - L) / max(U, 1e-12)``, clipped below at :data:`GAP_FLOOR` for log axes."""
-    upper = np.asarray(upper, dtype=float)
-    lower = np.asarray(lower, dtype=float)
-    gap = (upper - lower) / np.maximum(upper, 1e-12)
-    return np.clip(np.nan_to_num(gap, nan=1.0, posinf=1.0), GAP_FLOOR, None)
+def log_gap(upper, lower) -> np.ndarray:
+    """:func:`morphoalign.registration.result.relative_gap` of each ``(U, L)``, for log axes: clipped below at
+    :data:`GAP_FLOOR`, and an infinite gap (a positive gap at zero energy) drawn at 1."""
+    gaps = np.array([relative_gap(u - lo, u) for u, lo in zip(np.asarray(upper, float), np.asarray(lower, float))])
+    return np.clip(np.nan_to_num(gaps, nan=1.0, posinf=1.0), GAP_FLOOR, None)
 
 
 def convergence_pair_figure(
@@ -575,7 +574,7 @@ def convergence_pair_figure(
             ax_b.plot(x, lower, "-s", color=OKABE_ITO["blue"], markersize=3, label="lower bound")
             _decades(ax_b, "x")
             ax_b.legend(fontsize=8, frameon=False)
-            ax_g.plot(x, relative_gap(upper, lower), "-o", color=OKABE_ITO["bluish green"], markersize=3)
+            ax_g.plot(x, log_gap(upper, lower), "-o", color=OKABE_ITO["bluish green"], markersize=3)
             if rtol:
                 ax_g.axhline(rtol, color="#666666", linestyle="--", linewidth=1)
                 ax_g.annotate("tolerance", (x.min(), rtol), fontsize=8, color="#444444", va="bottom")
@@ -632,7 +631,7 @@ def convergence_summary_figure(
                 if len(evals):
                     # a marker per depth when there are few, so a one-entry
                     # history (a local method) still shows
-                    ax_g.plot(np.maximum(evals, 1), relative_gap(upper, lower), marker="o" if len(evals) < 3 else "",
+                    ax_g.plot(np.maximum(evals, 1), log_gap(upper, lower), marker="o" if len(evals) < 3 else "",
                               markersize=4, color=OKABE_ITO["blue"] if al.certified else FLAG_COLOUR,
                               alpha=alpha if al.certified else 0.9, linewidth=0.9)
         if rtol:
@@ -661,7 +660,7 @@ def convergence_summary_figure(
         ax_e.set_ylabel("evaluations at depth")
         ax_e.set_title("evaluations per depth")
         total = np.array([max(al.evaluations, 1) for al in alignments], dtype=float)
-        final = relative_gap([al.energy for al in alignments], [al.lower_bound for al in alignments])
+        final = log_gap([al.energy for al in alignments], [al.lower_bound for al in alignments])
         ok = np.array([al.certified for al in alignments], dtype=bool)
         if ok.any():
             ax_s.scatter(total[ok], final[ok], s=18, c=OKABE_ITO["blue"], label="certified")
