@@ -88,3 +88,22 @@ def test_public_api_shows_real_signatures():
     parameters = inspect.signature(morphoalign.align_pair).parameters
     assert {"method", "rtol", "atol", "reflection", "time_limit"} <= set(parameters)
     assert inspect.signature(morphoalign.align_pair).return_annotation in ("PairAlignment", PairAlignment)
+
+
+def test_initial_rotation_refines_a_dense_sample_from_a_sparse_certificate():
+    # Nested samples: the first 30 points of the dense clouds are the sparse ones.
+    rng = np.random.default_rng(91)
+    P = normalised(rng.normal(size=(120, 3)) * [3, 2, 1])
+    R = random_rotation(rng)
+    Q = P @ R.T + 1e-4 * rng.normal(size=P.shape)
+    order = np.concatenate([rng.permutation(30), 30 + rng.permutation(90)])
+    Q = Q[order]
+    sparse = morphoalign.align_pair(P[:30], Q[:30])
+    dense = morphoalign.align_pair(P, Q, method="local", initial_rotation=sparse.rotation)
+    certified = morphoalign.align_pair(P, Q, initial_rotation=dense.rotation)
+    assert certified.certified and dense.energy <= certified.energy + certified.tolerance + 1e-9
+    np.testing.assert_array_equal(order[dense.permutation], np.arange(120))
+    with pytest.raises(ValueError, match="orthogonal"):
+        morphoalign.align_pair(P, Q, initial_rotation=2 * np.eye(3))
+    with pytest.raises(ValueError, match="reflection=False"):
+        morphoalign.align_pair(P, Q, initial_rotation=-np.eye(3), reflection=False)

@@ -73,13 +73,17 @@ def scipy_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
                                    np.ascontiguousarray(Y, dtype=np.float64))
 
 
-def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
+def max_inner_assignment(X: np.ndarray, Y: np.ndarray, *, warm: InnerMatch | None = None) -> InnerMatch:
     """Exact maximum-benefit assignment of the rows of ``X`` to the rows of ``Y``.
 
     Parameters
     ----------
     X, Y : ndarray, shape (n, 3)
         Point sets (``X`` typically the rotated ``P``).
+    warm : InnerMatch, optional
+        The solve of a nearby problem (e.g. the previous rotation of an
+        alternating refinement): its prices and permutation warm-start the
+        auction, which changes the work, not the guarantee.
 
     Returns
     -------
@@ -93,7 +97,10 @@ def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
     about ``1e-9 (max B - min B)`` in benefit (see :mod:`morphoalign.assignment`),
     and ``upper`` is a certified upper bound.  ``O(n^2)`` per scaling phase.
     """
-    match = assign_inner_product(X, Y)
+    if warm is not None and warm.prices is not None:
+        match = assign_inner_product(X, Y, prices=warm.prices, permutation=warm.permutation)
+    else:
+        match = assign_inner_product(X, Y)
     return InnerMatch(permutation=match.permutation, value=match.value, upper=match.upper,
                       prices=match.prices)
 

@@ -113,10 +113,12 @@ def refine(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, *, max_iterations
     best_R, best_perm, best_energy = None, None, np.inf
     evaluations = 0
     timed_out = False
+    match = None
     for _ in range(max_iterations):
         R3 = np.eye(3)
         R3[:d, :d] = R
-        match = max_inner_assignment(P3 @ R3.T, Q3)
+        # Each step moves R a little: the previous solve warm-starts the next.
+        match = max_inner_assignment(P3 @ R3.T, Q3, warm=match)
         evaluations += 1
         energy = max(sum_sq - 2.0 * match.value, 0.0)
         if energy < best_energy:

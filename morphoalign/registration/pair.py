@@ -9,7 +9,7 @@ import numpy as np
 
 from morphoalign.registration.bounds import BOUND_NAMES, singular_values
 from morphoalign.registration.geometry import matched_energy
-from morphoalign.registration.local import align_local
+from morphoalign.registration.local import align_local, refine
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
 
@@ -88,7 +88,7 @@ def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
 def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float = 1e-4,
                atol: float | None = None, reflection: bool = True, max_evaluations: int | None = None,
                time_limit: float | None = None, max_boxes: int | None = None,
-               workers: int = 1) -> PairAlignment:
+               initial_rotation=None, workers: int = 1) -> PairAlignment:
     """Globally optimal (certified) or local orthogonal alignment of two equal-size clouds.
 
     Minimises ``E(R, t, pi) = sum_i ||R p_i + t - q_pi(i)||^2`` over orthogonal
@@ -132,6 +132,13 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     max_boxes : int, optional
         Cap on the live cubes of the search (default: what fits in 512 MiB
         of warm-start state); exceeded -> ``certified=False``.
+    initial_rotation : array_like, shape (d, d), optional
+        A starting guess, orthogonal (e.g. the rotation of the same pair
+        certified at fewer points, or a stored result): the local method
+        then refines from it alone instead of from the principal-axis
+        starts, and qBnB starts from that refinement.  With
+        ``method="local"`` this is "the exact assignment at that rotation
+        followed by alternating assignment / Procrustes".
     workers : int
         Threads for the evaluations of one depth (1 inside collection runs).
 
@@ -178,6 +185,13 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ValueError(f"max_boxes must be at least 1, got {max_boxes}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    if initial_rotation is not None:
+        initial_rotation = np.asarray(initial_rotation, dtype=np.float64)
+        if initial_rotation.shape != (P.shape[1],) * 2 or not np.all(np.isfinite(initial_rotation)) or \
+                not np.allclose(initial_rotation.T @ initial_rotation, np.eye(P.shape[1]), atol=1e-6):
+            raise ValueError(f"initial_rotation must be an orthogonal {P.shape[1]}x{P.shape[1]} matrix")
+        if not reflection and np.linalg.det(initial_rotation) < 0:
+            raise ValueError("initial_rotation is a reflection but reflection=False")
 
     d = P.shape[1]
     n = len(P)
@@ -196,7 +210,10 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
     atol_n = floor if atol is None else atol / energy_unit
 
-    local = align_local(Pn, Qn, reflection=reflection, deadline=deadline)
+    if initial_rotation is None:
+        local = align_local(Pn, Qn, reflection=reflection, deadline=deadline)
+    else:
+        local = refine(Pn, Qn, initial_rotation, deadline=deadline)
     invariant = invariant_lower_bound(Pn, Qn)
     if method == "local":
         rotation, permutation = local.rotation, local.permutation
