@@ -120,6 +120,7 @@ __all__ = [
     "linear_assignment_nb",
     "assign_inner_product_nb",
     "dual_upper_bound_nb",
+    "dual_bounds_nb",
 ]
 
 #: Target of ``n * quantum / (hi - lo)``: the real sub-optimality of an exact
@@ -615,41 +616,101 @@ def _coordinate_columns(X):
 
 
 @njit(cache=True, nogil=True)
-def dual_upper_bound_nb(X, Y, prices):
-    """Jitted :func:`dual_upper_bound` (float64 C-contiguous inputs)."""
-    n = X.shape[0]
+def _offset_maxima(A, B, offsets, out):
+    """``out[i] = max_k (<a_i, b_k> - offsets[k])`` for ``(n, 3)`` arrays ``A``, ``B``; ``O(n m)``.
+
+    Works in the dtype of ``A`` (float64 or float32; ``B``, ``offsets`` and
+    ``out`` of the same dtype).  Outer loop over ``k`` on a struct-of-arrays
+    copy of ``A``: the inner loop updates independent maxima (no
+    loop-carried dependency) and vectorises; a per-row max reduction over
+    floats does not without fastmath.  About 5x faster at n = 200 than the
+    row-wise loop (benchmarks/results/assignment.txt).
+    """
+    a0, a1, a2 = _coordinate_columns(A)
+    out[:] = -np.inf
+    for k in range(B.shape[0]):
+        b0 = B[k, 0]
+        b1 = B[k, 1]
+        b2 = B[k, 2]
+        off = offsets[k]
+        for i in range(A.shape[0]):
+            val = a0[i] * b0 + a1[i] * b1 + a2[i] * b2 - off
+            if val > out[i]:
+                out[i] = val
+
+
+@njit(cache=True, nogil=True)
+def _sum_and_size(values):
+    """``(sum, sum of |.|, max |.|)`` in float64."""
     total = 0.0
     size = 0.0
     vmax = 0.0
-    for j in range(n):
-        total += prices[j]
-        size += abs(prices[j])
-        if abs(prices[j]) > vmax:
-            vmax = abs(prices[j])
+    for k in range(values.shape[0]):
+        v = np.float64(values[k])
+        total += v
+        size += abs(v)
+        vmax = max(vmax, abs(v))
+    return total, size, vmax
+
+
+@njit(cache=True, nogil=True)
+def dual_bounds_nb(X, Y, prices, sweep_from, single):
+    """Weak-duality bounds on ``max_pi sum_i <x_i, y_pi(i)>`` from column prices ``v``.
+
+    ``first = sum_j v_j + sum_i u_i`` with ``u_i = max_j (<x_i, y_j> - v_j)``
+    (:func:`dual_upper_bound`); when ``first >= sweep_from`` (pass ``inf``
+    for never) also ``second = sum_i u_i + sum_j v'_j``, ``v'_j = max_i
+    (<x_i, y_j> - u_i)``: the pair ``(u, v')`` is feasible and ``v' <= v``,
+    so ``second <= first`` up to rounding (one step of block coordinate
+    descent on the dual; ``inf`` when not computed).  Returns ``(first,
+    second)``, both certified upper bounds; ``second`` costs one more pass.
+
+    Rounding.  With unit roundoff ``u_p`` of the working precision (float32
+    when ``single``: inputs rounded to it, half the memory and twice the
+    vector lanes; else float64), every computed ``<x_i, y_j> - w`` is within
+    ``e = 8 u_p (sqrt(3) max|x| max|y| + max|w|)`` of the exact value.  The
+    computed ``u`` are used as they are (any row values are dual variables);
+    each computed maximum is at most ``e`` below the exact one, so adding
+    ``n e`` to each sum, plus float64 summation error, keeps both bounds
+    certified.  Prices are shifted to a zero mid-range first (the bounds are
+    shift-invariant) to keep ``|w|`` small.  ``O(n^2)`` per pass.
+    """
+    n = X.shape[0]
+    if n == 0:
+        return 0.0, 0.0
     xmax, ymax = _max_row_norms(X, Y)
-    # Column-outer order over a struct-of-arrays copy of X: the inner loop
-    # updates n independent row maxima (no loop-carried dependency), which
-    # the compiler vectorises; a per-row max reduction over floats is not
-    # vectorised without fastmath.  Each entry is rounded exactly as in the
-    # row-wise sum (same operations, same order), so the margin is unchanged.
-    # About 5x faster at n = 200 (benchmarks/results/assignment.txt).
-    x0, x1, x2 = _coordinate_columns(X)
-    best = np.full(n, -np.inf)
-    for j in range(n):
-        y0 = Y[j, 0]
-        y1 = Y[j, 1]
-        y2 = Y[j, 2]
-        vj = prices[j]
-        for i in range(n):
-            val = x0[i] * y0 + x1[i] * y1 + x2[i] * y2 - vj
-            if val > best[i]:
-                best[i] = val
-    for i in range(n):
-        total += best[i]
-    # float64 rounding of n dot products and 2n additions of terms bounded
-    # by |v| + |x||y|.
-    margin = 8.0 * (n + 4) * _U * (size + n * (xmax * ymax + vmax))
-    return total + margin
+    centre = 0.5 * (prices.min() + prices.max())
+    if single:
+        return _dual_bounds(X.astype(np.float32), Y.astype(np.float32), (prices - centre).astype(np.float32),
+                            centre, 2.0**-24, xmax, ymax, sweep_from)
+    return _dual_bounds(X, Y, prices - centre, centre, _U, xmax, ymax, sweep_from)
+
+
+@njit(cache=True, nogil=True)
+def _dual_bounds(X, Y, v, centre, unit, xmax, ymax, sweep_from):
+    """:func:`dual_bounds_nb` in the dtype of the (shifted) inputs; ``unit`` its roundoff."""
+    n = X.shape[0]
+    u = np.empty(n, dtype=v.dtype)
+    scale = np.sqrt(3.0) * xmax * ymax
+    v_total, v_size, v_max = _sum_and_size(v)
+    _offset_maxima(X, Y, v, u)
+    u_total, u_size, u_max = _sum_and_size(u)
+    summation = 4.0 * (n + 2) * _U
+    first = (v_total + u_total + 8.0 * n * unit * (scale + v_max)
+             + summation * (v_size + u_size) + 4.0 * n * _U * abs(centre))
+    if not first >= sweep_from:
+        return first, np.inf
+    w = np.empty_like(u)
+    _offset_maxima(Y, X, u, w)
+    w_total, w_size, _ = _sum_and_size(w)
+    second = u_total + w_total + 8.0 * n * unit * (scale + u_max) + summation * (u_size + w_size)
+    return first, second
+
+
+@njit(cache=True, nogil=True)
+def dual_upper_bound_nb(X, Y, prices):
+    """Jitted :func:`dual_upper_bound` (float64 C-contiguous inputs)."""
+    return dual_bounds_nb(X, Y, prices, np.inf, False)[0]
 
 
 @njit(cache=True)

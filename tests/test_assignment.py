@@ -23,6 +23,7 @@ from morphoalign.assignment import (
     STOP_KEEP,
     assign_inner_product,
     assign_inner_product_nb,
+    dual_bounds_nb,
     dual_upper_bound,
     dual_upper_bound_nb,
     linear_assignment,
@@ -631,6 +632,44 @@ def test_child_discarded_by_parent_prices_is_really_worse():
         assert true_max(child_X, Q) <= bound
         # the bound loosens with the perturbation but stays finite and useful
         assert bound - true_max(child_X, Q) <= 4 * theta
+
+
+@pytest.mark.parametrize("kind", ["gauss", "tooth"])
+def test_swept_and_single_precision_bounds_are_never_violated(kind):
+    """dual_bounds_nb: both bounds, float64 and float32, never below the true maximum; the sweep helps."""
+    rng = np.random.default_rng(54)
+    improved = 0
+    for trial in range(40):
+        n = int(rng.integers(3, 80))
+        P, Q, R = random_pair(n, rng, kind)
+        X = rotated(P, R)
+        truth = true_max(X, Q)
+        theta = float(10.0 ** rng.uniform(-3, 0.3))
+        parent = assign_inner_product(rotated(P, perturbed(R, theta, rng)), Q,
+                                      target_gap=float(10.0 ** rng.uniform(-8, -2)))
+        offset = float(rng.normal()) * 10.0 ** rng.uniform(-3, 2)  # bounds are shift-invariant
+        for prices in (parent.prices + offset, rng.normal(size=n) * 1e-2, np.zeros(n)):
+            for single in (False, True):
+                first, second = dual_bounds_nb(X, Q, prices, -np.inf, single)
+                assert first >= truth and second >= truth
+                # (at a dual optimum the sweep changes nothing and only the rounding allowances differ)
+                improved += second < first - 1e-9
+                unswept = dual_bounds_nb(X, Q, prices, np.inf, single)
+                assert unswept[0] == first and unswept[1] == np.inf
+    assert improved > 40
+
+
+def test_single_precision_bound_is_close_and_swept_prices_are_optimal_at_optimum():
+    rng = np.random.default_rng(55)
+    P, Q, R = random_pair(120, rng, "tooth")
+    X = rotated(P, R)
+    exact = assign_inner_product(X, Q)
+    first, second = dual_bounds_nb(X, Q, exact.prices, -np.inf, False)
+    first32, second32 = dual_bounds_nb(X, Q, exact.prices, -np.inf, True)
+    spread = np.linalg.norm(X, axis=1).max() * np.linalg.norm(Q, axis=1).max()
+    # the rounding allowance of float32 is about 8 n 2^-24 (sqrt 3 + 1) of the entry scale
+    assert first <= first32 <= first + 120 * 8 * 2.0**-24 * 4 * spread
+    assert exact.value <= second <= exact.upper + 1e-12
 
 
 # ---------------------------------------------------------------------------

@@ -30,7 +30,7 @@ from morphoalign.assignment import (
     STOP_DISCARD,
     assign_inner_product,
     assign_inner_product_nb,
-    dual_upper_bound_nb,
+    dual_bounds_nb,
 )
 
 
@@ -124,7 +124,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags,
+                   sum_sq, delta, incumbent, target_gap, flags, single,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -137,7 +137,11 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
     decide_below = 0.5 * (sum_sq - delta - incumbent)
     k = parent_of[i]
     if k >= 0 and flags & SCREEN:
-        upper = dual_upper_bound_nb(X, Q, parent_prices[k])
+        # The parent's prices bound the child's benefit; when that fails,
+        # one dual sweep (the best column prices for the rows' maxima) often
+        # still discards the cube for a pass more instead of a solve.
+        first, second = dual_bounds_nb(X, Q, parent_prices[k], decide_below, single)
+        upper = min(first, second)
         if upper < decide_below:
             status[i] = SCREENED
             lower[i] = sum_sq - 2.0 * upper
@@ -165,11 +169,11 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 @njit(cache=True, nogil=True)
 def _evaluate_cubes_serial(P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags,
+                           sum_sq, delta, incumbent, target_gap, flags, single,
                            status, lower, value, prices, perms, phases):
     for i in range(rotations.shape[0]):
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags,
+                       sum_sq, delta, incumbent, target_gap, flags, single,
                        status, lower, value, prices, perms, phases)
 
 
@@ -270,7 +274,8 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     parent_of = np.ascontiguousarray(parent_of, dtype=np.int64)
     parent_prices = np.ascontiguousarray(parent_prices, dtype=np.float64)
     parent_perms = np.ascontiguousarray(parent_perms, dtype=np.int64)
-    scalars = (float(sum_sq_of(P, Q)), float(delta), float(incumbent), float(target_gap), int(flags))
+    scalars = (float(sum_sq_of(P, Q)), float(delta), float(incumbent), float(target_gap), int(flags),
+               bool(screen_in_single(P, Q, parent_prices, delta)))
 
     def run(block: slice) -> None:
         # Row slices of C-contiguous arrays are contiguous views: the kernel
@@ -292,6 +297,27 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
             future.result()
     return CubeEvaluations(status=status, lower=lower, value=value, prices=prices,
                            permutations=perms, phases=phases)
+
+
+#: float32 screening is used when its rounding allowance is below this fraction of ``delta``.
+SINGLE_SCREEN_FRACTION = 1e-3
+
+
+def screen_in_single(P: np.ndarray, Q: np.ndarray, parent_prices: np.ndarray, delta: float) -> bool:
+    """Whether float32 dual bounds are accurate enough to screen cubes with bound ``delta``.
+
+    Their rounding allowance (:func:`morphoalign.assignment.dual_bounds_nb`)
+    is about ``8 n 2^-24 (sqrt(3) max|p| max|q| + max|v|)`` per bound, with
+    prices of spread at most about twice the benefit range; next to a
+    cube bound ``delta`` at least 1,000 times larger it costs nothing
+    measurable, and the passes run twice as wide.
+    """
+    n = P.shape[0]
+    if n == 0 or parent_prices.size == 0:
+        return False
+    scale = float(np.sqrt(np.max(np.sum(P * P, axis=1)) * np.max(np.sum(Q * Q, axis=1))))
+    allowance = 2.0 * 8.0 * n * 2.0**-24 * (np.sqrt(3.0) * scale + 4.0 * scale)
+    return allowance <= SINGLE_SCREEN_FRACTION * delta
 
 
 def sum_sq_of(P: np.ndarray, Q: np.ndarray) -> float:
