@@ -121,6 +121,7 @@ __all__ = [
     "assign_inner_product_nb",
     "dual_upper_bound_nb",
     "dual_bounds_nb",
+    "subsample_prices_nb",
 ]
 
 #: Target of ``n * quantum / (hi - lo)``: the real sub-optimality of an exact
@@ -836,6 +837,36 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
     if upper < value:
         upper = value
     return InnerAssignmentRecord(perm, value, upper, out_prices, phases, stop)
+
+
+@njit(cache=True, nogil=True)
+def subsample_prices_nb(X, Y, rows, cols, target_gap):
+    """Column prices for all of ``Y`` from a solve on subsamples; ``O(m^2)`` auction plus ``O(n m)``.
+
+    The ``m x m`` problem on the rows ``rows`` of ``X`` and ``cols`` of
+    ``Y`` is solved to ``target_gap``; with its prices ``w`` and row values
+    ``u_a = max_b (<x_rows[a], y_cols[b]> - w_b)``, every column of the full
+    problem gets ``v_j = max_a (<x_rows[a], y_j> - u_a)`` (the c-transform):
+    the subsample's potential extended to all of ``Y``.  Any prices give a
+    certified bound through :func:`dual_bounds_nb`; these give a good one
+    when both subsamples cover their clouds evenly (farthest-point samples):
+    about ``1.1 / m`` of ``||P||^2 + ||Q||^2`` in ``F`` on the molars,
+    whatever ``n``.  Returns ``(v, auction phases)``.
+    """
+    m = rows.shape[0]
+    sub_x = np.empty((m, 3))
+    sub_y = np.empty((m, 3))
+    for a in range(m):
+        for c in range(3):
+            sub_x[a, c] = X[rows[a], c]
+            sub_y[a, c] = Y[cols[a], c]
+    sub = assign_inner_product_nb(sub_x, sub_y, np.zeros(0), np.zeros(0, dtype=np.int64),
+                                  target_gap, -np.inf, np.inf)
+    u = np.empty(m)
+    _offset_maxima(sub_x, sub_y, sub.prices, u)
+    v = np.empty(Y.shape[0])
+    _offset_maxima(Y, sub_x, u, v)
+    return v, sub.phases
 
 
 # ---------------------------------------------------------------------------

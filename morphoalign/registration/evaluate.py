@@ -31,7 +31,9 @@ from morphoalign.assignment import (
     assign_inner_product,
     assign_inner_product_nb,
     dual_bounds_nb,
+    subsample_prices_nb,
 )
+from morphoalign.sampling import farthest_point_sampling
 
 
 @dataclass
@@ -124,7 +126,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags, single,
+                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -148,7 +150,23 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
             value[i] = np.inf
             phases[i] = 0
             return
-    if k >= 0 and flags & WARM:
+    else:
+        upper = np.inf
+    m = rows.shape[0]
+    if m > 0:
+        # Coarse evaluation: prices of the subsample problem at this very
+        # rotation, extended to every column, bound F(c) from below; no
+        # feasible value, no permutation (row marked -1) for the children.
+        v, sub_phases = subsample_prices_nb(X, Q, rows, cols, target_gap * m / n)
+        upper = min(upper, dual_bounds_nb(X, Q, v, np.inf, single)[0])
+        status[i] = DISCARDED if upper < decide_below else SOLVED
+        lower[i] = sum_sq - 2.0 * upper
+        value[i] = np.inf
+        prices[i] = v
+        perms[i, :] = -1
+        phases[i] = sub_phases
+        return
+    if k >= 0 and flags & WARM and parent_perms[k, 0] >= 0:
         warm_prices = parent_prices[k]
         warm_perm = parent_perms[k]
     else:
@@ -160,7 +178,8 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
     rec = assign_inner_product_nb(X, Q, warm_prices, warm_perm, target_gap,
                                   decide_below, decide_above)
     status[i] = DISCARDED if rec.stop == STOP_DISCARD else SOLVED
-    lower[i] = sum_sq - 2.0 * rec.upper
+    # (an early-stopped solve's bracket can be wider than the failed screen)
+    lower[i] = sum_sq - 2.0 * min(rec.upper, upper)
     value[i] = max(sum_sq - 2.0 * rec.value, 0.0)
     prices[i] = rec.prices
     perms[i] = rec.permutation
@@ -168,12 +187,13 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 
 @njit(cache=True, nogil=True)
-def _evaluate_cubes_serial(P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags, single,
+def _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
+                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
                            status, lower, value, prices, perms, phases):
-    for i in range(rotations.shape[0]):
+    """Evaluate the cubes ``order`` (indices into the batch), writing their rows of the outputs."""
+    for i in order:
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags, single,
+                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
                        status, lower, value, prices, perms, phases)
 
 
@@ -218,7 +238,7 @@ class CubeEvaluations:
 def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: np.ndarray,
                    parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
                    *, delta: float, incumbent: float, target_gap: float,
-                   flags: int = ALL_SPEEDUPS, workers: int = 1) -> CubeEvaluations:
+                   flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = False) -> CubeEvaluations:
     """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
 
     For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
@@ -227,8 +247,18 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     discarded when ``F - delta > incumbent`` is certain:
 
     1. first (flag :data:`SCREEN`), without solving, from the dual bound of
-       the parent's prices (``O(n^2)``; :func:`morphoalign.assignment.dual_upper_bound`);
-    2. otherwise by an auction, warm-started (flag :data:`WARM`) from the
+       the parent's prices and, when that fails, of one dual sweep
+       (``O(n^2)`` each; :func:`morphoalign.assignment.dual_bounds_nb`, in
+       float32 when :func:`screen_in_single` allows);
+    2. with ``subsample`` and a cube bound large enough
+       (:func:`subsample_size`), by the dual bound of prices solved on ``m``
+       farthest-point samples of ``P`` and ``Q`` at the cube's own rotation
+       and extended to all columns
+       (:func:`morphoalign.assignment.subsample_prices_nb`): ``O(m^2)``
+       auction plus ``O(n m + n^2)``, no feasible value (``value = inf``)
+       and no permutation (its row is ``-1``) for the children, who then
+       solve cold;
+    3. otherwise by an auction, warm-started (flag :data:`WARM`) from the
        parent's prices and permutation, stopped as soon as its gap is at most
        ``target_gap`` (benefit units), its certified upper bound decides the
        cube (flag :data:`DECIDE`), or (flag :data:`STOP_WHEN_KEPT`) its
@@ -253,7 +283,9 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
         :data:`STOP_WHEN_KEPT`; without them every cube is solved cold to
         ``target_gap``.
     workers : int
-        Threads, each running the GIL-free kernel on a contiguous block of cubes.
+        Threads, each running the GIL-free kernel on every ``workers``-th cube.
+    subsample : bool
+        Allow the coarse evaluations of step 2 (off: every kept cube is solved).
 
     Returns
     -------
@@ -274,29 +306,56 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     parent_of = np.ascontiguousarray(parent_of, dtype=np.int64)
     parent_prices = np.ascontiguousarray(parent_prices, dtype=np.float64)
     parent_perms = np.ascontiguousarray(parent_perms, dtype=np.int64)
-    scalars = (float(sum_sq_of(P, Q)), float(delta), float(incumbent), float(target_gap), int(flags),
-               bool(screen_in_single(P, Q, parent_prices, delta)))
+    sum_sq = float(sum_sq_of(P, Q))
+    size = subsample_size(n, delta, sum_sq) if subsample else 0
+    rows = farthest_point_sampling(P, size) if size else np.zeros(0, dtype=np.int64)
+    cols = farthest_point_sampling(Q, size) if size else np.zeros(0, dtype=np.int64)
+    scalars = (sum_sq, float(delta), float(incumbent), float(target_gap), int(flags),
+               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols)
 
-    def run(block: slice) -> None:
-        # Row slices of C-contiguous arrays are contiguous views: the kernel
-        # writes each cube's results in place.
-        _evaluate_cubes_serial(P, Q, rotations[block], signs[block], parent_of[block],
-                               parent_prices, parent_perms, *scalars,
-                               status[block], lower[block], value[block], prices[block],
-                               perms[block], phases[block])
+    def run(order: np.ndarray) -> None:
+        # Each thread writes only the rows of its own cubes.
+        _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
+                               *scalars, status, lower, value, prices, perms, phases)
 
     workers = max(1, min(workers, m))
     if workers == 1:
-        run(slice(0, m))
+        run(np.arange(m, dtype=np.int64))
     else:
         # Threads over the GIL-free serial kernel rather than an OpenMP
         # prange: no spinning threads on a machine shared with other work.
-        edges = np.linspace(0, m, workers + 1).astype(int)
-        blocks = [slice(edges[k], edges[k + 1]) for k in range(workers)]
-        for future in [_pool(workers).submit(run, b) for b in blocks]:
+        # Cubes are dealt out in turn: neighbours in a batch cost alike (a
+        # run of screened cubes, then a run of solves), so contiguous blocks
+        # leave one thread idle while the other finishes the expensive run.
+        orders = [np.arange(k, m, workers, dtype=np.int64) for k in range(workers)]
+        for future in [_pool(workers).submit(run, order) for order in orders]:
             future.result()
     return CubeEvaluations(status=status, lower=lower, value=value, prices=prices,
                            permutations=perms, phases=phases)
+
+
+#: Coarse evaluations use at least this many points ...
+SUBSAMPLE_MIN = 100
+#: ... and at most this fraction of ``n`` (beyond it a full solve costs little more).
+SUBSAMPLE_MAX_FRACTION = 0.3
+#: ``m`` is chosen so that the extended prices' gap, about ``1.1 / m`` of
+#: ``||P||^2 + ||Q||^2``, is a quarter of the cube bound: ``m = 4.4 sum_sq / delta``.
+SUBSAMPLE_GAP_SCALE = 4.4
+
+
+def subsample_size(n: int, delta: float, sum_sq: float) -> int:
+    """Points ``m`` of a coarse evaluation for cube bound ``delta``, or 0 for a full solve.
+
+    The gap of subsample prices (measured on the molars, any ``n``) is about
+    ``1.1 sum_sq / m``; a quarter of ``delta`` needs ``m = 4.4 sum_sq / delta``
+    (at least :data:`SUBSAMPLE_MIN`).  Above :data:`SUBSAMPLE_MAX_FRACTION`
+    of ``n`` the full solve is preferred: it also gives the children a
+    permutation to warm-start from and a feasible value.
+    """
+    if not delta > 0.0:
+        return 0
+    m = max(SUBSAMPLE_MIN, int(np.ceil(SUBSAMPLE_GAP_SCALE * sum_sq / delta)))
+    return m if m <= SUBSAMPLE_MAX_FRACTION * n else 0
 
 
 #: float32 screening is used when its rounding allowance is below this fraction of ``delta``.

@@ -1,0 +1,161 @@
+"""Cube evaluations (morphoalign.registration.evaluate) against exact assignments (scipy), and end to end."""
+
+import numpy as np
+import pytest
+from registration_oracles import brute_force_minimum, normalised, random_rotation
+from scipy.optimize import linear_sum_assignment
+
+from morphoalign.assignment import dual_bounds_nb, subsample_prices_nb
+from morphoalign.registration import evaluate, qbnb
+from morphoalign.registration.evaluate import (
+    DISCARDED,
+    SCREENED,
+    SOLVED,
+    evaluate_cubes,
+    max_inner_assignment,
+    screen_in_single,
+    subsample_size,
+    sum_sq_of,
+)
+from morphoalign.registration.pair import align_pair
+from morphoalign.registration.qbnb import rotations_from_exponential
+from morphoalign.sampling import farthest_point_sampling
+
+
+def exact_energy(P, Q, R):
+    X = P @ R.T
+    rows, cols = linear_sum_assignment(-(X @ Q.T))
+    return sum_sq_of(P, Q) - 2.0 * float(np.sum(X[rows] * Q[cols]))
+
+
+def molar_like(rng, n):
+    """A flat, bumpy cloud (three distinct principal spreads), normalised."""
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    return normalised(d * (1.0 + 0.1 * rng.normal(size=(n, 1))) * [1.6, 1.1, 0.5])
+
+
+@pytest.fixture
+def small_subsamples(monkeypatch):
+    """Coarse evaluations on small clouds (the defaults start at 100 points)."""
+    monkeypatch.setattr(evaluate, "SUBSAMPLE_MIN", 8)
+    monkeypatch.setattr(evaluate, "SUBSAMPLE_MAX_FRACTION", 0.6)
+
+
+def test_subsample_size_rule():
+    assert subsample_size(1000, 0.1, 2.0) == 100          # the minimum
+    assert subsample_size(1000, 0.02, 2.0) == 0           # 440 points: more than 30 % of n
+    assert subsample_size(2000, 0.02, 2.0) == 440
+    assert subsample_size(200, 1.0, 2.0) == 0             # 100 points are half the cloud
+    assert subsample_size(1000, 0.0, 2.0) == 0
+
+
+def test_subsample_prices_give_certified_bounds():
+    rng = np.random.default_rng(60)
+    for n, m in ((40, 10), (120, 30), (120, 120)):
+        P, Q = molar_like(rng, n), molar_like(rng, n)
+        rows, cols = farthest_point_sampling(P, m), farthest_point_sampling(Q, m)
+        for _ in range(4):
+            X = np.ascontiguousarray(P @ random_rotation(rng).T)
+            B = X @ Q.T
+            r, c = linear_sum_assignment(-B)
+            truth = float(B[r, c].sum())
+            v, _ = subsample_prices_nb(X, Q, rows, cols, 0.0)
+            bound = dual_bounds_nb(X, Q, v, np.inf, False)[0]
+            assert bound >= truth
+            if m == n:
+                # the full problem's own prices: the bound is tight
+                assert bound - truth <= 1e-7
+            else:
+                assert bound - truth <= 0.5  # loose but useful (about 1.1 / m of sum_sq on molars)
+
+
+def test_coarse_evaluations_bracket_the_exact_value(small_subsamples):
+    """Coarse cubes: lower <= F(c); discarded only when F(c) - delta > incumbent; no permutation."""
+    rng = np.random.default_rng(61)
+    n = 60
+    P, Q = molar_like(rng, n), molar_like(rng, n)
+    sum_sq = sum_sq_of(P, Q)
+    assert subsample_size(n, 0.3, sum_sq) > 0
+    seen = set()
+    for trial in range(4):
+        centres = rng.uniform(-2, 2, size=(24, 3))
+        R = rotations_from_exponential(centres)
+        signs = rng.choice([1.0, -1.0], size=24)
+        incumbent = 0.15 + 0.2 * rng.uniform()
+        result = evaluate_cubes(P, Q, R, signs, np.full(24, -1), np.zeros((0, n)), np.zeros((0, n), dtype=np.int64),
+                                delta=0.3, incumbent=incumbent, target_gap=1e-3, subsample=True)
+        for i in range(24):
+            exact = exact_energy(signs[i] * P, Q, R[i])
+            assert result.lower[i] <= exact + 1e-12
+            assert np.isinf(result.value[i])
+            assert np.all(result.permutations[i] == -1)
+            if result.status[i] == DISCARDED:
+                assert exact - 0.3 > incumbent
+            seen.add(int(result.status[i]))
+        # children of coarse parents: screened by the extended prices, solved cold
+        children = centres[:4, None, :] + rng.uniform(-0.2, 0.2, size=(4, 6, 3))
+        RC = rotations_from_exponential(children.reshape(-1, 3))
+        child_signs = np.repeat(signs[:4], 6)
+        parent_of = np.repeat(np.arange(4), 6)
+        kids = evaluate_cubes(P, Q, RC, child_signs, parent_of, result.prices[:4], result.permutations[:4],
+                              delta=0.01, incumbent=incumbent, target_gap=1e-4, subsample=True)
+        for i in range(len(RC)):
+            exact = exact_energy(child_signs[i] * P, Q, RC[i])
+            assert kids.lower[i] <= exact + 1e-12
+            assert np.isinf(kids.value[i]) or kids.value[i] >= exact - 1e-12
+            if kids.status[i] in (SCREENED, DISCARDED):
+                assert exact - 0.01 > incumbent
+            if kids.status[i] == SOLVED:
+                assert sorted(kids.permutations[i]) == list(range(n))
+    assert {DISCARDED, SOLVED} <= seen
+
+
+@pytest.mark.parametrize("reflection", [True, False])
+def test_search_with_coarse_evaluations_against_brute_force(small_subsamples, monkeypatch, reflection):
+    """The certificate survives coarse evaluations at every coarse depth (brute force over 7! permutations)."""
+    monkeypatch.setattr(evaluate, "SUBSAMPLE_MIN", 3)
+    monkeypatch.setattr(evaluate, "SUBSAMPLE_MAX_FRACTION", 0.9)
+    coarse = []
+
+    def counting(*args, **kwargs):
+        result = evaluate_cubes(*args, **kwargs, subsample=True)
+        coarse.append(int(np.sum(result.permutations[:, 0] < 0)))
+        return result
+
+    monkeypatch.setattr(qbnb, "evaluate_cubes", counting)
+    rng = np.random.default_rng(62)
+    for _ in range(3):
+        P = normalised(rng.normal(size=(7, 3)) * [2.0, 1.0, 0.5])
+        Q = normalised(P[rng.permutation(7)] @ random_rotation(rng).T + 0.1 * rng.normal(size=(7, 3)))
+        exact = brute_force_minimum(P, Q, reflection=reflection)
+        result = align_pair(P, Q, reflection=reflection, rtol=1e-4)
+        assert result.certified
+        assert result.lower_bound <= exact + 1e-12
+        assert exact - 1e-12 <= result.energy <= exact + 1e-4 * exact + 1e-7
+    assert sum(coarse) > 20  # the coarse depths really were evaluated coarsely
+
+
+def test_interleaved_workers_give_the_same_evaluations():
+    rng = np.random.default_rng(63)
+    n = 50
+    P, Q = molar_like(rng, n), molar_like(rng, n)
+    parent = max_inner_assignment(P @ rotations_from_exponential(np.array([[0.3, -0.2, 0.1]]))[0].T, Q)
+    centres = np.array([0.3, -0.2, 0.1]) + rng.uniform(-0.3, 0.3, size=(37, 3))
+    R = rotations_from_exponential(centres)
+    args = (P, Q, R, np.ones(37), np.zeros(37, dtype=np.int64), parent.prices[None], parent.permutation[None])
+    kwargs = dict(delta=0.02, incumbent=0.2, target_gap=1e-4)
+    one = evaluate_cubes(*args, **kwargs, workers=1)
+    for workers in (2, 3):
+        many = evaluate_cubes(*args, **kwargs, workers=workers)
+        for field in ("status", "lower", "value", "prices", "permutations", "phases"):
+            assert np.array_equal(getattr(one, field), getattr(many, field)), field
+
+
+def test_single_precision_screening_is_chosen_by_the_cube_bound():
+    rng = np.random.default_rng(64)
+    P, Q = molar_like(rng, 200), molar_like(rng, 200)
+    prices = np.zeros((1, 200))
+    assert screen_in_single(P, Q, prices, 0.1)
+    assert not screen_in_single(P, Q, prices, 1e-7)
+    assert not screen_in_single(P, Q, np.zeros((0, 200)), 0.1)
