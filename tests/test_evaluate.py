@@ -43,10 +43,11 @@ def small_subsamples(monkeypatch):
 
 
 def test_subsample_size_rule():
-    assert subsample_size(1000, 0.1, 2.0) == 100          # the minimum
-    assert subsample_size(1000, 0.02, 2.0) == 0           # 440 points: more than 30 % of n
+    assert subsample_size(1000, 0.2, 2.0) == evaluate.SUBSAMPLE_MIN   # the minimum
+    assert subsample_size(1000, 0.1, 2.0) == 88                       # 4.4 sum_sq / delta
+    assert subsample_size(1000, 0.02, 2.0) == 0                       # 440 points: too many for n = 1000
     assert subsample_size(2000, 0.02, 2.0) == 440
-    assert subsample_size(200, 1.0, 2.0) == 0             # 100 points are half the cloud
+    assert subsample_size(100, 1.0, 2.0) == 0                         # the minimum is most of the cloud
     assert subsample_size(1000, 0.0, 2.0) == 0
 
 
@@ -159,3 +160,26 @@ def test_single_precision_screening_is_chosen_by_the_cube_bound():
     assert screen_in_single(P, Q, prices, 0.1)
     assert not screen_in_single(P, Q, prices, 1e-7)
     assert not screen_in_single(P, Q, np.zeros((0, 200)), 0.1)
+
+
+def test_candidate_lists_in_cube_evaluations(monkeypatch):
+    """Fine cubes solved with candidate lists: same soundness as the dense bids."""
+    monkeypatch.setattr(evaluate, "CANDIDATES_MIN_POINTS", 10)
+    monkeypatch.setattr(evaluate, "CANDIDATES_DELTA", 1.0)
+    rng = np.random.default_rng(65)
+    n = 60
+    P, Q = molar_like(rng, n), molar_like(rng, n)
+    centre = np.array([0.4, 0.1, -0.3])
+    parent = max_inner_assignment(P @ rotations_from_exponential(centre[None])[0].T, Q)
+    R = rotations_from_exponential(centre + rng.uniform(-0.02, 0.02, size=(16, 3)))
+    args = (P, Q, R, np.ones(16), np.zeros(16, dtype=np.int64), parent.prices[None], parent.permutation[None])
+    exact = np.array([exact_energy(P, Q, r) for r in R])
+    incumbent = float(np.median(exact))
+    dense = evaluate_cubes(*args, delta=1e-3, incumbent=incumbent, target_gap=1e-7)
+    cached = evaluate_cubes(*args, delta=1e-3, incumbent=incumbent, target_gap=1e-7, candidates=4)
+    for result in (dense, cached):
+        assert np.all(result.lower <= exact + 1e-12)
+        solved = result.status == SOLVED
+        assert np.all(result.value[solved] >= exact[solved] - 1e-12)
+        assert np.all(exact[result.status != SOLVED] - 1e-3 > incumbent)
+    assert np.array_equal(dense.status, cached.status)

@@ -27,6 +27,7 @@ from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from morphoalign.assignment import (
+    PRECISION_AUTO,
     STOP_DISCARD,
     assign_inner_product,
     assign_inner_product_nb,
@@ -126,7 +127,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
+                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -176,7 +177,7 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
         decide_below = -np.inf
     decide_above = decide_below if flags & STOP_WHEN_KEPT else np.inf
     rec = assign_inner_product_nb(X, Q, warm_prices, warm_perm, target_gap,
-                                  decide_below, decide_above)
+                                  decide_below, decide_above, PRECISION_AUTO, candidates)
     status[i] = DISCARDED if rec.stop == STOP_DISCARD else SOLVED
     # (an early-stopped solve's bracket can be wider than the failed screen)
     lower[i] = sum_sq - 2.0 * min(rec.upper, upper)
@@ -188,12 +189,12 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 @njit(cache=True, nogil=True)
 def _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
+                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
                            status, lower, value, prices, perms, phases):
     """Evaluate the cubes ``order`` (indices into the batch), writing their rows of the outputs."""
     for i in order:
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols,
+                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
                        status, lower, value, prices, perms, phases)
 
 
@@ -238,7 +239,8 @@ class CubeEvaluations:
 def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: np.ndarray,
                    parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
                    *, delta: float, incumbent: float, target_gap: float,
-                   flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = False) -> CubeEvaluations:
+                   flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = False,
+                   candidates: int = 0) -> CubeEvaluations:
     """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
 
     For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
@@ -310,8 +312,9 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     size = subsample_size(n, delta, sum_sq) if subsample else 0
     rows = farthest_point_sampling(P, size) if size else np.zeros(0, dtype=np.int64)
     cols = farthest_point_sampling(Q, size) if size else np.zeros(0, dtype=np.int64)
+    cached = int(candidates) if candidates and n >= CANDIDATES_MIN_POINTS and delta <= CANDIDATES_DELTA * sum_sq else 0
     scalars = (sum_sq, float(delta), float(incumbent), float(target_gap), int(flags),
-               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols)
+               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, cached)
 
     def run(order: np.ndarray) -> None:
         # Each thread writes only the rows of its own cubes.
@@ -334,10 +337,16 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
                            permutations=perms, phases=phases)
 
 
+#: Candidate lists per bidding person (``candidates``) are used from this many points ...
+CANDIDATES_MIN_POINTS = 500
+#: ... for cubes with ``delta <= CANDIDATES_DELTA * sum_sq``: children within about 0.02 rad of
+#: their parent, whose persons mostly bid for the same few objects as before.
+CANDIDATES_DELTA = 2e-4
+
 #: Coarse evaluations use at least this many points ...
-SUBSAMPLE_MIN = 100
+SUBSAMPLE_MIN = 64
 #: ... and at most this fraction of ``n`` (beyond it a full solve costs little more).
-SUBSAMPLE_MAX_FRACTION = 0.3
+SUBSAMPLE_MAX_FRACTION = 0.35
 #: ``m`` is chosen so that the extended prices' gap, about ``1.1 / m`` of
 #: ``||P||^2 + ||Q||^2``, is a quarter of the cube bound: ``m = 4.4 sum_sq / delta``.
 SUBSAMPLE_GAP_SCALE = 4.4
