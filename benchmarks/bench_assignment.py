@@ -29,9 +29,13 @@ from scipy.spatial.transform import Rotation
 
 from morphoalign.assignment import (
     assign_inner_product,
+    assign_inner_product_nb,
+    dual_bounds_nb,
     dual_upper_bound,
     linear_assignment,
+    subsample_prices_nb,
 )
+from morphoalign.sampling import farthest_point_sampling
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data" / "teeth15" / "meshes"
@@ -122,6 +126,7 @@ def main() -> None:
             add("scipy linear_sum_assignment", median_time(lambda: linear_sum_assignment(X @ Y.T, maximize=True), repeat))
             add("linear_assignment(C)", median_time(lambda: linear_assignment(C), repeat))
             add("assign_inner_product exact", median_time(lambda: assign_inner_product(X, Y), repeat))
+            add("exact, 32-bit kernels", median_time(lambda: assign_inner_product(X, Y, precision="int32"), repeat))
             exact = assign_inner_product(X, Y)
             add("  phases (exact)", exact.phases, extra)
             truth = scipy_max(X, Y)
@@ -138,18 +143,41 @@ def main() -> None:
                     median_time(lambda: assign_inner_product(X, Y, prices=parent.prices), repeat))
                 add(f"dual_upper_bound gap (F units), {theta:g} rad",
                     2 * (dual_upper_bound(X, Y, parent.prices) - truth), extra)
+                add(f"  after one dual sweep, {theta:g} rad",
+                    2 * (dual_bounds_nb(X, Y, parent.prices, -np.inf, False)[1] - truth), extra)
+                if theta <= 0.01:
+                    for K in (4, 8):
+                        add(f"warm prices+perm, {theta:g} rad, {K} candidates",
+                            median_time(lambda: assign_inner_product_nb(
+                                X, Y, parent.prices, parent.permutation, 0.0, -np.inf, np.inf, 0, K), repeat))
                 add(f"  phases warm prices+perm, {theta:g} rad",
                     assign_inner_product(X, Y, prices=parent.prices,
                                          permutation=parent.permutation).phases, extra)
             for g in GAPS:
                 add(f"early stop, F gap {g:g}",
                     median_time(lambda: assign_inner_product(X, Y, target_gap=g / 2), repeat))
+                add(f"early stop, F gap {g:g}, 64-bit kernels",
+                    median_time(lambda: assign_inner_product(X, Y, target_gap=g / 2, precision="int64"), repeat))
             # Decisions one F-unit of 1e-3 either side of the truth.
             add("decide: discard (threshold max+5e-4)",
                 median_time(lambda: assign_inner_product(X, Y, decide_below=truth + 5e-4), repeat))
             add("decide: keep (threshold max-5e-4)",
                 median_time(lambda: assign_inner_product(X, Y, decide_below=truth - 5e-4), repeat))
             add("dual_upper_bound", median_time(lambda: dual_upper_bound(X, Y, exact.prices), repeat))
+            add("dual bound, float32", median_time(lambda: dual_bounds_nb(X, Y, exact.prices, np.inf, True), repeat))
+            add("dual bound + sweep", median_time(lambda: dual_bounds_nb(X, Y, exact.prices, -np.inf, False), repeat))
+            add("dual bound + sweep, float32",
+                median_time(lambda: dual_bounds_nb(X, Y, exact.prices, -np.inf, True), repeat))
+            for m in (32, 64):
+                if m < n:
+                    rows_, cols_ = farthest_point_sampling(X, m), farthest_point_sampling(Y, m)
+
+                    def coarse():
+                        v, _ = subsample_prices_nb(X, Y, rows_, cols_, 0.0)
+                        return dual_bounds_nb(X, Y, v, np.inf, True)[0]
+
+                    add(f"subsample prices (m = {m}) + float32 bound", median_time(coarse, repeat))
+                    add(f"subsample prices (m = {m}) bound gap (F units)", 2 * (coarse() - truth), extra)
             U = rng.random((n, n))  # the generic case, full rank
             add("uniform random C: scipy", median_time(lambda: linear_sum_assignment(U), repeat), extra_t)
             add("uniform random C: linear_assignment", median_time(lambda: linear_assignment(U), repeat), extra_t)
@@ -169,7 +197,10 @@ def main() -> None:
     text = "\n".join(lines)
     text = ("Linear assignment kernel benchmark (benchmarks/bench_assignment.py)\n"
             "ratios are scipy time / method time (>1 = faster than scipy); all times\n"
-            "include the Python wrapper (input checks) and forming the matrix.\n"
+            "include the Python wrapper (input checks) and forming the matrix (the jitted\n"
+            "entry points, for candidate lists and dual bounds, have no wrapper).\n"
+            "Exact solves use the 64-bit kernels unless said; early stops at a coarse gap\n"
+            "choose the 32-bit ones (precision='auto').\n"
             "F gap: target on F = |P|^2+|Q|^2-2*benefit, i.e. target_gap = gap/2.\n"
             "decide: decide_below at the true max benefit +/- 5e-4.\n\n") + text
     out = ROOT / "benchmarks" / "results" / "assignment.txt"

@@ -23,6 +23,16 @@ and, for the cube of each depth that holds the optimum, the realised angle
 between its centre and the optimum (against ``sqrt(3) h``) and the realised
 excess ``F(c) - F*`` (against ``Delta(h)``).
 
+Two more modes append their own tables to the results file:
+
+``--collection``  the whole ``align_collection`` call on all 55 specimens
+    (1,485 pairs) at ``--points`` with ``--workers`` processes: wall time,
+    pairs per second, per-pair seconds (median, p99, worst), certified.
+``--single N ...``  single pairs at each size ``N`` with ``--threads`` threads
+    inside the pair (median, worst, solves); ``--evaluate`` sets keyword
+    arguments of ``evaluate_cubes`` (e.g. ``subsample=True, candidates=8``)
+    that the search does not pass yet, by wrapping it for this run.
+
 Run ``python benchmarks/bench_profile.py [--sizes 50 100 200 500 1000] [--pairs 12]``;
 writes ``benchmarks/results/profile.txt``.  Exits 0 with a message when the
 data are absent.
@@ -32,6 +42,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -295,6 +306,75 @@ def depth_table(p: PairProfile, screen_s: list[float] | None) -> list[str]:
     return lines
 
 
+def evaluate_options(text: str) -> dict:
+    """``"subsample=True, candidates=8"`` -> keyword arguments (Python literals)."""
+    import ast
+
+    options = {}
+    for item in filter(None, (part.strip() for part in text.split(","))):
+        key, value = item.split("=", 1)
+        options[key.strip()] = ast.literal_eval(value.strip())
+    return options
+
+
+def with_evaluate_options(options: dict):
+    """Make the search call ``evaluate_cubes`` with ``options`` (this process only)."""
+    import functools
+
+    from morphoalign.registration import evaluate, qbnb
+
+    qbnb.evaluate_cubes = functools.partial(evaluate.evaluate_cubes, **options) if options else evaluate.evaluate_cubes
+
+
+def single_pairs(full: dict, sizes: list[int], count: int, threads: int, options: dict) -> list[str]:
+    """Median / worst seconds and solves of single pairs at each size, ``threads`` threads per pair."""
+    from morphoalign.registration.pair import align_pair
+
+    with_evaluate_options(options)
+    warm = np.random.default_rng(0).normal(size=(12, 3))
+    align_pair(warm, warm[::-1].copy(), workers=threads)
+    lines = [f"Single pairs, {threads} thread(s) per pair, evaluate_cubes options {options or 'none'}:",
+             f"{'n':>5} {'pairs':>5} {'median s':>9} {'worst s':>8} {'cpu s (median)':>14} "
+             f"{'median solves':>13} {'certified':>9}"]
+    for n in sizes:
+        walls, cpus, solves, certified = [], [], [], 0
+        for a, b in spread_pairs(sorted(full), min(count, PAIRS_AT.get(n, count))):
+            P, Q = centred(full[a][:n]), centred(full[b][:n])
+            t0, c0 = time.perf_counter(), time.process_time()
+            result = align_pair(P, Q, rtol=1e-4, workers=threads)
+            walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
+            solves.append(result.evaluations)
+            certified += result.certified
+            print(f"n={n} {a}-{b}: {walls[-1]:.2f} s wall, {cpus[-1]:.2f} s cpu, {solves[-1]} solves", flush=True)
+        lines.append(f"{n:>5} {len(walls):>5} {median(walls):>9.3f} {max(walls):>8.3f} {median(cpus):>14.3f} "
+                     f"{int(median(solves)):>13d} {certified:>5d}/{len(walls)}")
+    return lines
+
+
+def collection_run(paths: list[Path], points: int, workers: int) -> list[str]:
+    """The whole ``align_collection`` on the 55 specimens (symbolic links in a temporary folder)."""
+    import tempfile
+
+    from morphoalign.collection.run import align_collection, read_results
+
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp) / "meshes"
+        folder.mkdir()
+        for path in paths:
+            (folder / path.name).symlink_to(path.resolve())
+        t0 = time.perf_counter()
+        summary = align_collection(folder, Path(tmp) / "out", points=points, workers=workers, quiet=True)
+        wall = time.perf_counter() - t0
+        seconds = np.array([p.seconds for p in read_results(Path(tmp) / "out").pairs.values()])
+    pairs = summary.pairs_total
+    return [f"Collection: align_collection on {len(paths)} specimens, {pairs} pairs, --points {points}, "
+            f"{workers} worker processes (the search's own evaluate options)",
+            f"  wall {wall:.1f} s ({wall / 60:.2f} min), {pairs / wall:.2f} pairs/s; per pair: median "
+            f"{np.median(seconds):.3f} s, p99 {np.quantile(seconds, 0.99):.3f} s, worst {seconds.max():.3f} s; "
+            f"certified {pairs - len(summary.uncertified)}/{pairs}"]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="*", default=[50, 100, 200, 500, 1000])
@@ -302,10 +382,29 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=RESULTS)
     parser.add_argument("--title", default="", help="line naming this run (e.g. the code state)")
     parser.add_argument("--append", action="store_true", help="add to the results file instead of replacing it")
+    parser.add_argument("--collection", action="store_true", help="time align_collection on all 55 specimens")
+    parser.add_argument("--points", type=int, default=200, help="cloud size of --collection")
+    parser.add_argument("--workers", type=int, default=2, help="worker processes of --collection")
+    parser.add_argument("--single", type=int, nargs="*", default=None, help="sizes of single-pair timings")
+    parser.add_argument("--threads", type=int, default=2, help="threads per pair of --single")
+    parser.add_argument("--evaluate", default="", help="evaluate_cubes options of --single, e.g. 'subsample=True'")
     args = parser.parse_args(argv)
     paths = collection_paths()
     if paths is None:
         print(f"skipped: {DATA}/{{{','.join(FOLDERS)}}}/meshes not found")
+        return 0
+    if args.collection or args.single is not None:
+        lines = ([f"=== {args.title} ==="] if args.title else []) + [describe(), ""]
+        if args.collection:
+            lines += collection_run(paths, args.points, args.workers)
+        if args.single:
+            lines += single_pairs(load_collection(paths, max(args.single)), args.single, args.pairs, args.threads,
+                                  evaluate_options(args.evaluate))
+        lines.append(f"load average at the end: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        text = "\n".join(lines) + "\n"
+        print(text)
+        with args.out.open("a") as fh:
+            fh.write("\n" + text)
         return 0
     from morphoalign.registration.pair import align_pair
 

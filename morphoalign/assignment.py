@@ -705,11 +705,11 @@ def _max_row_norms(X, Y):
 
 @njit(cache=True, nogil=True)
 def _coordinate_columns(X):
-    """The three columns of an ``(n, 3)`` array as contiguous arrays (struct of arrays)."""
+    """The three columns of an ``(n, 3)`` array as contiguous arrays of its dtype (struct of arrays)."""
     n = X.shape[0]
-    c0 = np.empty(n)
-    c1 = np.empty(n)
-    c2 = np.empty(n)
+    c0 = np.empty(n, dtype=X.dtype)
+    c1 = np.empty(n, dtype=X.dtype)
+    c2 = np.empty(n, dtype=X.dtype)
     for i in range(n):
         c0[i] = X[i, 0]
         c1[i] = X[i, 1]
