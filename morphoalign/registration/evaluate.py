@@ -288,6 +288,11 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
         Threads, each running the GIL-free kernel on every ``workers``-th cube.
     subsample : bool
         Allow the coarse evaluations of step 2 (off: every kept cube is solved).
+    candidates : int
+        Objects per bidding person cached by the auction of step 3 (0: dense
+        bids), used for cubes with ``n >= CANDIDATES_MIN_POINTS`` and
+        ``delta <= CANDIDATES_DELTA * sum_sq`` only; the brackets are those of
+        the dense bids.
 
     Returns
     -------
