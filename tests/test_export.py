@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from collection_fixtures import write_family
+from collection_fixtures import blob, random_orthogonal, write_family
 
 from morphoalign.collection.export import (
     MARKUPS_SCHEMA,
@@ -24,7 +24,7 @@ from morphoalign.collection.export import (
 )
 from morphoalign.collection.result import to_common_frame
 from morphoalign.collection.run import align_collection, read_results
-from morphoalign.io import load_mesh
+from morphoalign.io import load_mesh, write_ply
 
 
 @pytest.fixture(scope="module")
@@ -93,7 +93,36 @@ def test_aligned_meshes(finished):
         aligned = load_mesh(out / "aligned" / f"{i}.ply")
         expected = (original.vertices - result.centroids[i]) @ result.sync.transforms[i].T
         assert np.allclose(aligned.vertices, expected, atol=1e-12)
-        assert np.array_equal(aligned.faces, original.faces)
+        assert np.array_equal(aligned.faces, result.common_frame_faces(i, original.faces))
+
+
+def _normals(vertices, faces):
+    """Unit face normals from the winding: (v1 - v0) x (v2 - v0)."""
+    v = np.asarray(vertices)[np.asarray(faces)]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_mirrored_aligned_meshes_are_not_inside_out(tmp_path):
+    """After a reflection the winding is reversed: every face normal is the moved outward normal R n."""
+    vertices, faces = blob(np.random.default_rng(3), wobble=0.1)
+    rng = np.random.default_rng(4)
+    for k, mirrored in enumerate((False, True, False)):
+        pose = np.eye(3) if k == 0 else random_orthogonal(rng, mirrored=mirrored)
+        # an input mesh is a real surface: its triangles wound outwards, also for a mirror image
+        write_ply(tmp_path / "in" / f"c{k:02d}.ply", vertices @ pose.T + k, faces[:, ::-1] if mirrored else faces)
+    align_collection(tmp_path / "in", tmp_path / "out", points=30, method="local", workers=1, quiet=True,
+                     reference="c00")
+    result = read_results(tmp_path / "out")
+    assert result.sync.mirrored == {"c00": False, "c01": True, "c02": False}
+    for i in result.specimens:
+        original = load_mesh(result.mesh_paths[i])
+        aligned = load_mesh(tmp_path / "out" / "aligned" / f"{i}.ply")
+        outward = _normals(original.vertices, original.faces)  # the blob's faces are wound outwards
+        centres = original.vertices[original.faces].mean(axis=1) - original.vertices.mean(axis=0)
+        assert np.einsum("ij,ij->i", outward, centres).mean() > 0
+        moved = outward @ result.sync.transforms[i].T
+        assert np.einsum("ij,ij->i", _normals(aligned.vertices, aligned.faces), moved).min() > 1 - 1e-9, i
 
 
 def test_landmark_files_agree(finished):

@@ -333,7 +333,7 @@ def test_render_tiles_centre_every_specimen(collection, backend, tmp_path):
     for sid in collection.specimens:
         vertices, faces, note = build_module._load_surface(collection, Path("/nonexistent"), sid)
         assert note == "" and faces is not None
-        tiles.append(TileMesh(vertices, faces, collection.sync.mirrored[sid]))
+        tiles.append(TileMesh(vertices, faces))
     sizes = [(round(120 * w / frame.half_height), 120) for w in frame.half_widths]
     rows = list(render_tiles(tiles, frame.views, parallel_scale=frame.half_height, sizes=sizes))
     assert len(rows) == len(collection.specimens)

@@ -278,6 +278,9 @@ def read_transforms_json(path: str | Path) -> dict:
 def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
     """``folder/ID.ply``: each mesh as ``R (x - centroid)`` (common frame, original size).
 
+    A mirrored specimen's triangles are wound the other way, so its normals
+    point outwards after the reflection.
+
     Raises
     ------
     MorphoalignError
@@ -294,7 +297,7 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
             raise MorphoalignError(f"{path}: mesh of specimen {i} changed since alignment; re-run align")
         vertices = result.common_frame(i, specimen.vertices, original_size=True)
         target = folder / f"{i}.ply"
-        write_ply(target, vertices, specimen.faces)
+        write_ply(target, vertices, result.common_frame_faces(i, specimen.faces))
 
 
 # -- landmarks ------------------------------------------------------------------

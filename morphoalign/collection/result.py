@@ -37,6 +37,18 @@ def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarra
     return centred @ np.asarray(rotation, dtype=float).T / float(scale)
 
 
+def orient_faces(faces, rotation) -> np.ndarray:
+    """Triangles of a mesh moved by the orthogonal ``rotation``, wound so that its normals still point outwards.
+
+    A reflection (``det < 0``) turns every triangle's winding, so normals
+    computed from it would point inwards (inside-out shading, wrong signs of
+    curvature and other normal-based measures); the vertex order of each
+    triangle is then reversed, as auto3dgm does. Shape (F, 3).
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return faces[:, ::-1].copy() if np.linalg.det(np.asarray(rotation, dtype=float)) < 0 else faces
+
+
 @dataclass
 class SyncResult:
     """One consistent frame for a collection.
@@ -127,6 +139,10 @@ class CollectionResult:
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def common_frame_faces(self, specimen: str, faces) -> np.ndarray:
+        """:func:`orient_faces` of ``specimen``'s mesh triangles for the common frame."""
+        return orient_faces(faces, self.sync.transforms[specimen])
 
     def common_frame(self, specimen: str, points, *, original_size: bool = False) -> np.ndarray:
         """:func:`to_common_frame` of ``points`` (original coordinates of ``specimen``), at unit centroid

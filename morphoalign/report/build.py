@@ -161,11 +161,11 @@ def default_pair(result: CollectionResult) -> tuple[str, str]:
 
 
 def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np.ndarray, np.ndarray | None, str]:
-    """Common-frame vertices (normalised units), faces (or None) and a note.
+    """Common-frame vertices (normalised units), faces wound for the common frame (or None) and a note.
 
     Reads the specimen's mesh file; when it is gone or changed, the run's
-    ``aligned/ID.ply`` (common frame, original size); failing both, the
-    sampled cloud is drawn as points.
+    ``aligned/ID.ply`` (common frame, original size, already wound); failing
+    both, the sampled cloud is drawn as points.
     """
     from morphoalign.io import load_mesh
 
@@ -182,7 +182,7 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
             if sid in expected and mesh.sha256 != expected[sid]:
                 problem = "mesh file changed since alignment"
             else:
-                return result.common_frame(sid, mesh.vertices), mesh.faces, ""
+                return result.common_frame(sid, mesh.vertices), result.common_frame_faces(sid, mesh.faces), ""
         except MorphoalignError as exc:
             problem = f"mesh unreadable ({getattr(exc, 'reason', exc)})"
     else:
@@ -397,12 +397,12 @@ def _draw_gallery(data: ReportData, style: FigureStyle, path: Path) -> None:
     tile_notes: list[str] = []
 
     def tiles():
-        for s, m in zip(data.ids, data.mirrored):
+        for s in data.ids:
             vertices, faces, note = _load_surface(data.result, data.out_dir, s)
             tile_notes.append("points only" if faces is None else "")
             if note:
                 data.notes.append(f"{s}: {note.lstrip('; ')}")
-            yield TileMesh(vertices=vertices, faces=faces, mirrored=m)
+            yield TileMesh(vertices=vertices, faces=faces)
 
     rows = render_tiles(tiles(), frame.views, parallel_scale=frame.half_height, sizes=layout.sizes)
     fig.gallery_figure(rows, data.ids, data.mirrored, tile_notes, [v.name for v in frame.views], data.reference,

@@ -34,15 +34,13 @@ class TileMesh:
     vertices : ndarray, shape (V, 3)
         In the common frame (normalised units).
     faces : ndarray of int, shape (F, 3), or None
-        Triangles; ``None`` draws ``vertices`` as points.
-    mirrored : bool
-        The common-frame transform is a reflection; the triangle winding is
-        reversed so that normals keep pointing outwards.
+        Triangles wound for the common frame (see
+        :func:`morphoalign.collection.result.orient_faces`); ``None`` draws
+        ``vertices`` as points.
     """
 
     vertices: np.ndarray
     faces: np.ndarray | None
-    mirrored: bool = False
 
 
 def _polydata(tile: TileMesh):
@@ -52,8 +50,6 @@ def _polydata(tile: TileMesh):
     if tile.faces is None or len(tile.faces) == 0:
         return pv.PolyData(vertices), False
     faces = np.asarray(tile.faces, dtype=np.int64)
-    if tile.mirrored:
-        faces = faces[:, ::-1]
     mesh = pv.PolyData.from_regular_faces(vertices, faces)
     if mesh.n_cells > MAX_RENDER_FACES:
         mesh = mesh.decimate(1.0 - MAX_RENDER_FACES / mesh.n_cells)
