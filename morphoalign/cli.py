@@ -16,7 +16,7 @@ from typing import Any
 import click
 
 from morphoalign import __version__
-from morphoalign.collection.export import FORMATS
+from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES
 from morphoalign.collection.sync import SYNC_METHODS
 from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError, StoredResultsMismatch
 from morphoalign.registration.bounds import BOUND_NAMES
@@ -154,6 +154,13 @@ def workers_option(default: int | None, help: str):
                         help=help)
 
 
+landmark_frame_option = click.option(
+    "--landmark-frame", "landmark_frame", type=click.Choice(LANDMARK_FRAMES), default=None,
+    help="Frame of the landmark files: common (the reference's frame at each specimen's size; on aligned/ID.ply) "
+         "or original (each mesh file's own coordinates; on the input mesh) [default: the run's choice, else "
+         "common].")
+
+
 def quiet_option(help: str = "Print nothing but errors."):
     return click.option("--quiet", "-q", is_flag=True, help=help)
 
@@ -266,13 +273,15 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
                  help="Synchronisation of the pairwise transforms into one frame."),
     time_limit_option("Seconds per pair; a pair that runs out is kept uncertified (its result then depends on "
                       "machine speed)."),
+    landmark_frame_option,
     click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh."),
     click.option("--report/--no-report", "with_report", default=True, show_default=True,
                  help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`)."),
     quiet_option("No progress or summary; only errors and warnings."),
 )
 def align_command(directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
-                  recursive, strict, workers, scheduler, sync, time_limit, overwrite, with_report, quiet):
+                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, overwrite, with_report,
+                  quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -294,7 +303,7 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
         directory, out, points=points, method=method, bound=bound, rtol=rtol, atol=atol,
         reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
         strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
-        time_limit=time_limit,
+        time_limit=time_limit, landmark_frame=landmark_frame,
     )
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)
@@ -328,26 +337,28 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
 @_options(
     click.option("--format", "formats", type=click.Choice(("all",) + FORMATS), multiple=True, default=("all",),
                  show_default=True, help="Which exports to regenerate (repeatable)."),
+    landmark_frame_option,
     quiet_option(),
 )
-def export_command(out, formats, quiet):
+def export_command(out, formats, landmark_frame, quiet):
     """Regenerate the exports in OUT from its results store, without recomputing.
 
     OUT is the output folder of `morphoalign align`. The formats are: csv
     (distances.csv, energies.csv, distances.npy, specimens.txt, pairs.csv),
     transforms (transforms.json), aligned (aligned/ID.ply, read from the
     original meshes) and landmarks (landmarks.morphologika.txt,
-    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer).
+    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer), in
+    the frame of --landmark-frame.
 
     Example:
 
     \b
-        morphoalign export teeth_aligned --format landmarks
+        morphoalign export teeth_aligned --format landmarks --landmark-frame original
     """
     from morphoalign.collection.run import export_results
 
     chosen = FORMATS if "all" in formats else tuple(f for f in FORMATS if f in formats)
-    written = export_results(out, chosen)
+    written = export_results(out, chosen, landmark_frame=landmark_frame)
     if not quiet:
         click.echo(f"wrote {len(written)} file(s) in {out} ({', '.join(chosen)})")
 

@@ -205,3 +205,20 @@ def test_synchronisation_warnings_are_printed_once(folder, tmp_path, monkeypatch
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("warning: synchronisation:")]
     assert len(lines) == 1 and "weakly connected" in lines[0]  # the results are read twice, warned once
     assert "SynchronisationWarning" not in result.output  # no Python warning display
+
+
+def test_landmark_frame_is_kept_for_later_exports(folder, tmp_path):
+    from morphoalign.collection.export import read_tps
+
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST, "--landmark-frame", "original").exit_code == 0
+    original = read_tps(out / "landmarks.tps")[1]
+    assert "original coordinates" in (out / "landmarks.tps").read_text()
+    result = CliRunner().invoke(cli, ["export", str(out), "--format", "landmarks"])
+    assert result.exit_code == 0, result.output
+    assert np.array_equal(read_tps(out / "landmarks.tps")[1], original)  # the run's choice
+    result = CliRunner().invoke(cli, ["export", str(out), "--format", "landmarks", "--landmark-frame", "common"])
+    assert result.exit_code == 0 and "common frame" in (out / "landmarks.tps").read_text()
+    assert not np.allclose(read_tps(out / "landmarks.tps")[1], original)
+    bad = CliRunner().invoke(cli, ["export", str(out), "--landmark-frame", "mesh"])
+    assert bad.exit_code == 2

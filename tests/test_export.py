@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from collection_fixtures import blob, random_orthogonal, write_family
 
 from morphoalign.collection.export import (
@@ -24,6 +25,7 @@ from morphoalign.collection.export import (
 )
 from morphoalign.collection.result import to_common_frame
 from morphoalign.collection.run import align_collection, read_results
+from morphoalign.errors import ParameterError
 from morphoalign.io import load_mesh, write_ply
 
 
@@ -145,6 +147,42 @@ def test_landmark_files_agree(finished):
         system, labels, positions = read_markups(out / "landmarks" / f"{i}.mrk.json")
         assert system == "LPS" and labels[0] == f"{i}-1" and len(labels) == k
         assert np.array_equal(positions, coords[i])
+        markup = doc["markups"][0]
+        assert markup["coordinateUnits"] == "mm" and "common frame" in markup["description"]
+        assert not markup["locked"] and not any(cp["locked"] for cp in markup["controlPoints"])
+    text = (out / "landmarks.tps").read_text()
+    assert text.count("SCALE=1\n") == len(result.specimens)
+    comments = [ln for ln in text.splitlines() if ln.startswith("COMMENT=")]
+    assert len(comments) == len(result.specimens) and "common frame" in comments[0]
+    # geomorph's readers take any TPS line holding these words for a field, and any '=' for a command
+    for word in ("LM", "SCALE", "ID", "IMAGE", "CURVES", "POINTS", "scale", "="):
+        assert word not in comments[0].partition("=")[2], word
+
+
+def test_landmarks_in_the_original_frame_lie_on_the_input_meshes(finished, tmp_path):
+    out, result = finished
+    written = write_exports(tmp_path, result, ["landmarks", "transforms"], landmark_frame="original")
+    assert tmp_path / "landmarks.tps" in written
+    ids, tps = read_tps(tmp_path / "landmarks.tps")
+    common = landmark_coordinates(result, "common")
+    for n, i in enumerate(ids):
+        # the original coordinates are the sampled points themselves ...
+        raw = result.clouds[i] * result.scales[i] + result.centroids[i]
+        order = result.correspondences[i]
+        assert np.allclose(tps[n], raw[order], atol=1e-9)
+        # ... the common frame's landmarks moved back by the specimen's transform
+        assert np.allclose(tps[n], common[i] @ result.sync.transforms[i] + result.centroids[i], atol=1e-9)
+        # and they sit on the input mesh (the samples are on its triangles), not near the origin
+        mesh = load_mesh(result.mesh_paths[i])
+        edges = np.linalg.norm(mesh.vertices[mesh.faces] - mesh.vertices[np.roll(mesh.faces, 1, axis=1)], axis=2)
+        distance, _ = cKDTree(mesh.vertices).query(tps[n])
+        assert distance.max() <= edges.max()
+    doc = json.loads((tmp_path / "landmarks" / f"{ids[0]}.mrk.json").read_text())
+    assert "original coordinates" in doc["markups"][0]["description"]
+    assert "original coordinates" in read_transforms_json(tmp_path / "transforms.json")["landmark_frame"]
+    assert "original coordinates" in (tmp_path / "landmarks.tps").read_text()
+    with pytest.raises(ParameterError, match="landmark_frame"):
+        write_exports(tmp_path, result, ["landmarks"], landmark_frame="mesh")
 
 
 def test_landmarks_lie_on_the_aligned_samples_in_one_order(finished):

@@ -232,8 +232,8 @@ def read_pairs_csv(path: str | Path) -> list[PairRecord]:
 # -- transforms -----------------------------------------------------------------
 
 
-def transforms_document(result: CollectionResult) -> dict:
-    """The content of ``transforms.json``."""
+def transforms_document(result: CollectionResult, landmark_frame: str = "common") -> dict:
+    """The content of ``transforms.json`` (``landmark_frame`` names the frame of the landmark files)."""
     sync = result.sync
     specimens = {}
     for i in result.specimens:
@@ -253,13 +253,14 @@ def transforms_document(result: CollectionResult) -> dict:
         "reference": sync.reference,
         "sync": sync.method,
         "outlier_threshold_degrees": float(sync.threshold),
+        "landmark_frame": landmark_frame_description(result, landmark_frame),
         "warnings": list(sync.warnings),
         "specimens": specimens,
     }
 
 
-def write_transforms_json(path: str | Path, result: CollectionResult) -> None:
-    atomic_write_text(path, json.dumps(transforms_document(result), indent=2) + "\n")
+def write_transforms_json(path: str | Path, result: CollectionResult, landmark_frame: str = "common") -> None:
+    atomic_write_text(path, json.dumps(transforms_document(result, landmark_frame), indent=2) + "\n")
 
 
 def read_transforms_json(path: str | Path) -> dict:
@@ -303,9 +304,38 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
 # -- landmarks ------------------------------------------------------------------
 
 
-def landmark_coordinates(result: CollectionResult) -> dict[str, np.ndarray]:
-    """Pseudo-landmarks in the common frame at original size, shape (k, 3) each."""
-    return {i: np.asarray(result.landmarks[i]) * result.scales[i] for i in result.specimens}
+#: Frames the landmark files can be written in (``landmark_frame``).
+LANDMARK_FRAMES = ("common", "original")
+
+
+def landmark_frame_description(result: CollectionResult, frame: str) -> str:
+    """One line saying which frame the landmark files of ``frame`` are in (written into the files that can
+    carry it); it avoids the words TPS readers take as fields."""
+    if frame == "common":
+        return (f"pseudo-landmarks in the common frame of reference specimen {result.sync.reference} at each "
+                "specimen's original size (mesh units, centred); they lie on the aligned meshes")
+    return "pseudo-landmarks in the original coordinates of each mesh file (mesh units); they lie on the input mesh"
+
+
+def landmark_coordinates(result: CollectionResult, frame: str = "common") -> dict[str, np.ndarray]:
+    """Pseudo-landmarks of every specimen in one shared order, shape (k, 3) each, in mesh units.
+
+    Parameters
+    ----------
+    result : CollectionResult
+    frame : {"common", "original"}
+        ``"common"``: ``R (x - centroid)``, the reference's frame at the
+        specimen's original size (they lie on ``aligned/ID.ply``);
+        ``"original"``: the sampled points ``x`` themselves, in the mesh
+        file's coordinates (they lie on the input mesh).
+    """
+    if frame not in LANDMARK_FRAMES:
+        raise ParameterError("landmark_frame", f"must be one of {', '.join(LANDMARK_FRAMES)}, not {frame!r}")
+    common = {i: np.asarray(result.landmarks[i]) * result.scales[i] for i in result.specimens}
+    if frame == "common":
+        return common
+    # x = R^T y + centroid for y = R (x - centroid), R orthogonal; in rows: y @ R.
+    return {i: common[i] @ np.asarray(result.sync.transforms[i]) + result.centroids[i] for i in result.specimens}
 
 
 def write_morphologika(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
@@ -339,18 +369,27 @@ def read_morphologika(path: str | Path) -> tuple[list[str], np.ndarray]:
     return names, points.reshape(n, k, -1)
 
 
-def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
-    """TPS (Rohlf): ``LM3=k``, ``k`` lines ``x y z``, ``ID=name`` per specimen."""
+def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray], comment: str = "") -> None:
+    """TPS (Rohlf): ``LM3=k``, ``k`` lines ``x y z``, ``ID=name``, ``SCALE=1`` and ``COMMENT=`` per specimen.
+
+    ``SCALE=1``: the coordinates are already in the mesh's units, so readers
+    (geomorph's ``readland.tps``) apply no scale factor and do not warn that
+    one is missing. The comment line, which such readers skip, says which
+    frame the points are in.
+    """
     lines: list[str] = []
     for i in ids:
         lines.append(f"LM3={len(landmarks[i])}")
         lines += [" ".join(fmt(v) for v in row) for row in landmarks[i]]
         lines.append(f"ID={i}")
+        lines.append("SCALE=1")
+        if comment:
+            lines.append(f"COMMENT={comment}")
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 
 def read_tps(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """``(ids, landmarks)`` of a 3D TPS file, ``landmarks`` shape (N, k, 3)."""
+    """``(ids, landmarks)`` of a 3D TPS file, ``landmarks`` shape (N, k, 3), each block times its ``SCALE=``."""
     with open(path, encoding="utf-8") as fh:
         lines = [ln.strip() for ln in fh if ln.strip()]
     ids, blocks, pos = [], [], 0
@@ -359,21 +398,29 @@ def read_tps(path: str | Path) -> tuple[list[str], np.ndarray]:
         if not head.upper().startswith("LM3="):
             raise MorphoalignError(f"{path}: expected LM3= at line {pos + 1}, found {head!r}")
         k = int(head.split("=", 1)[1])
-        blocks.append([[float(v) for v in ln.split()] for ln in lines[pos + 1 : pos + 1 + k]])
+        block = np.array([[float(v) for v in ln.split()] for ln in lines[pos + 1 : pos + 1 + k]], dtype=float)
         pos += 1 + k
         while pos < len(lines) and not lines[pos].upper().startswith("LM3="):
             key, _, value = lines[pos].partition("=")
             if key.upper() == "ID":
                 ids.append(value)
+            elif key.upper() == "SCALE":
+                block = block * float(value)
             pos += 1
+        blocks.append(block)
     return ids, np.array(blocks, dtype=float)
 
 
-def markups_document(specimen: str, points: np.ndarray) -> dict:
+def markups_document(specimen: str, points: np.ndarray, description: str = "") -> dict:
     """A 3D Slicer point-list markups document (``.mrk.json``) for one specimen.
 
     The coordinate system is declared LPS, Slicer's default for models, so
-    the points overlay ``aligned/ID.ply`` loaded with default settings.
+    the points overlay the mesh they were taken from loaded with default
+    settings (``aligned/ID.ply`` for the common frame, the input mesh for the
+    original one). ``coordinateUnits`` is ``mm``, Slicer's unit for
+    models: coordinates are the mesh file's own numbers. Points are left
+    unlocked, so they can be moved or deleted in Slicer; ``description``
+    (the frame) is the list's description.
     """
     control_points = [
         {
@@ -384,7 +431,7 @@ def markups_document(specimen: str, points: np.ndarray) -> dict:
             "position": [float(v) for v in p],
             "orientation": [-1.0, -0.0, -0.0, -0.0, -1.0, -0.0, 0.0, 0.0, 1.0],
             "selected": True,
-            "locked": True,
+            "locked": False,
             "visibility": True,
             "positionStatus": "defined",
         }
@@ -395,8 +442,11 @@ def markups_document(specimen: str, points: np.ndarray) -> dict:
         "markups": [
             {
                 "type": "Fiducial",
+                "name": f"{specimen} pseudo-landmarks",
+                "description": description,
                 "coordinateSystem": "LPS",
-                "locked": True,
+                "coordinateUnits": "mm",
+                "locked": False,
                 "fixedNumberOfControlPoints": True,
                 "labelFormat": "%N-%d",
                 "lastUsedControlPointNumber": len(control_points),
@@ -407,10 +457,12 @@ def markups_document(specimen: str, points: np.ndarray) -> dict:
     }
 
 
-def write_markups(folder: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
+def write_markups(folder: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray], description: str = "") -> None:
     folder = Path(folder)
+    suffix = OUTPUT_FOLDERS["landmarks"][1]
     for i in ids:
-        atomic_write_text(folder / f"{i}.mrk.json", json.dumps(markups_document(i, landmarks[i]), indent=2) + "\n")
+        document = markups_document(i, landmarks[i], description)
+        atomic_write_text(folder / f"{i}{suffix}", json.dumps(document, indent=2) + "\n")
 
 
 def read_markups(path: str | Path) -> tuple[str, list[str], np.ndarray]:
@@ -459,13 +511,15 @@ def _remove_partial_files(out: Path) -> None:
                 leftover.unlink(missing_ok=True)
 
 
-def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[str] = FORMATS) -> list[Path]:
+def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[str] = FORMATS, *,
+                  landmark_frame: str = "common") -> list[Path]:
     """Write the requested export groups into ``out``; returns the paths written.
 
     Groups: ``csv`` (distances.csv, energies.csv, distances.npy,
     specimens.txt, pairs.csv), ``transforms`` (transforms.json), ``aligned``
     (aligned/ID.ply), ``landmarks`` (landmarks.morphologika.txt,
-    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json).
+    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json, in
+    ``landmark_frame``, see :func:`landmark_coordinates`).
     """
     out = Path(out)
     formats = set(formats)
@@ -473,6 +527,8 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     if unknown:
         raise ParameterError("formats", f"unknown {', '.join(sorted(unknown))} (choose from {', '.join(FORMATS)})")
     ids = list(result.specimens)
+    if landmark_frame not in LANDMARK_FRAMES:
+        raise ParameterError("landmark_frame", f"must be one of {', '.join(LANDMARK_FRAMES)}, not {landmark_frame!r}")
     _remove_partial_files(out)
     if "csv" in formats:
         distances, energies, matrix, order, pairs = (out / n for n in OUTPUT_FILES["csv"])
@@ -483,14 +539,15 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
         write_pairs_csv(pairs, result)
     if "transforms" in formats:
         (transforms,) = (out / n for n in OUTPUT_FILES["transforms"])
-        write_transforms_json(transforms, result)
+        write_transforms_json(transforms, result, landmark_frame)
     if "landmarks" in formats:
-        coords = landmark_coordinates(result)
+        coords = landmark_coordinates(result, landmark_frame)
+        description = landmark_frame_description(result, landmark_frame)
         morphologika, tps, wide = (out / n for n in OUTPUT_FILES["landmarks"])
         write_morphologika(morphologika, ids, coords)
-        write_tps(tps, ids, coords)
+        write_tps(tps, ids, coords, description)
         write_landmarks_csv(wide, ids, coords)
-        write_markups(out / OUTPUT_FOLDERS["landmarks"][0], ids, coords)
+        write_markups(out / OUTPUT_FOLDERS["landmarks"][0], ids, coords, description)
     if "aligned" in formats:
         write_aligned_meshes(out / OUTPUT_FOLDERS["aligned"][0], result)
     return output_paths(out, ids, [g for g in FORMATS if g in formats])

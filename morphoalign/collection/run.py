@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any, Iterable, TextIO
 
 from morphoalign.collection.execution import PairOptions, Progress, default_workers, run_pairs
-from morphoalign.collection.export import FORMATS, OUTPUT_FILES, OUTPUT_FOLDERS, write_exports
+from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES, OUTPUT_FILES, OUTPUT_FOLDERS, write_exports
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, pair_matrices, pending_pairs
 from morphoalign.collection.result import CollectionResult
@@ -99,10 +99,10 @@ def result_parameters(
 
 
 def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
-              time_limit: float | None) -> None:
+              time_limit: float | None, landmark_frame: str | None = None) -> None:
     """Refuse bad values before anything is read or written (each error names its parameter)."""
     choices = (("sampling", sampling, SAMPLING_MODES), ("method", method, METHODS), ("bound", bound, BOUND_NAMES),
-               ("sync", sync, SYNC_METHODS))
+               ("sync", sync, SYNC_METHODS), ("landmark_frame", landmark_frame or "common", LANDMARK_FRAMES))
     for name, value, allowed in choices:
         if value not in allowed:
             raise ParameterError(name, f"must be one of {', '.join(allowed)}, not {value!r}")
@@ -147,6 +147,7 @@ def align_collection(
     sync: str = "spectral",
     scheduler: str | None = None,
     time_limit: float | None = None,
+    landmark_frame: str | None = None,
     progress_stream: TextIO | None = None,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
@@ -188,6 +189,11 @@ def align_collection(
         Address of a Dask distributed scheduler to run the pairs on.
     time_limit : float, optional
         Seconds per pair.
+    landmark_frame : {"common", "original"}, optional
+        Frame of the landmark files (see
+        :func:`morphoalign.collection.export.landmark_coordinates`); kept in
+        the store for later exports. Default: the stored choice, else
+        ``"common"``.
     progress_stream : text stream, optional
         Where progress goes (default: standard error).
 
@@ -207,7 +213,7 @@ def align_collection(
     """
     started = time.monotonic()
     _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
-              time_limit=time_limit)
+              time_limit=time_limit, landmark_frame=landmark_frame)
     directory = Path(directory)
     out = Path(out)
     if directory.is_file():
@@ -239,7 +245,8 @@ def align_collection(
     with ResultsStore(store_path(out), create=True) as store:
         if store.is_initialised():
             check_compatible(out, store.parameters(), store.specimens(), parameters, hashes)
-            store.update_parameters({"reference": reference, "sync": sync})
+            store.update_parameters({"reference": reference, "sync": sync,
+                                     "landmark_frame": landmark_frame or store.parameters().get("landmark_frame")})
         else:
             stored = [
                 StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
@@ -251,6 +258,7 @@ def align_collection(
                     **parameters,
                     "reference": reference,
                     "sync": sync,
+                    "landmark_frame": landmark_frame,
                     "input": str(directory.resolve()),
                     "sha256": hashes,
                 },
@@ -279,7 +287,7 @@ def align_collection(
                 progress.close()
 
     result = read_results(out)
-    write_exports(out, result, FORMATS)
+    write_exports(out, result, FORMATS, landmark_frame=stored_landmark_frame(result))
     return AlignSummary(
         out=out,
         specimens=ids,
@@ -345,6 +353,16 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     )
 
 
-def export_results(out: str | Path, formats: Iterable[str] = FORMATS) -> list[Path]:
-    """Regenerate exports in ``out`` from its store, without recomputing any pair."""
-    return write_exports(out, read_results(out), formats)
+def stored_landmark_frame(result: CollectionResult) -> str:
+    """The landmark frame chosen for a run (``"common"`` unless one was asked for)."""
+    return result.parameters.get("landmark_frame") or LANDMARK_FRAMES[0]
+
+
+def export_results(out: str | Path, formats: Iterable[str] = FORMATS, *, landmark_frame: str | None = None) -> list[Path]:
+    """Regenerate exports in ``out`` from its store, without recomputing any pair.
+
+    ``landmark_frame`` (``"common"`` or ``"original"``) overrides the run's
+    choice for this export.
+    """
+    result = read_results(out)
+    return write_exports(out, result, formats, landmark_frame=landmark_frame or stored_landmark_frame(result))
