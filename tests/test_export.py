@@ -59,7 +59,13 @@ def test_distance_matrices(finished):
 def test_pairs_csv(finished):
     out, result = finished
     rows = read_pairs_csv(out / "pairs.csv")
-    assert (out / "pairs.csv").read_text().splitlines()[0] == ",".join(PAIR_COLUMNS)
+    lines = (out / "pairs.csv").read_text().splitlines()
+    assert lines[0] == ",".join(PAIR_COLUMNS)
+    # booleans as R and pandas read logicals
+    certified, reflection = PAIR_COLUMNS.index("certified"), PAIR_COLUMNS.index("reflection")
+    for line in lines[1:]:
+        cells = line.split(",")
+        assert cells[certified] in ("TRUE", "FALSE") and cells[reflection] in ("TRUE", "FALSE")
     assert len(rows) == len(result.specimens) * (len(result.specimens) - 1) // 2
     for row in rows:
         p = result.pairs[(row.a, row.b)]

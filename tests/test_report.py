@@ -429,6 +429,15 @@ def test_without_rendering_the_numeric_figures_are_still_made(collection, tmp_pa
     assert "Alignment gallery" in warning and "no off-screen OpenGL backend: test says so" in warning
     assert "gallery.png" not in _links(summary.index)
     assert (summary.report_dir / "pairs.csv").read_text().count("\n") == 1 + len(collection.pairs)
+    # the report's tables share the export's schema and spell booleans as R and pandas read them
+    from morphoalign.collection.export import PAIR_COLUMNS, SPECIMEN_COLUMNS
+
+    pairs_text = (summary.report_dir / "pairs.csv").read_text()
+    specimens_text = (summary.report_dir / "specimens.csv").read_text()
+    assert pairs_text.splitlines()[0] == ",".join(PAIR_COLUMNS)
+    assert specimens_text.splitlines()[0] == ",".join(SPECIMEN_COLUMNS)
+    assert "TRUE" in specimens_text and "FALSE" in specimens_text
+    assert "True" not in pairs_text + specimens_text and "false" not in pairs_text + specimens_text
 
 
 def test_a_figure_that_fails_is_named_and_the_rest_are_made(collection, tmp_path, monkeypatch):

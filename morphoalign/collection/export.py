@@ -141,7 +141,8 @@ def fmt(value: float) -> str:
 
 
 def _bool(value: bool) -> str:
-    return "true" if value else "false"
+    # The spelling R's read.csv and pandas' read_csv both read as logicals.
+    return "TRUE" if value else "FALSE"
 
 
 def _parse_bool(text: str) -> bool:
@@ -166,7 +167,8 @@ def _csv_text(rows: Iterable[Sequence[str]]) -> str:
 def write_records_csv(path: str | Path, records: Sequence) -> None:
     """A CSV of dataclass records: a header of the field names, one row per record.
 
-    Floats are written exactly (``repr``), booleans as ``true``/``false``.
+    Floats are written exactly (``repr``), booleans as ``TRUE``/``FALSE`` (read as logicals by R's
+    ``read.csv`` and by pandas).
     """
     if not records:
         raise ValueError("records: nothing to write")
