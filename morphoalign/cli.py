@@ -310,9 +310,11 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
     report = None
     if with_report:
         from morphoalign.collection.run import read_results
-        from morphoalign.report.build import build_report
+        from morphoalign.report.build import build_report, previous_settings
 
-        report = build_report(read_results(out), out)
+        result = read_results(out)
+        # the pair, dpi and size of an earlier `report` stay as the user chose them
+        report = build_report(result, out, **previous_settings(out, result))
         for problem in report.not_rendered:
             click.echo(f"warning: {problem.title} not rendered: {problem.reason}", err=True)
     if quiet:
@@ -320,13 +322,22 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
     click.echo(f"aligned {len(summary.specimens)} specimens, {summary.pairs_total} pairs "
                f"({summary.pairs_computed} computed, {summary.pairs_resumed} already stored) "
                f"in {summary.seconds:.1f} s -> {summary.out}")
+    if summary.added:
+        click.echo(f"added {len(summary.added)} specimen(s): {', '.join(summary.added)}")
+    if summary.removed:
+        click.echo(f"removed {len(summary.removed)} specimen(s) no longer in {directory} and their "
+                   f"{summary.pairs_dropped} pair(s): {', '.join(summary.removed)}")
+    if summary.pairs_resolved:
+        click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
     click.echo(f"reference: {summary.reference}")
     if summary.mirrored:
         click.echo(f"mirrored relative to the reference: {', '.join(summary.mirrored)}")
     if summary.outliers:
         click.echo(f"placed against their own pairwise alignments (check these): {', '.join(summary.outliers)}")
     if method == "qbnb" and summary.uncertified:
-        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol (see pairs.csv)")
+        advice = ("run the same command without --time-limit (or with a longer one) to finish them"
+                  if time_limit is not None else "their stop_reason is in pairs.csv")
+        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
     if report is not None:
         click.echo(f"report: {report.index}")
     echo_skipped(summary.skipped)

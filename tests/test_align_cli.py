@@ -90,8 +90,7 @@ def test_strict_stops_at_an_unreadable_file(folder, tmp_path):
 
 
 @pytest.mark.parametrize("change", [["--points", "31"], ["--method", "qbnb"], ["--no-reflection"],
-                                    ["--seed", "3"], ["--sampling", "vertices"], ["--rtol", "0.01"],
-                                    ["--time-limit", "30"]])
+                                    ["--seed", "3"], ["--sampling", "vertices"], ["--bound", "paper"]])
 def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, change):
     out = tmp_path / "out"
     assert _align(folder, "--out", out, *FAST).exit_code == 0
@@ -110,10 +109,6 @@ def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, chan
 def test_changed_specimens_are_refused(folder, tmp_path):
     out = tmp_path / "out"
     assert _align(folder, "--out", out, *FAST).exit_code == 0
-    (folder / "s03.ply").rename(tmp_path / "s03.ply")
-    result = _align(folder, "--out", out, *FAST)
-    assert result.exit_code == 1 and "missing: s03" in result.output
-    (tmp_path / "s03.ply").rename(folder / "s03.ply")
     mesh = load_mesh(folder / "s01.ply")
     write_ply(folder / "s01.ply", mesh.vertices * (1 + 1e-9), mesh.faces)  # same name, new content
     result = _align(folder, "--out", out, *FAST)
@@ -222,3 +217,21 @@ def test_landmark_frame_is_kept_for_later_exports(folder, tmp_path):
     assert not np.allclose(read_tps(out / "landmarks.tps")[1], original)
     bad = CliRunner().invoke(cli, ["export", str(out), "--landmark-frame", "mesh"])
     assert bad.exit_code == 2
+
+
+def test_a_resumed_align_keeps_the_reports_chosen_pair(folder, tmp_path, monkeypatch):
+    from morphoalign.report import build as build_module
+    from morphoalign.report.backend import RenderBackend
+
+    monkeypatch.setattr(build_module, "probe_offscreen",
+                        lambda: RenderBackend(available=False, window="", reason="not needed here"))
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST).exit_code == 0
+    chosen = CliRunner().invoke(cli, ["report", str(out), "--pair", "s03", "s00", "--dpi", "40"])
+    assert chosen.exit_code == 0, chosen.output
+    assert (out / "report" / "pair_s03_s00.png").is_file()
+    resumed = _align(folder, "--out", out, *FAST, report=True)
+    assert resumed.exit_code == 0, resumed.output
+    assert (out / "report" / "pair_s03_s00.png").is_file()  # not replaced by the default pair
+    assert "pair_s03_s00.png" in (out / "report" / "index.html").read_text()
+    assert list((out / "report").glob("pair_*.png")) == [out / "report" / "pair_s03_s00.png"]

@@ -397,7 +397,7 @@ def test_index_references_exactly_the_files_that_exist(collection, tmp_path, bac
     summary = build_report(collection, tmp_path / "out", dpi=60, pair=("sp04", "sp00"))
     links = _links(summary.index)
     assert all(not re.match(r"^[a-z]+://", link) for link in links), "no network resources"
-    files = {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    files = {p.name for p in report_dir.iterdir() if p.name not in ("index.html", "settings.json")}
     assert links == files
     assert "pair_old_one.png" not in files
     assert "pair_sp04_sp00.png" in files
@@ -575,7 +575,7 @@ def test_report_command_end_to_end_from_a_real_store(tmp_path, method, monkeypat
     assert res.exit_code == 0, res.output
     report_dir = out / "report"
     links = _links(report_dir / "index.html")
-    assert links == {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    assert links == {p.name for p in report_dir.iterdir() if p.name not in ("index.html", "settings.json")}
     pngs = sorted(report_dir.glob("*.png"))
     rendering = method == "qbnb" and probe_offscreen().available
     expected = len(EXPECTED) - (0 if rendering else 1)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import sqlite3
 
 import numpy as np
@@ -9,13 +10,14 @@ import pytest
 
 from morphoalign.collection.run import read_results, result_parameters
 from morphoalign.collection.store import (
-    RESULT_PARAMETERS,
+    FIXED_PARAMETERS,
+    SCHEMA_VERSION,
     ResultsStore,
     StoredSpecimen,
     check_compatible,
     store_path,
 )
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import MorphoalignError, StoredResultsMismatch
 from morphoalign.registration.result import PairAlignment
 
 
@@ -123,7 +125,7 @@ def test_a_pair_is_stored_once_and_ordered(tmp_path):
             store.add_pair("sp1", "sp0", _alignment(1))
     db = sqlite3.connect(tmp_path / "r.sqlite")
     with pytest.raises(sqlite3.IntegrityError):
-        db.execute("INSERT INTO pairs VALUES ('sp0','sp1',0,0,0,1,0,1,0,'{}')")
+        db.execute("INSERT INTO pairs VALUES ('sp0','sp1',0,0,0,1,0,1,0,'{}',NULL,NULL,NULL)")
     assert db.execute("SELECT COUNT(*) FROM pairs").fetchone()[0] == 1
 
 
@@ -146,28 +148,96 @@ def test_unfinished_run_cannot_be_read(tmp_path):
         read_results(tmp_path)
 
 
-@pytest.mark.parametrize("key", RESULT_PARAMETERS)
-def test_each_result_parameter_change_is_refused(key):
+@pytest.mark.parametrize("key", FIXED_PARAMETERS)
+def test_each_fixed_parameter_change_is_refused(key):
     specimens = _specimens()
     hashes = {s.id: s.sha256 for s in specimens}
     changed = dict(PARAMS)
-    changed[key] = {"points": 6, "method": "local", "bound": "paper", "rtol": 1e-3, "atol": 1e-9,
-                    "reflection": False, "seed": 1, "sampling": "vertices", "time_limit": 5.0}[key]
+    changed[key] = {"points": 6, "method": "local", "bound": "paper", "reflection": False, "seed": 1,
+                    "sampling": "vertices"}[key]
     check_compatible("OUT", PARAMS, specimens, dict(PARAMS), hashes)  # identical: accepted
-    with pytest.raises(MorphoalignError) as info:
+    with pytest.raises(StoredResultsMismatch) as info:
         check_compatible("OUT", PARAMS, specimens, changed, hashes)
     message = str(info.value)
     assert "\n" not in message and message.startswith("OUT:")
     assert key in message and "overwrite" in message and "--" not in message  # parameters, not flags
+    assert (info.value.parameter, info.value.requested) == (key, changed[key])
 
 
-def test_specimen_set_and_content_changes_are_refused():
+@pytest.mark.parametrize("key, value", [("rtol", 1e-6), ("atol", 1e-12), ("time_limit", 5.0)])
+def test_a_request_change_is_accepted(key, value):
+    specimens = _specimens()
+    changes = check_compatible("OUT", PARAMS, specimens, {**PARAMS, key: value}, {s.id: s.sha256 for s in specimens})
+    assert changes.added == changes.removed == [] and changes.kept == ["sp0", "sp1", "sp2"]
+
+
+def test_specimen_set_changes_are_reported_content_changes_refused():
     specimens = _specimens()
     hashes = {s.id: s.sha256 for s in specimens}
-    with pytest.raises(MorphoalignError, match=r"different set of specimens \(new: sp9; missing: sp2\)"):
-        check_compatible("OUT", PARAMS, specimens, PARAMS, {"sp0": hashes["sp0"], "sp1": hashes["sp1"], "sp9": "x"})
-    with pytest.raises(MorphoalignError, match=r"mesh content changed .*\(sp1\)"):
+    changes = check_compatible("OUT", PARAMS, specimens, PARAMS, {"sp0": hashes["sp0"], "sp1": hashes["sp1"], "sp9": "x"})
+    assert (changes.added, changes.removed, changes.kept) == (["sp9"], ["sp2"], ["sp0", "sp1"])
+    with pytest.raises(StoredResultsMismatch, match=r"mesh content changed .*\(sp1\)"):
         check_compatible("OUT", PARAMS, specimens, PARAMS, {**hashes, "sp1": "f" * 64})
+    with pytest.raises(StoredResultsMismatch, match="share no specimen"):
+        check_compatible("OUT", PARAMS, specimens, PARAMS, {"other": "0" * 64, "more": "1" * 64})
+
+
+def test_specimens_are_added_and_removed_with_their_pairs(tmp_path):
+    with ResultsStore(tmp_path / "r.sqlite", create=True) as store:
+        store.initialise(PARAMS, _specimens(3))
+        store.add_pair("sp0", "sp1", _alignment(1), rtol=1e-4)
+        store.add_pair("sp0", "sp2", _alignment(2), rtol=1e-4)
+        store.add_pair("sp1", "sp2", _alignment(3), rtol=1e-4)
+        extra = _specimens(5)[3:]
+        store.add_specimens(extra)
+        assert [s.id for s in store.specimens()] == ["sp0", "sp1", "sp2", "sp3", "sp4"]
+        assert store.remove_specimens(["sp1"]) == 2
+        assert [s.id for s in store.specimens()] == ["sp0", "sp2", "sp3", "sp4"]
+        assert store.finished_pairs() == {("sp0", "sp2")}
+        assert store.stored_pairs()[("sp0", "sp2")].rtol == 1e-4
+        # a stored pair is replaced by a new solve and its request
+        store.replace_pair("sp0", "sp2", _alignment(7), rtol=1e-6, time_limit=None)
+        replaced = store.stored_pairs()[("sp0", "sp2")]
+        assert replaced.alignment == _alignment(7) and replaced.rtol == 1e-6
+
+
+def test_a_version_1_store_is_migrated_when_written_and_read_as_it_is(tmp_path):
+    path = tmp_path / "r.sqlite"
+    db = sqlite3.connect(path)
+    db.executescript(_VERSION_1_SCHEMA)
+    params = {**PARAMS, "input": "/data"}
+    db.execute("INSERT INTO meta VALUES ('schema_version', '1'), ('parameters', ?)", (json.dumps(params),))
+    for position, s in enumerate(_specimens(2)):
+        db.execute("INSERT INTO specimens VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                   (s.id, position, f"/data/sub/{s.id}.ply", s.sha256, 5, s.cloud.astype("<f8").tobytes(),
+                    s.centroid.astype("<f8").tobytes(), s.scale))
+    alignment = _alignment(1)
+    db.execute("INSERT INTO pairs VALUES ('sp0', 'sp1', ?, ?, ?, 1, 0, 17, 0.1, ?)",
+               (alignment.energy, alignment.lower_bound, alignment.gap, alignment.to_json()))
+    db.commit()
+    db.close()
+    with ResultsStore(path, read_only=True) as store:  # read as it is: nothing written
+        assert store.schema_version == 1
+        assert [s.relative_path for s in store.specimens()] == ["sp0.ply", "sp1.ply"]
+        assert store.stored_pairs()[("sp0", "sp1")].rtol == PARAMS["rtol"]
+    with ResultsStore(path) as store:
+        assert store.schema_version == SCHEMA_VERSION
+        assert [s.relative_path for s in store.specimens()] == ["sub/sp0.ply", "sub/sp1.ply"]
+        pair = store.stored_pairs()[("sp0", "sp1")]
+        assert pair.alignment == alignment and (pair.rtol, pair.atol, pair.time_limit) == (1e-4, None, None)
+    db = sqlite3.connect(path)
+    assert db.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() == (str(SCHEMA_VERSION),)
+
+
+_VERSION_1_SCHEMA = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE specimens (id TEXT PRIMARY KEY, position INTEGER NOT NULL UNIQUE, mesh_path TEXT NOT NULL,
+    sha256 TEXT NOT NULL, points INTEGER NOT NULL, cloud BLOB NOT NULL, centroid BLOB NOT NULL, scale REAL NOT NULL);
+CREATE TABLE pairs (a TEXT NOT NULL REFERENCES specimens(id), b TEXT NOT NULL REFERENCES specimens(id),
+    energy REAL NOT NULL, lower_bound REAL NOT NULL, gap REAL NOT NULL, certified INTEGER NOT NULL,
+    reflection INTEGER NOT NULL, evaluations INTEGER NOT NULL, seconds REAL NOT NULL, alignment TEXT NOT NULL,
+    PRIMARY KEY (a, b), CHECK (a < b));
+"""
 
 
 def test_update_parameters_rejects_result_parameters(tmp_path):
@@ -177,6 +247,8 @@ def test_update_parameters_rejects_result_parameters(tmp_path):
         assert store.parameters()["reference"] == "sp1"
         with pytest.raises(ValueError):
             store.update_parameters({"points": 9})
+        store.update_parameters({"rtol": 1e-6})  # the request may change
+        assert store.parameters()["rtol"] == 1e-6
 
 
 @pytest.mark.parametrize("read_only", [False, True])

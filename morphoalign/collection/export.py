@@ -294,7 +294,9 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
     for i in result.specimens:
         path = Path(result.mesh_paths[i])
         if not path.exists():
-            raise MorphoalignError(f"{path}: mesh of specimen {i} is gone; cannot write {folder}/{i}.ply")
+            raise MorphoalignError(
+                f"{path}: mesh of specimen {i} not found, so {folder}/{i}.ply cannot be written; align the collection "
+                "again with the folder that holds its meshes (nothing is recomputed), and the store learns where they are")
         specimen = load_mesh(path)
         if i in hashes and specimen.sha256 != hashes[i]:
             raise MorphoalignError(f"{path}: mesh of specimen {i} changed since alignment; re-run align")
@@ -553,6 +555,13 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     if "aligned" in formats:
         write_aligned_meshes(out / OUTPUT_FOLDERS["aligned"][0], result)
     return output_paths(out, ids, [g for g in FORMATS if g in formats])
+
+
+def remove_specimen_files(out: str | Path, ids: Iterable[str]) -> None:
+    """Delete the per-specimen exports (aligned mesh, markups) of specimens removed from a study."""
+    for folder, suffix in OUTPUT_FOLDERS.values():
+        for i in ids:
+            (Path(out) / folder / f"{i}{suffix}").unlink(missing_ok=True)
 
 
 def output_paths(out: str | Path, ids: Sequence[str], formats: Iterable[str] = FORMATS) -> list[Path]:

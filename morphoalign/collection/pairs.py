@@ -1,15 +1,21 @@
-"""The pairs of a collection and the matrices built from them."""
+"""The pairs of a collection, the request each is solved under, and the matrices built from them."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from itertools import combinations
-from typing import Iterable, Mapping
+from typing import TYPE_CHECKING, Iterable, Mapping
 
 import numpy as np
 
 from morphoalign.errors import MorphoalignError
+from morphoalign.registration.qbnb import RESOLUTION
 from morphoalign.registration.result import PairAlignment
+
+if TYPE_CHECKING:
+    from morphoalign.collection.execution import PairOptions
+    from morphoalign.collection.store import StoredPair
 
 
 def all_pairs(ids: Iterable[str]) -> list[tuple[str, str]]:
@@ -67,3 +73,43 @@ def pair_matrices(ids: list[str], pairs: Mapping[tuple[str, str], PairAlignment]
 def medoid(ids: list[str], distances: np.ndarray) -> str:
     """The specimen with the least total distance to all others (first on ties)."""
     return ids[int(np.argmin(np.asarray(distances).sum(axis=1)))]
+
+
+def effective_atol(atol: float | None) -> float:
+    """The absolute tolerance a pair of the collection is certified to: ``atol``, or when None the assignment
+    kernel's resolution ``RESOLUTION (||P||^2 + ||Q||^2)``, which is ``2 RESOLUTION`` for clouds of unit
+    centroid size."""
+    return 2.0 * RESOLUTION if atol is None else float(atol)
+
+
+def restate(alignment: PairAlignment, rtol: float, atol: float | None) -> PairAlignment:
+    """The same alignment, certified (or not) for the tolerance ``max(atol, rtol * energy)`` of the study.
+
+    A certificate is a statement about the gap: ``certified`` exactly when
+    ``gap <= tolerance``. A pair solved under a tighter request is certified
+    for a looser one as it stands; one solved under a looser request is
+    certified for a tighter one only when its gap already meets it.
+    """
+    tolerance = max(effective_atol(atol), float(rtol) * float(alignment.energy))
+    certified = bool(alignment.gap <= tolerance)
+    stop = "certified" if certified and alignment.method != "local" else alignment.stop_reason
+    return dataclasses.replace(alignment, tolerance=tolerance, certified=certified, stop_reason=stop)
+
+
+def needs_solving(stored: "StoredPair", request: "PairOptions") -> bool:
+    """Whether a stored pair must be solved again to meet ``request``.
+
+    Only when it does not meet the request's tolerance and a new solve could
+    get further: it was certified to a looser tolerance than asked for now,
+    or it stopped at a time limit that the request lifts or extends. A pair
+    stopped by the solver's resolution or a budget the request does not
+    change, and a local (uncertified) method's pair, would come back the same.
+    """
+    p = stored.alignment
+    if request.method == "local" or restate(p, request.rtol, request.atol).certified:
+        return False
+    looser = (stored.rtol is None or stored.rtol > request.rtol
+              or effective_atol(stored.atol) > effective_atol(request.atol))
+    more_time = p.stop_reason == "time limit" and (
+        request.time_limit is None or (stored.time_limit is not None and request.time_limit > stored.time_limit))
+    return bool((p.certified and looser) or more_time)

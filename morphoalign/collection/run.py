@@ -9,6 +9,7 @@ be regenerated without recomputing anything.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 import warnings
@@ -17,15 +18,25 @@ from pathlib import Path
 from typing import Any, Iterable, TextIO
 
 from morphoalign.collection.execution import PairOptions, Progress, default_workers, run_pairs
-from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES, OUTPUT_FILES, OUTPUT_FOLDERS, write_exports
+from morphoalign.collection.export import (
+    FORMATS,
+    LANDMARK_FRAMES,
+    OUTPUT_FILES,
+    OUTPUT_FOLDERS,
+    remove_specimen_files,
+    write_exports,
+)
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
-from morphoalign.collection.pairs import all_pairs, medoid, pair_matrices, pending_pairs
+from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.result import CollectionResult
 from morphoalign.collection.store import (
+    REQUEST_PARAMETERS,
     STORE_NAME,
     ResultsStore,
     StoredSpecimen,
+    StudyChanges,
     check_compatible,
+    relative_mesh_path,
     store_path,
 )
 from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, synchronise
@@ -47,7 +58,16 @@ class AlignSummary:
     skipped : list of MeshError
         Files in the folder that could not be used, with the reason.
     pairs_total, pairs_computed, pairs_resumed : int
-        All pairs; pairs solved by this run; pairs found already in the store.
+        All pairs; pairs solved by this run (new or solved again); pairs
+        taken from the store as they were.
+    pairs_resolved : int
+        Of ``pairs_computed``, stored pairs solved again for a tighter request
+        (a smaller tolerance, no or a longer time limit).
+    added, removed : list of str
+        Specimens new to the store, and stored specimens no longer in the
+        folder (dropped with their pairs).
+    pairs_dropped : int
+        Stored pairs of the removed specimens.
     reference : str
     mirrored : list of str
         Specimens mirrored relative to the reference.
@@ -66,6 +86,10 @@ class AlignSummary:
     pairs_computed: int
     pairs_resumed: int
     reference: str
+    pairs_resolved: int = 0
+    added: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)
+    pairs_dropped: int = 0
     mirrored: list[str] = field(default_factory=list)
     outliers: list[str] = field(default_factory=list)
     uncertified: list[tuple[str, str]] = field(default_factory=list)
@@ -203,10 +227,16 @@ def align_collection(
 
     Notes
     -----
-    Resuming: a store whose result-changing parameters, specimen set and
-    file contents match is continued; pairs already stored are not
-    recomputed. Anything else is refused unless ``overwrite``.
-    ``N(N-1)/2`` pair solves, then ``O(N^3)`` synchronisation.
+    Resuming and growing: a store with the same fixed parameters (points,
+    method, bound, reflection, seed, sampling) is continued. Specimens new
+    to the folder are sampled and aligned against all others; specimens no
+    longer there are dropped with their pairs; stored pairs that do not meet
+    a tighter request (a smaller ``rtol`` or ``atol``, no or a longer
+    ``time_limit``) are solved again; every other stored pair is kept as it
+    is. Specimens are matched by ID, and a kept specimen whose file content
+    changed is refused, as is a folder that shares no specimen with the
+    store, unless ``overwrite``. ``N(N-1)/2`` pair solves, then ``O(N^3)``
+    synchronisation.
 
     Worker processes are started with ``spawn``; a script calling this with
     ``workers > 1`` must do so under ``if __name__ == "__main__":``.
@@ -231,7 +261,6 @@ def align_collection(
     ids = [s.id for s in specimens]
     if reference is not None and reference not in ids:
         raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
-    hashes = {s.id: s.sha256 for s in specimens}
     parameters = result_parameters(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
         time_limit=time_limit, bound=bound, atol=atol,
@@ -242,46 +271,29 @@ def align_collection(
     if overwrite:
         _clear_outputs(out)
 
+    options = PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
+                          time_limit=time_limit)
+    request = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
     with ResultsStore(store_path(out), create=True) as store:
-        if store.is_initialised():
-            check_compatible(out, store.parameters(), store.specimens(), parameters, hashes)
-            store.update_parameters({"reference": reference, "sync": sync,
-                                     "landmark_frame": landmark_frame or store.parameters().get("landmark_frame")})
-        else:
-            stored = [
-                StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
-                               centroid=cloud.centroid, scale=cloud.scale)
-                for s, cloud in zip(specimens, sample_specimens(specimens, points, mode=sampling, seed=seed))
-            ]
-            store.initialise(
-                {
-                    **parameters,
-                    "reference": reference,
-                    "sync": sync,
-                    "landmark_frame": landmark_frame,
-                    "input": str(directory.resolve()),
-                    "sha256": hashes,
-                },
-                stored,
-            )
+        changes, dropped = _prepare_store(
+            store, out, directory, specimens, parameters,
+            {"reference": reference, "sync": sync, "landmark_frame": landmark_frame}, points=points,
+            sampling=sampling, seed=seed)
         clouds = {s.id: s.cloud for s in store.specimens()}
-        finished = store.finished_pairs()
-        todo = pending_pairs(ids, finished)
+        stored = store.stored_pairs()
+        again = {k for k, pair in stored.items() if needs_solving(pair, options)}
+        todo = sorted(set(pending_pairs(ids, stored)) | again)
         total = len(all_pairs(ids))
         progress = Progress(total, total - len(todo), quiet=quiet, stream=progress_stream)
+
+        def save(a: str, b: str, alignment) -> None:
+            (store.replace_pair if (a, b) in again else store.add_pair)(a, b, alignment, **request)
+
         if todo:
             progress.start()
         try:
-            run_pairs(
-                clouds,
-                todo,
-                PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
-                            time_limit=time_limit),
-                store.add_pair,
-                workers=workers if workers is not None else default_workers(),
-                scheduler=scheduler,
-                progress=progress,
-            )
+            run_pairs(clouds, todo, options, save, workers=workers if workers is not None else default_workers(),
+                      scheduler=scheduler, progress=progress)
         finally:
             if todo:
                 progress.close()
@@ -295,12 +307,53 @@ def align_collection(
         pairs_total=total,
         pairs_computed=len(todo),
         pairs_resumed=total - len(todo),
+        pairs_resolved=len(again),
+        added=changes.added if changes.kept else [],
+        removed=changes.removed,
+        pairs_dropped=dropped,
         reference=result.sync.reference,
         mirrored=sorted(i for i, m in result.sync.mirrored.items() if m),
         outliers=list(result.sync.outliers),
         uncertified=sorted(k for k, p in result.pairs.items() if not p.certified),
         seconds=time.monotonic() - started,
     )
+
+
+def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int) -> list[StoredSpecimen]:
+    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
+    return [StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
+                           centroid=cloud.centroid, scale=cloud.scale,
+                           relative_path=relative_mesh_path(s.path, directory))
+            for s, cloud in zip(specimens, clouds)]
+
+
+def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, parameters: dict, choices: dict, *,
+                   points: int, sampling: str, seed: int) -> tuple[StudyChanges, int]:
+    """Initialise the store, or bring it to the folder's specimens: sample the added ones, drop the removed
+    ones with their pairs, record where every mesh is now and the run's request and choices."""
+    hashes = {s.id: s.sha256 for s in specimens}
+    where = {
+        "input": str(directory.resolve()),
+        # The input folder seen from OUT: a study folder moved or copied as a whole still finds its meshes.
+        "input_from_out": Path(os.path.relpath(directory.resolve(), out.resolve())).as_posix(),
+        "sha256": hashes,
+    }
+    if not store.is_initialised():
+        store.initialise({**parameters, **choices, **where},
+                         _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed))
+        return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
+    stored_parameters = store.parameters()
+    changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
+    added = [s for s in specimens if s.id in set(changes.added)]
+    store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed))
+    dropped = store.remove_specimens(changes.removed)
+    remove_specimen_files(out, changes.removed)
+    store.update_locations({s.id: (str(Path(s.path).resolve()), relative_mesh_path(s.path, directory))
+                            for s in specimens})
+    # Without --landmark-frame a later run keeps the earlier choice.
+    choices = {**choices, "landmark_frame": choices["landmark_frame"] or stored_parameters.get("landmark_frame")}
+    store.update_parameters({**{k: parameters[k] for k in REQUEST_PARAMETERS}, **choices, **where})
+    return changes, dropped
 
 
 def read_results(out: str | Path, *, reference: str | None = None, sync: str | None = None) -> CollectionResult:
@@ -322,7 +375,9 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     with ResultsStore(store_path(out), read_only=True) as store:
         parameters = store.parameters()
         specimens = store.specimens()
-        pairs = store.pairs()
+        stored = store.stored_pairs()
+    rtol = float(parameters.get("rtol") or 0.0)
+    pairs = {k: restate(pair.alignment, rtol, parameters.get("atol")) for k, pair in stored.items()}
     ids = [s.id for s in specimens]
     missing = len(all_pairs(ids)) - len(pairs)
     if missing:
@@ -342,7 +397,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         clouds=clouds,
         centroids={s.id: s.centroid for s in specimens},
         scales={s.id: s.scale for s in specimens},
-        mesh_paths={s.id: s.mesh_path for s in specimens},
+        mesh_paths={s.id: str(mesh_location(out, parameters, s)) for s in specimens},
         pairs=pairs,
         energies=matrices.energies,
         distances=matrices.distances,
@@ -351,6 +406,20 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         mst_edges=correspondences.tree_edges,
         correspondences=correspondences.order,
     )
+
+
+def mesh_location(out: Path, parameters: dict, specimen: StoredSpecimen) -> Path:
+    """Where ``specimen``'s mesh is: in the input folder of the last run, else in the folder at the same
+    place relative to ``out`` (a study folder moved or copied whole), else at the path last seen; the first
+    that exists (the first of them when none does)."""
+    relative = specimen.relative_path or Path(specimen.mesh_path).name
+    candidates = []
+    if parameters.get("input"):
+        candidates.append(Path(parameters["input"]) / relative)
+    if parameters.get("input_from_out") is not None:
+        candidates.append(Path(out) / parameters["input_from_out"] / relative)
+    candidates.append(Path(specimen.mesh_path))
+    return next((c for c in candidates if c.is_file()), candidates[0])
 
 
 def stored_landmark_frame(result: CollectionResult) -> str:

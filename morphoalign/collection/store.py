@@ -2,7 +2,14 @@
 
 The store holds everything needed to regenerate every export without
 recomputing: the run's parameters, each specimen's sampled cloud (normalised),
-centroid, scale, mesh path and content hash, and one row per finished pair.
+centroid, scale, mesh path and content hash, and one row per finished pair
+with the tolerances and time limit it was solved under.
+
+A study grows: specimens are added (their pairs computed, the others kept)
+and removed (their pairs dropped); pairs solved under a looser request (a
+larger tolerance, a time limit) are solved again when a tighter one comes.
+Inputs are identified by their path relative to the input folder and their
+content hash, so a study folder that is moved or copied still resumes.
 
 Durability model
 ----------------
@@ -33,23 +40,17 @@ from morphoalign.registration.result import PairAlignment
 
 STORE_NAME = "results.sqlite"
 #: Version of the tables below; a store of an older version is migrated when
-#: opened for writing (``MIGRATIONS[v]`` takes version ``v`` to ``v + 1``).
-SCHEMA_VERSION = 1
-MIGRATIONS: dict[int, Any] = {}
+#: opened for writing (see ``MIGRATIONS``) and read as it is when opened read-only.
+SCHEMA_VERSION = 2
 
-# Parameters whose change changes the pairwise results; a stored run with
-# other values for any of them cannot be resumed.
-RESULT_PARAMETERS = (
-    "points",
-    "method",
-    "bound",
-    "rtol",
-    "atol",
-    "reflection",
-    "seed",
-    "sampling",
-    "time_limit",
-)
+#: Parameters fixed for the life of a study: a change changes every pair, so
+#: a store made with other values cannot be continued.
+FIXED_PARAMETERS = ("points", "method", "bound", "reflection", "seed", "sampling")
+#: Parameters of the request each pair is solved under; a run may change
+#: them (a tighter tolerance, no time limit) and the pairs follow.
+REQUEST_PARAMETERS = ("rtol", "atol", "time_limit")
+#: Everything that decides the pairwise results.
+RESULT_PARAMETERS = FIXED_PARAMETERS + REQUEST_PARAMETERS
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (
@@ -60,6 +61,7 @@ CREATE TABLE IF NOT EXISTS specimens (
     id        TEXT PRIMARY KEY,
     position  INTEGER NOT NULL UNIQUE,
     mesh_path TEXT NOT NULL,
+    relative_path TEXT NOT NULL DEFAULT '',
     sha256    TEXT NOT NULL,
     points    INTEGER NOT NULL,
     cloud     BLOB NOT NULL,
@@ -77,6 +79,9 @@ CREATE TABLE IF NOT EXISTS pairs (
     evaluations INTEGER NOT NULL,
     seconds     REAL NOT NULL,
     alignment   TEXT NOT NULL,
+    rtol        REAL,
+    atol        REAL,
+    time_limit  REAL,
     PRIMARY KEY (a, b),
     CHECK (a < b)
 );
@@ -91,7 +96,7 @@ class StoredSpecimen:
     ----------
     id : str
     mesh_path : str
-        Absolute path of the mesh the cloud was sampled from.
+        Absolute path of the mesh when it was last seen.
     sha256 : str
         Content hash of that file when it was sampled.
     cloud : ndarray, shape (k, 3)
@@ -99,6 +104,9 @@ class StoredSpecimen:
     centroid : ndarray, shape (3,)
     scale : float
         ``raw = cloud * scale + centroid``, in the mesh's units.
+    relative_path : str
+        Path of the mesh relative to the input folder (POSIX separators),
+        which stays valid when the study folder moves.
     """
 
     id: str
@@ -107,6 +115,26 @@ class StoredSpecimen:
     cloud: np.ndarray
     centroid: np.ndarray
     scale: float
+    relative_path: str = ""
+
+
+@dataclass
+class StoredPair:
+    """A stored pair and the request it was solved under.
+
+    Attributes
+    ----------
+    alignment : PairAlignment
+        As the solver returned it.
+    rtol, atol, time_limit : float or None
+        The tolerances and time limit of that solve (``atol`` None: the
+        kernel's resolution; ``time_limit`` None: none).
+    """
+
+    alignment: PairAlignment
+    rtol: float | None
+    atol: float | None
+    time_limit: float | None
 
 
 def store_path(out: str | Path) -> Path:
@@ -120,6 +148,41 @@ def _to_blob(array: np.ndarray) -> bytes:
 
 def _from_blob(blob: bytes, shape: tuple[int, ...]) -> np.ndarray:
     return np.frombuffer(blob, dtype="<f8").reshape(shape).astype(np.float64)
+
+
+def relative_mesh_path(mesh: str | Path, folder: str | Path | None) -> str:
+    """``mesh`` relative to ``folder`` with POSIX separators (its file name when it is not inside)."""
+    mesh = Path(mesh)
+    if folder is not None:
+        try:
+            return mesh.resolve().relative_to(Path(folder).resolve()).as_posix()
+        except ValueError:
+            pass
+    return mesh.name
+
+
+def _columns(db: sqlite3.Connection, table: str) -> set[str]:
+    return {row[1] for row in db.execute(f"PRAGMA table_info({table})")}
+
+
+def _migrate_1_to_2(db: sqlite3.Connection) -> None:
+    """Version 1 -> 2: specimens learn their path relative to the input folder, pairs their request."""
+    row = db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()
+    parameters = json.loads(row[0]) if row else {}
+    if "relative_path" not in _columns(db, "specimens"):
+        db.execute("ALTER TABLE specimens ADD COLUMN relative_path TEXT NOT NULL DEFAULT ''")
+    for column in ("rtol", "atol", "time_limit"):
+        if column not in _columns(db, "pairs"):
+            db.execute(f"ALTER TABLE pairs ADD COLUMN {column} REAL")
+    for sid, mesh_path in db.execute("SELECT id, mesh_path FROM specimens").fetchall():
+        db.execute("UPDATE specimens SET relative_path = ? WHERE id = ?",
+                   (relative_mesh_path(mesh_path, parameters.get("input")), sid))
+    db.execute("UPDATE pairs SET rtol = ?, atol = ?, time_limit = ?",
+               tuple(parameters.get(k) for k in REQUEST_PARAMETERS))
+
+
+#: ``MIGRATIONS[v]`` takes a store of schema version ``v`` to ``v + 1``.
+MIGRATIONS = {1: _migrate_1_to_2}
 
 
 class ResultsStore:
@@ -248,22 +311,43 @@ class ResultsStore:
                 "INSERT OR REPLACE INTO meta (key, value) VALUES ('parameters', ?)",
                 (json.dumps(parameters, sort_keys=True),),
             )
-            for position, s in enumerate(sorted(specimens, key=lambda s: s.id)):
-                cloud = np.asarray(s.cloud, dtype=np.float64)
-                self._db.execute(
-                    "INSERT INTO specimens (id, position, mesh_path, sha256, points, cloud, centroid, scale)"
-                    " VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                    (
-                        s.id,
-                        position,
-                        str(s.mesh_path),
-                        s.sha256,
-                        int(cloud.shape[0]),
-                        _to_blob(cloud),
-                        _to_blob(np.asarray(s.centroid, dtype=np.float64).reshape(3)),
-                        float(s.scale),
-                    ),
-                )
+            self._insert_specimens(specimens)
+
+    def _insert_specimens(self, specimens: Iterable[StoredSpecimen]) -> None:
+        (start,) = self._db.execute("SELECT COALESCE(MAX(position) + 1, 0) FROM specimens").fetchone()
+        for position, s in enumerate(sorted(specimens, key=lambda s: s.id), start=int(start)):
+            cloud = np.asarray(s.cloud, dtype=np.float64)
+            self._db.execute(
+                "INSERT INTO specimens (id, position, mesh_path, relative_path, sha256, points, cloud, centroid, scale)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (s.id, position, str(s.mesh_path), s.relative_path, s.sha256, int(cloud.shape[0]), _to_blob(cloud),
+                 _to_blob(np.asarray(s.centroid, dtype=np.float64).reshape(3)), float(s.scale)),
+            )
+
+    def add_specimens(self, specimens: Iterable[StoredSpecimen]) -> None:
+        """Add specimens to an initialised store, in one transaction (a study grows)."""
+        specimens = list(specimens)
+        if specimens:
+            with self._transaction():
+                self._insert_specimens(specimens)
+
+    def remove_specimens(self, ids: Iterable[str]) -> int:
+        """Drop specimens and every pair that involves them, in one transaction; returns the pairs dropped."""
+        ids = sorted(set(ids))
+        if not ids:
+            return 0
+        marks = ", ".join("?" * len(ids))
+        with self._transaction():
+            dropped = self._db.execute(f"DELETE FROM pairs WHERE a IN ({marks}) OR b IN ({marks})", ids + ids).rowcount
+            self._db.execute(f"DELETE FROM specimens WHERE id IN ({marks})", ids)
+        return int(dropped)
+
+    def update_locations(self, locations: dict[str, tuple[str, str]]) -> None:
+        """Record where each specimen's mesh is now: ``{id: (absolute path, path relative to the input folder)}``."""
+        with self._transaction():
+            for sid, (mesh_path, relative_path) in sorted(locations.items()):
+                self._db.execute("UPDATE specimens SET mesh_path = ?, relative_path = ? WHERE id = ?",
+                                 (str(mesh_path), relative_path, sid))
 
     def parameters(self) -> dict[str, Any]:
         """The run's parameters as stored by :meth:`initialise`."""
@@ -273,10 +357,13 @@ class ResultsStore:
         return json.loads(row[0])
 
     def update_parameters(self, changes: dict[str, Any]) -> None:
-        """Change parameters that do not affect pairwise results (reference, sync)."""
-        bad = sorted(set(changes) & set(RESULT_PARAMETERS))
+        """Change parameters that the stored pairs survive (reference, sync, the request, the input folder).
+
+        The :data:`FIXED_PARAMETERS` of a study cannot change.
+        """
+        bad = sorted(set(changes) & set(FIXED_PARAMETERS))
         if bad:
-            raise ValueError(f"parameters {bad} change pairwise results and cannot be updated")
+            raise ValueError(f"parameters {bad} change every pair and cannot be updated")
         params = self.parameters()
         params.update(changes)
         with self._transaction():
@@ -286,8 +373,10 @@ class ResultsStore:
 
     def specimens(self) -> list[StoredSpecimen]:
         """All specimens, sorted by id."""
+        # A version-1 store opened read-only has no relative paths: the file name stands in.
+        relative = "relative_path" if "relative_path" in _columns(self._db, "specimens") else "''"
         rows = self._db.execute(
-            "SELECT id, mesh_path, sha256, points, cloud, centroid, scale FROM specimens ORDER BY id"
+            f"SELECT id, mesh_path, sha256, points, cloud, centroid, scale, {relative} FROM specimens ORDER BY id"
         ).fetchall()
         return [
             StoredSpecimen(
@@ -297,17 +386,28 @@ class ResultsStore:
                 cloud=_from_blob(r[4], (int(r[3]), 3)),
                 centroid=_from_blob(r[5], (3,)),
                 scale=float(r[6]),
+                relative_path=r[7] or Path(r[1]).name,
             )
             for r in rows
         ]
 
     # -- pairs -----------------------------------------------------------
-    def add_pair(self, a: str, b: str, alignment: PairAlignment) -> bool:
-        """Commit the alignment of ``a`` onto ``b`` (``a < b``).
+    def add_pair(self, a: str, b: str, alignment: PairAlignment, *, rtol: float | None = None,
+                 atol: float | None = None, time_limit: float | None = None) -> bool:
+        """Commit the alignment of ``a`` onto ``b`` (``a < b``) and the request it was solved under.
 
         Returns False, writing nothing, when the pair is already stored: the
-        first stored result of a pair is final.
+        first stored result of a pair is final unless :meth:`replace_pair`
+        replaces it.
         """
+        return self._write_pair(a, b, alignment, (rtol, atol, time_limit), replace=False)
+
+    def replace_pair(self, a: str, b: str, alignment: PairAlignment, *, rtol: float | None = None,
+                     atol: float | None = None, time_limit: float | None = None) -> bool:
+        """Replace a stored pair by a new solve under a tighter request (or add it); returns True."""
+        return self._write_pair(a, b, alignment, (rtol, atol, time_limit), replace=True)
+
+    def _write_pair(self, a: str, b: str, alignment: PairAlignment, request: tuple, *, replace: bool) -> bool:
         if not a < b:
             raise ValueError(f"pair ({a!r}, {b!r}) must be ordered a < b")
         values = (alignment.energy, alignment.lower_bound, alignment.gap, alignment.seconds)
@@ -315,13 +415,18 @@ class ResultsStore:
             # SQLite stores NaN as NULL, which the schema refuses; say so
             # instead of silently losing the pair.
             raise MorphoalignError(f"pair {a} / {b}: non-finite result (energy, lower bound, gap, seconds = {values})")
+        # ON CONFLICT on the key only: any other constraint failure is an
+        # error, never a silently dropped row.
+        conflict = ("DO UPDATE SET energy = excluded.energy, lower_bound = excluded.lower_bound, gap = excluded.gap,"
+                    " certified = excluded.certified, reflection = excluded.reflection,"
+                    " evaluations = excluded.evaluations, seconds = excluded.seconds, alignment = excluded.alignment,"
+                    " rtol = excluded.rtol, atol = excluded.atol, time_limit = excluded.time_limit"
+                    if replace else "DO NOTHING")
         with self._transaction():
-            # ON CONFLICT on the key only: any other constraint failure is an
-            # error, never a silently dropped row.
             cursor = self._db.execute(
-                "INSERT INTO pairs (a, b, energy, lower_bound, gap, certified, reflection,"
-                " evaluations, seconds, alignment) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
-                " ON CONFLICT (a, b) DO NOTHING",
+                "INSERT INTO pairs (a, b, energy, lower_bound, gap, certified, reflection, evaluations, seconds,"
+                " alignment, rtol, atol, time_limit) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)"
+                f" ON CONFLICT (a, b) {conflict}",
                 (
                     a,
                     b,
@@ -333,9 +438,21 @@ class ResultsStore:
                     int(alignment.evaluations),
                     float(alignment.seconds),
                     alignment.to_json(),
+                    *(None if v is None else float(v) for v in request),
                 ),
             )
         return cursor.rowcount == 1
+
+    def stored_pairs(self) -> dict[tuple[str, str], StoredPair]:
+        """All stored pairs with the request each was solved under, keyed ``(a, b)``, sorted."""
+        if "rtol" in _columns(self._db, "pairs"):
+            rows = self._db.execute("SELECT a, b, alignment, rtol, atol, time_limit FROM pairs ORDER BY a, b").fetchall()
+        else:  # a version-1 store opened read-only: every pair was solved under the run's request
+            request = tuple(self.parameters().get(k) for k in REQUEST_PARAMETERS)
+            rows = [(a, b, text, *request) for a, b, text in
+                    self._db.execute("SELECT a, b, alignment FROM pairs ORDER BY a, b").fetchall()]
+        return {(a, b): StoredPair(PairAlignment.from_json(text), rtol, atol, limit)
+                for a, b, text, rtol, atol, limit in rows}
 
     def finished_pairs(self) -> set[tuple[str, str]]:
         """``(a, b)`` of every stored pair."""
@@ -367,14 +484,33 @@ class _Transaction:
             self._db.execute("ROLLBACK")
 
 
+@dataclass
+class StudyChanges:
+    """How the specimens of a requested run differ from a store's.
+
+    Attributes
+    ----------
+    added : list of str
+        In the run, not in the store: sampled and aligned against all others.
+    removed : list of str
+        In the store, not in the run: dropped with their pairs.
+    kept : list of str
+        In both, with the same file content.
+    """
+
+    added: list[str]
+    removed: list[str]
+    kept: list[str]
+
+
 def check_compatible(
     out: str | Path,
     stored_parameters: dict[str, Any],
     stored_specimens: list[StoredSpecimen],
     parameters: dict[str, Any],
     hashes: dict[str, str],
-) -> None:
-    """Refuse to resume a store made with different result-changing inputs.
+) -> StudyChanges:
+    """Check that a requested run can continue a store, and say how its specimens differ.
 
     Parameters
     ----------
@@ -387,26 +523,29 @@ def check_compatible(
     hashes : dict of str -> str
         Content hash of each specimen the requested run would use.
 
+    Returns
+    -------
+    StudyChanges
+
     Raises
     ------
     StoredResultsMismatch
-        One line naming the first difference found and telling the user to
-        pick another output folder or overwrite.
+        One line naming the first problem and telling the user to pick another
+        output folder or overwrite: a :data:`FIXED_PARAMETERS` value differs,
+        a kept specimen's file content changed, or the run shares no
+        specimen with the store (another study, not a grown one).
     """
-    for key in RESULT_PARAMETERS:
+    for key in FIXED_PARAMETERS:
         old, new = stored_parameters.get(key), parameters.get(key)
         if old != new:
             raise StoredResultsMismatch(out, parameter=key, stored=old, requested=new)
     stored = {s.id: s.sha256 for s in stored_specimens}
-    added = sorted(set(hashes) - set(stored))
-    removed = sorted(set(stored) - set(hashes))
-    if added or removed:
-        parts = []
-        if added:
-            parts.append("new: " + ", ".join(added))
-        if removed:
-            parts.append("missing: " + ", ".join(removed))
-        raise StoredResultsMismatch(out, f"existing results cover a different set of specimens ({'; '.join(parts)})")
-    changed = sorted(i for i in hashes if hashes[i] != stored[i])
+    kept = sorted(set(hashes) & set(stored))
+    if stored and not kept:
+        raise StoredResultsMismatch(
+            out, f"the existing results share no specimen with this folder (stored: {', '.join(sorted(stored)[:5])}"
+                 + (", ..." if len(stored) > 5 else "") + ")")
+    changed = [i for i in kept if hashes[i] != stored[i]]
     if changed:
         raise StoredResultsMismatch(out, f"mesh content changed since the results were stored ({', '.join(changed)})")
+    return StudyChanges(added=sorted(set(hashes) - set(stored)), removed=sorted(set(stored) - set(hashes)), kept=kept)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import re
 import shutil
@@ -45,6 +46,9 @@ from morphoalign.report.style import FigureStyle
 REPORT_FOLDER = "report"
 #: Staging folder of a report being drawn (moved into place when complete).
 _STAGING_FOLDER = ".report-staging"
+#: The options a report was drawn with, beside it, so that a later rebuild
+#: (after ``align`` resumes) draws the same pair at the same size.
+SETTINGS_FILE = "settings.json"
 #: Margin around the largest sampled extent when framing the gallery tiles:
 #: farthest-point samples contain the mesh's extreme points up to a small
 #: fraction of its size.
@@ -246,7 +250,8 @@ def _publish(staging: Path, report_dir: Path) -> None:
     new_files = sorted(p.name for p in staging.iterdir() if p.is_file())
     for name in sorted(new_files, key=lambda n: n == "index.html"):
         os.replace(staging / name, report_dir / name)
-    patterns = [spec.pattern or spec.filename for spec in FIGURES] + [name for name, _ in _TABLE_FILES] + ["index.html"]
+    patterns = ([spec.pattern or spec.filename for spec in FIGURES] + [name for name, _ in _TABLE_FILES]
+                + ["index.html", SETTINGS_FILE])
     for pattern in patterns:
         for old in report_dir.glob(pattern):
             if old.is_file() and old.name not in new_files:
@@ -626,6 +631,25 @@ def _write_page(data: ReportData, figures: list[Figure], problems: list[FigurePr
 # ---------------------------------------------------------------- the driver
 
 
+def previous_settings(out_dir, result: CollectionResult | None = None) -> dict:
+    """The options (``pair``, ``dpi``, ``size``) the last report in ``out_dir`` was drawn with, as keyword
+    arguments of :func:`build_report`; a pair whose specimens ``result`` no longer holds is left out."""
+    path = Path(out_dir) / REPORT_FOLDER / SETTINGS_FILE
+    try:
+        settings = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    chosen = {}
+    if isinstance(settings.get("dpi"), int):
+        chosen["dpi"] = settings["dpi"]
+    if isinstance(settings.get("size"), list) and len(settings["size"]) == 2:
+        chosen["size"] = tuple(float(v) for v in settings["size"])
+    pair = settings.get("pair")
+    if isinstance(pair, list) and len(pair) == 2 and (result is None or set(pair) <= set(result.specimens)):
+        chosen["pair"] = tuple(pair)
+    return chosen
+
+
 def build_report(
     result: CollectionResult,
     out_dir,
@@ -706,6 +730,8 @@ def build_report(
         figures, problems = _draw_figures(data, style, staging, FIGURES, backend)
         found = backend()
     tables = _write_page(data, figures, problems, staging)
+    settings = {"pair": list(chosen) if chosen else None, "dpi": style.dpi, "size": list(style.size)}
+    (staging / SETTINGS_FILE).write_text(json.dumps(settings, indent=2) + "\n", encoding="utf-8")
     _publish(staging, final_dir)
     return ReportSummary(
         report_dir=final_dir,
