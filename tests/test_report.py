@@ -27,6 +27,7 @@ from morphoalign.report import build as build_module  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
 from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
 from morphoalign.report.figures import gallery_layout  # noqa: E402
+from morphoalign.report.html import MAX_PAIR_ROWS  # noqa: E402
 from morphoalign.report.geometry import (  # noqa: E402
     classical_mds,
     cluster_order,
@@ -363,7 +364,8 @@ def test_common_frame_undoes_the_known_poses(tmp_path):
 # ------------------------------------------------------------------ the report
 
 
-EXPECTED = {"gallery", "overlay", "pair", "distances", "mds", "convergence_pair", "convergence_summary"}
+EXPECTED = {"gallery", "overlay", "pair", "distances", "mds", "landmarks", "residuals", "convergence_pair",
+            "convergence_summary"}
 
 
 def test_build_report_writes_every_figure_as_a_real_picture(collection, tmp_path, backend):
@@ -385,9 +387,13 @@ def test_build_report_writes_every_figure_as_a_real_picture(collection, tmp_path
                     _assert_centred(tile, f"gallery tile {sid}/{k}")
         else:
             _assert_picture(figure.path, style.pixels)
-    # the default pair is the one with the largest gap (the uncertified one)
-    assert (summary.report_dir / "pair_sp01_sp03.png").exists()
+    # the convergence figure shows the weakest certificate (the uncertified pair), the correspondences a
+    # typical pair (median distance), and the captions say so
     assert (summary.report_dir / "convergence_sp01_sp03.png").exists()
+    typical = build_module.median_pair(collection)
+    assert (summary.report_dir / f"pair_{typical[0]}_{typical[1]}.png").exists()
+    captions = {f.name: f.caption for f in summary.figures}
+    assert "median Procrustes distance" in captions["pair"] and "largest optimality gap" in captions["convergence_pair"]
 
 
 def test_index_references_exactly_the_files_that_exist(collection, tmp_path, backend):
@@ -583,7 +589,11 @@ def test_report_command_end_to_end_from_a_real_store(tmp_path, method, monkeypat
     for png in pngs:
         _assert_picture(png, None if png.name == "gallery.png" else (300, 200))
     text = (report_dir / "index.html").read_text(encoding="utf-8")
-    assert f"<td><code>{method}</code></td>" in text
+    # parameters as a user says them
+    said = {"qbnb": "qbnb (certified global optimum)", "local": "local (auto3dgm&#x27;s principal-axis starts"}[method]
+    assert f"<th>method</th><td><code>{said}" in text
+    assert "<th>time limit</th><td><code>none</code>" in text
+    assert "<th>reference</th><td><code>medoid (" in text
 
 
 def test_report_command_without_a_store_fails_in_one_line(tmp_path):
@@ -615,3 +625,84 @@ def test_real_molar_is_centred_in_its_tiles(backend):
     (row,) = render_tiles([TileMesh(vertices, specimen.faces)], views, parallel_scale=half, sizes=[(150, 150)] * 3)
     for k in range(3):
         _assert_centred(row[k], f"{path.name} view {k}")
+
+
+# ------------------------------------------------------------------ readable from 5 to 500 specimens
+
+
+def _label_boxes(fig, ax):
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    return [t.get_window_extent(renderer) for t in ax.texts]
+
+
+def _no_overlap(boxes):
+    for k, a in enumerate(boxes):
+        for b in boxes[k + 1:]:
+            assert not a.overlaps(b), (a, b)
+
+
+@pytest.fixture(scope="module")
+def study_of_120(tmp_path_factory):
+    result, _ = make_collection(tmp_path_factory.mktemp("big"), n=120, k=20, mirrored=tuple(range(1, 120, 3)),
+                                uncertified=())
+    return result
+
+
+@pytest.mark.parametrize("n", [5, 25])
+def test_small_mds_names_every_specimen_without_overlaps(tmp_path, n):
+    from morphoalign.report.figures import draw_mds
+
+    result, _ = make_collection(tmp_path / "m", n=n, k=12, mirrored=(1, 2), uncertified=())
+    mds = classical_mds(result.distances, 2)
+    figure = draw_mds(mds, result.specimens, [], result.specimens[0], [result.sync.mirrored[s] for s in
+                      result.specimens], FigureStyle(dpi=60))
+    ax = figure.axes[0]
+    assert sorted(t.get_text() for t in ax.texts) == sorted(result.specimens)
+    _no_overlap(_label_boxes(figure, ax))
+
+
+def test_large_study_figures_stay_readable(study_of_120):
+    from morphoalign.report.figures import (
+        MAX_TICK_LABELS,
+        MDS_FEW_LABELS,
+        OVERLAY_SPECIMENS,
+        draw_distances,
+        draw_mds,
+        draw_overlay,
+    )
+
+    result, style = study_of_120, FigureStyle(dpi=60)
+    ids = result.specimens
+    mirrored = [result.sync.mirrored[s] for s in ids]
+    # MDS: a few names that matter, none overprinting another
+    figure = draw_mds(classical_mds(result.distances, 2), ids, [], ids[0], mirrored, style, outliers=[ids[7]])
+    ax = figure.axes[0]
+    names = [t.get_text() for t in ax.texts]
+    assert 3 <= len(names) <= MDS_FEW_LABELS and ids[0] in names and ids[7] in names
+    _no_overlap(_label_boxes(figure, ax))
+    # heatmap: a stride of names, readable size
+    figure = draw_distances(result.distances, ids, cluster_order(result.distances), style)
+    heat = figure.axes[1]
+    for ticks in (heat.get_xticklabels(), heat.get_yticklabels()):
+        assert 20 <= len(ticks) <= MAX_TICK_LABELS
+        assert min(t.get_fontsize() for t in ticks) >= 5.5
+    # overlay: a density and a few coloured specimens, a short legend, panels that are not postage stamps
+    frame = build_module._frame(result, Path("/nonexistent"))
+    figure = draw_overlay([frame.common_clouds[s] for s in ids], ids, ids[0], frame.views, frame.half_extent, style,
+                          shown=list(range(1, 8)))
+    legend = figure.axes[3].get_legend()
+    assert len(legend.get_texts()) <= OVERLAY_SPECIMENS
+    figure.canvas.draw()
+    for ax in figure.axes[:3]:
+        assert ax.get_position().width > 0.25 and ax.get_xlabel().startswith("axis ")
+
+
+def test_large_study_report_is_complete_and_light(study_of_120, tmp_path):
+    summary = build_report(study_of_120, tmp_path / "out", dpi=50, probe=_unavailable)
+    assert {f.name for f in summary.figures} == EXPECTED - {"gallery"}
+    for figure in summary.figures:
+        _assert_picture(figure.path, FigureStyle(dpi=50).pixels)
+    index = summary.index.read_text(encoding="utf-8")
+    assert index.count("<tr") < 3 * MAX_PAIR_ROWS + 200  # tables are capped; every row is in the CSVs
+    assert (summary.report_dir / "mds.csv").read_text().count("\n") == 1 + 120

@@ -65,8 +65,9 @@ class SyncResult:
     mirrored : dict of str -> bool
         True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
     residuals : dict of str -> float
-        Degrees: the median over specimen ``i``'s certified edges (all its
-        edges when none is) of the edge residuals.
+        Degrees: the (lower) median of the edge residuals over specimen
+        ``i``'s closest certified edges (see
+        :func:`morphoalign.collection.sync.consistency_residuals`).
     outliers : list of str
         Specimens whose residual exceeds ``threshold``.
     edge_residuals : dict of (str, str) -> float

@@ -51,15 +51,17 @@ Residuals
 ---------
 Each edge's disagreement with the frames is the geodesic angle, in degrees,
 of ``T_i^T T_j R_ij`` (180 when it is a reflection: no rotation reaches it).
-A specimen's residual is the (lower) median over its certified edges (all its
-edges when none is certified), so a specimen placed against most of its own
-edges is blamed, not the neighbours whose other edges agree; it is flagged as an
+A specimen's residual is the (lower) median over its ``max(3, ceil(sqrt N))``
+closest certified edges (closest edges when none is certified), so a specimen
+placed against most of its most reliable edges is blamed, not the neighbours
+whose other edges agree; it is flagged as an
 outlier above ``max(median + 3 MAD, OUTLIER_FLOOR_DEGREES)`` over the
 collection.
 """
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from typing import Iterable, Mapping
@@ -79,8 +81,10 @@ SYNC_METHODS = ("spectral", "mst")
 MIN_CONNECTIVITY = 0.05
 
 #: Smallest median disagreement, in degrees, that can make a specimen an
-#: outlier: sampling alone moves pairwise optima by a few degrees.
-OUTLIER_FLOOR_DEGREES = 10.0
+#: outlier: sampling and the variation within a species move pairwise optima
+#: by up to some 20 degrees (the synthetic species at 64 points); a specimen
+#: placed in a wrong basin is off by far more (a flip, a mirror: 90-180).
+OUTLIER_FLOOR_DEGREES = 30.0
 
 
 class SynchronisationWarning(MorphoalignWarning):
@@ -435,24 +439,35 @@ def edge_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dic
 
 
 def consistency_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """Each specimen's residual in degrees: the (lower) median disagreement of its certified edges.
+    """Each specimen's residual in degrees: the (lower) median disagreement of its nearest certified edges.
 
-    All of a specimen's edges count when none of them is certified. The
-    median blames the specimen that is placed against most of its own edges,
-    not its neighbours, whose other edges agree with them; of an even number
-    of edges the lower of the two middle values is taken.
+    The edges are the specimen's :func:`residual_neighbours` closest
+    certified pairs (its closest pairs when none is certified): the most
+    reliable, since optimal alignments between very different shapes need
+    not agree with each other. The median blames the specimen that is placed
+    against most of them, not its neighbours, whose other edges agree with
+    them; of an even number of edges the lower of the two middle values is
+    taken.
     """
     return _specimen_residuals(graph, edge_residuals(graph, transforms))
 
 
+def residual_neighbours(n: int) -> int:
+    """How many of a specimen's nearest pairs its residual looks at: ``max(3, ceil(sqrt(N)))``."""
+    return max(3, math.ceil(math.sqrt(n)))
+
+
 def _specimen_residuals(graph: nx.Graph, residuals: Mapping[tuple[str, str], float]) -> dict[str, float]:
+    nearest = residual_neighbours(graph.number_of_nodes())
     out = {}
     for v in sorted(graph.nodes):
-        own = [(residuals[(min(v, u), max(v, u))], bool(graph.edges[v, u].get("certified", True)))
-               for u in graph.neighbors(v)]
-        certified = [r for r, ok in own if ok]
-        chosen = np.sort(certified or [r for r, _ in own])
-        # The lower median: a specimen scores high only when most of its own
+        own = sorted((graph.edges[v, u]["distance"], u, residuals[(min(v, u), max(v, u))],
+                      bool(graph.edges[v, u].get("certified", True))) for u in graph.neighbors(v))
+        # Certified pairs first; the closest ones, whose alignments are the most
+        # reliable (between very different shapes optimal alignments need not agree).
+        chosen = [r for _, _, r, ok in own if ok][:nearest] or [r for _, _, r, _ in own][:nearest]
+        chosen = np.sort(chosen)
+        # The lower median: a specimen scores high only when most of those
         # edges, not just half of them, disagree with its frame.
         out[v] = float(chosen[(len(chosen) - 1) // 2]) if len(chosen) else 0.0
     return out

@@ -24,7 +24,9 @@ from morphoalign.collection.export import (
     specimen_records,
     write_records_csv,
 )
+from morphoalign.collection.pairs import effective_atol
 from morphoalign.collection.result import CollectionResult
+from morphoalign.collection.sync import residual_neighbours
 from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.registration.result import PairAlignment
 from morphoalign.report import figures as fig
@@ -37,6 +39,7 @@ from morphoalign.report.geometry import (
     cluster_order,
     open_side,
     principal_frame,
+    spread_choice,
     standard_views,
 )
 from morphoalign.report.html import MAX_PAIR_ROWS, Table, write_index
@@ -49,6 +52,10 @@ _STAGING_FOLDER = ".report-staging"
 #: The options a report was drawn with, beside it, so that a later rebuild
 #: (after ``align`` resumes) draws the same pair at the same size.
 SETTINGS_FILE = "settings.json"
+#: Specimens chosen to spread over a collection (the overlay draws them one by one when it cannot draw all).
+SHOWN_SPECIMENS = 7
+#: Specimens of the landmarks figure.
+LANDMARK_SPECIMENS = 4
 #: Margin around the largest sampled extent when framing the gallery tiles:
 #: farthest-point samples contain the mesh's extreme points up to a small
 #: fraction of its size.
@@ -152,6 +159,16 @@ def pair_alignment(result: CollectionResult, a: str, b: str) -> PairAlignment:
     if (b, a) in result.pairs:
         return result.pairs[(b, a)].reversed()
     raise ParameterError("pair", f"the results hold no alignment of {a} and {b}")
+
+
+def median_pair(result: CollectionResult) -> tuple[str, str]:
+    """A typical pair: the one of median Procrustes distance (the lower median; first in specimen order on
+    ties)."""
+    keys = sorted(result.pairs, key=lambda k: (result.pairs[k].energy, result.specimens.index(k[0]),
+                                                 result.specimens.index(k[1])))
+    if not keys:
+        raise MorphoalignError("report: the results hold no pairwise alignments")
+    return keys[(len(keys) - 1) // 2]
 
 
 def default_pair(result: CollectionResult) -> tuple[str, str]:
@@ -297,6 +314,13 @@ class ReportData:
     rtol : float or None
         The run's relative tolerance (None when zero or unknown).
     pair : ChosenPair
+        The pair of the correspondence figure (default: a typical one).
+    certificate_pair : ChosenPair
+        The pair of the single-pair convergence figure (default: the weakest
+        certificate).
+    shown : list of str
+        A few specimens spread over the collection (the reference first),
+        drawn one by one where all cannot be.
     pairs : list of PairRecord
         Every pair, in specimen order (the pairs table).
     specimens : list of SpecimenRecord
@@ -318,6 +342,8 @@ class ReportData:
     mirrored: list[bool]
     rtol: float | None
     pair: ChosenPair
+    certificate_pair: ChosenPair
+    shown: list[str]
     pairs: list[PairRecord]
     specimens: list[SpecimenRecord]
     frame: _Frame
@@ -331,14 +357,16 @@ def report_data(result: CollectionResult, out_dir: Path, pair: tuple[str, str] |
     """Compute the report's data; ``pair`` as checked by :func:`_check_options` (None: the default pair)."""
     ids = list(result.specimens)
     if pair is None:
-        a, b = default_pair(result)
-        reason = "the pair with the largest optimality gap"
+        typical = ChosenPair(*median_pair(result), None, "a typical pair: the one of median Procrustes distance")
+        weakest = ChosenPair(*default_pair(result), None, "the pair with the largest optimality gap")
     else:
-        a, b = pair
-        reason = "the pair asked for"
+        typical = weakest = ChosenPair(*pair, None, "the pair asked for (report --pair)")
+    typical.alignment = pair_alignment(result, typical.a, typical.b)
+    weakest.alignment = pair_alignment(result, weakest.a, weakest.b)
     rtol = result.parameters.get("rtol")
     position = {s: k for k, s in enumerate(ids)}
     distances = np.asarray(result.distances, dtype=float)
+    reference = result.sync.reference if result.sync.reference in position else ids[0]
     return ReportData(
         result=result,
         out_dir=Path(out_dir),
@@ -346,7 +374,9 @@ def report_data(result: CollectionResult, out_dir: Path, pair: tuple[str, str] |
         reference=result.sync.reference,
         mirrored=[bool(result.sync.mirrored.get(s, False)) for s in ids],
         rtol=float(rtol) if isinstance(rtol, (int, float)) and rtol > 0 else None,
-        pair=ChosenPair(a, b, pair_alignment(result, a, b), reason),
+        pair=typical,
+        certificate_pair=weakest,
+        shown=[ids[k] for k in spread_choice(distances, position[reference], SHOWN_SPECIMENS)],
         pairs=sorted(pair_records(result), key=lambda r: (position[r.a], position[r.b])),
         specimens=specimen_records(result),
         frame=_frame(result, Path(out_dir)),
@@ -416,7 +446,7 @@ def _draw_gallery(data: ReportData, style: FigureStyle, path: Path) -> None:
 
 def _draw_overlay(data: ReportData, style: FigureStyle, path: Path) -> None:
     fig.overlay_figure([data.frame.common_clouds[s] for s in data.ids], data.ids, data.reference, data.frame.views,
-                       data.frame.half_extent, style, path)
+                       data.frame.half_extent, style, path, shown=[data.ids.index(s) for s in data.shown])
 
 
 def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
@@ -426,7 +456,8 @@ def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
     q = np.asarray(result.clouds[chosen.b], dtype=float)
     moved = chosen.alignment.apply(p) @ tb.T
     matched = q[np.asarray(chosen.alignment.permutation)] @ tb.T
-    fig.pair_figure(moved, matched, (chosen.a, chosen.b), chosen.alignment, data.frame.views[:2], style, path)
+    fig.pair_figure(moved, matched, (chosen.a, chosen.b), chosen.alignment, data.frame.views[:2],
+                    data.frame.half_extent, style, path)
 
 
 def _draw_distances(data: ReportData, style: FigureStyle, path: Path) -> None:
@@ -434,11 +465,23 @@ def _draw_distances(data: ReportData, style: FigureStyle, path: Path) -> None:
 
 
 def _draw_mds(data: ReportData, style: FigureStyle, path: Path) -> None:
-    fig.mds_figure(data.mds, data.ids, data.tree, data.reference, data.mirrored, style, path)
+    fig.mds_figure(data.mds, data.ids, data.tree, data.reference, data.mirrored, style, path,
+                   outliers=list(data.result.sync.outliers))
+
+
+def _draw_landmarks(data: ReportData, style: FigureStyle, path: Path) -> None:
+    fig.landmarks_figure(data.result.landmarks, data.shown[:LANDMARK_SPECIMENS], data.reference, data.frame.views[0],
+                         data.frame.half_extent, style, path)
+
+
+def _draw_residuals(data: ReportData, style: FigureStyle, path: Path) -> None:
+    sync = data.result.sync
+    fig.residuals_figure(sync.residuals, sync.edge_residuals, sync.threshold, list(sync.outliers), style, path)
 
 
 def _draw_convergence_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
-    fig.convergence_pair_figure(data.pair.alignment, (data.pair.a, data.pair.b), data.rtol, style, path)
+    chosen = data.certificate_pair
+    fig.convergence_pair_figure(chosen.alignment, (chosen.a, chosen.b), data.rtol, style, path)
 
 
 def _draw_convergence_summary(data: ReportData, style: FigureStyle, path: Path) -> None:
@@ -446,8 +489,20 @@ def _draw_convergence_summary(data: ReportData, style: FigureStyle, path: Path) 
     fig.convergence_summary_figure([data.result.pairs[k] for k in keys], data.rtol, style, path)
 
 
-def _pair_file(prefix: str) -> Callable[[ReportData], str]:
-    return lambda data: f"{prefix}_{safe_name(data.pair.a)}_{safe_name(data.pair.b)}.png"
+def _pair_file(prefix: str, which: str = "pair") -> Callable[[ReportData], str]:
+    def name(data: ReportData) -> str:
+        chosen = getattr(data, which)
+        return f"{prefix}_{safe_name(chosen.a)}_{safe_name(chosen.b)}.png"
+    return name
+
+
+def _overlay_caption(data: ReportData) -> str:
+    if len(data.ids) <= fig.OVERLAY_SPECIMENS:
+        return ("All sampled point clouds after synchronisation, superimposed and coloured by specimen (reference in "
+                "black), seen along the reference's principal axes.")
+    return (f"The density of all {len(data.ids)} sampled clouds after synchronisation (grey), with the reference "
+            f"(black) and {len(data.shown) - 1} specimens chosen to spread over the collection (farthest from each "
+            "other in Procrustes distance) drawn in colour, seen along the reference's principal axes.")
 
 
 #: The report's figures, in page order.
@@ -458,16 +513,12 @@ FIGURES = (
         "principal axes with the same scale and lighting. Mirrored specimens (reflected relative to the reference) "
         "are labelled in vermillion with a dashed frame; the reference is in bold.",
         _draw_gallery, needs_rendering=True),
-    FigureSpec(
-        "overlay", "overlay.png", "Sampled clouds in the common frame",
-        "All sampled point clouds after synchronisation, superimposed and coloured by specimen (reference in "
-        "black), projected along the reference's principal axes.",
-        _draw_overlay),
+    FigureSpec("overlay", "overlay.png", "Sampled clouds in the common frame", _overlay_caption, _draw_overlay),
     FigureSpec(
         "pair", _pair_file("pair"), lambda d: f"Correspondences of {d.pair.a} and {d.pair.b}",
-        lambda d: f"{d.pair.a} aligned onto {d.pair.b} by the pairwise optimum (left) beside {d.pair.b} (right), "
-                  f"{d.pair.reason}; each line joins a point to its match and is coloured by the residual distance "
-                  "(viridis: dark = small).",
+        lambda d: f"{d.pair.a} aligned onto {d.pair.b} by their pairwise optimum (blue) over {d.pair.b} (orange), "
+                  f"{d.pair.reason}; each segment joins a point to its match, coloured by its length (viridis: dark "
+                  "= short), seen along the reference's first two principal axes.",
         _draw_pair, pattern="pair_*.png"),
     FigureSpec(
         "distances", "distances.png", "Distance matrix",
@@ -476,14 +527,32 @@ FIGURES = (
         _draw_distances),
     FigureSpec(
         "mds", "mds.png", "Classical MDS",
-        "Classical multidimensional scaling of the distance matrix with the minimum spanning tree (grey) used for "
-        "the landmark correspondences.",
+        lambda d: "Classical multidimensional scaling of the distance matrix with the minimum spanning tree (grey) "
+                  "used for the landmark correspondences."
+                  + ("" if len(d.ids) <= fig.MDS_ALL_LABELS else
+                     " Named: the reference, the outliers and the specimens at the edge of the plot; every "
+                     "specimen's coordinates are in mds.csv."),
         _draw_mds),
     FigureSpec(
-        "convergence_pair", _pair_file("convergence"), lambda d: f"Convergence of {d.pair.a} and {d.pair.b}",
+        "landmarks", "landmarks.png", "Pseudo-landmarks by index",
+        lambda d: f"The exported pseudo-landmarks of {min(len(d.shown), LANDMARK_SPECIMENS)} specimens spread over the "
+                  "collection (the reference first), in the common frame: each landmark is coloured by where it lies "
+                  f"on the reference and landmarks 1 to {fig.NAMED_LANDMARKS} are numbered, so the same number and "
+                  "colour should sit on the same part of every specimen. Check this before gpagen.",
+        _draw_landmarks),
+    FigureSpec(
+        "residuals", "residuals.png", "Synchronisation residuals",
+        lambda d: "Left: each specimen's synchronisation residual, the (lower) median angle by which its closest "
+                  f"certified pairs ({residual_neighbours(len(d.ids))} of them) disagree with the synchronised frames, "
+                  f"sorted, against the outlier threshold of {d.result.sync.threshold:.3g} degrees. Right: the "
+                  "disagreement of every pair (between very different shapes, optimal alignments need not agree).",
+        _draw_residuals),
+    FigureSpec(
+        "convergence_pair", _pair_file("convergence", "certificate_pair"),
+        lambda d: f"Convergence of {d.certificate_pair.a} and {d.certificate_pair.b}",
         lambda d: "Upper bound (best energy found) and certified lower bound against the cumulative number of "
                   "evaluations of F(R) = min over permutations of E(R, pi); the relative gap; and evaluations per "
-                  f"breadth-first depth (as in Figure 1 of Dym and Kovalsky, 2019), for {d.pair.reason}.",
+                  f"breadth-first depth (as in Figure 1 of Dym and Kovalsky, 2019), for {d.certificate_pair.reason}.",
         _draw_convergence_pair, pattern="convergence_*_*.png"),
     FigureSpec(
         "convergence_summary", "convergence_summary.png", "Certificates over all pairs",
@@ -547,18 +616,21 @@ def page_tables(data: ReportData) -> list[Table]:
     """The page's tables: uncertified pairs, pairs by gap (at most ``MAX_PAIR_ROWS``), specimens."""
     by_gap = sorted(data.pairs, key=lambda r: -r.gap)
     shown = by_gap[:MAX_PAIR_ROWS]
-    uncertified = [r for r in by_gap if not r.certified]
+    all_uncertified = [r for r in by_gap if not r.certified]
+    uncertified = all_uncertified[:MAX_PAIR_ROWS]
     headings = [heading for _, heading in _PAIR_TABLE]
     sync = data.result.sync
     return [
         Table("Uncertified pairs", headings, _rows(uncertified, _PAIR_TABLE), [True] * len(uncertified),
-              "Pairs whose optimality gap did not reach the tolerance: their energy is an upper bound only."),
+              "Pairs whose optimality gap did not reach the tolerance: their energy is an upper bound only"
+              + (f" ({len(uncertified)} of {len(all_uncertified)} shown, largest gaps first; all in pairs.csv)."
+                 if len(all_uncertified) > len(uncertified) else ".")),
         Table("Pairs by gap", headings, _rows(shown, _PAIR_TABLE), [not r.certified for r in shown],
               f"Largest gaps first ({len(shown)} of {len(data.pairs)} pairs; all in pairs.csv)."),
         Table("Specimens", [heading for _, heading in _SPECIMEN_TABLE], _rows(data.specimens, _SPECIMEN_TABLE),
               [r.mirrored or r.outlier for r in data.specimens],
-              "Synchronisation residual (degrees): the (lower) median, over a specimen's certified pairs, of the "
-              "angle by which the pair's alignment disagrees with the synchronised frames (the angle of "
+              "Synchronisation residual (degrees): the (lower) median, over a specimen's closest certified pairs, of "
+              "the angle by which the pair's alignment disagrees with the synchronised frames (the angle of "
               f"T_i^T T_j R_ij); above {sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the "
               "specimen's transform to the common frame is a reflection."),
     ]
@@ -591,17 +663,60 @@ def page_summary(data: ReportData) -> list[tuple[str, object]]:
     ]
 
 
-def page_parameters(parameters: dict) -> dict:
-    """The run's parameters for the page (the file digests summarised)."""
-    shown = {k: v for k, v in parameters.items() if k != "sha256"}
-    if isinstance(parameters.get("sha256"), dict):
-        shown["sha256"] = f"{len(parameters['sha256'])} mesh file digests (checked when re-rendering)"
-    return shown
+_METHODS = {"qbnb": "qbnb (certified global optimum)",
+            "local": "local (auto3dgm's principal-axis starts; no certificate)"}
+
+
+def page_parameters(result: CollectionResult) -> dict[str, str]:
+    """The run's parameters as a user would say them (``reference: medoid (alpha_03)``, ``time limit: none``)."""
+    p = dict(result.parameters)
+    said: dict[str, str] = {}
+    if "points" in p:
+        said["points per specimen"] = f"{p.pop('points')} ({p.pop('sampling', 'surface')} sampling, seed {p.pop('seed', 0)})"
+    if "method" in p:
+        said["method"] = _METHODS.get(p["method"], str(p["method"]))
+        p.pop("method")
+    if "bound" in p:
+        said["cube bound"] = str(p.pop("bound"))
+    if "rtol" in p:
+        said["relative tolerance (rtol)"] = f"{p.pop('rtol'):g}"
+    if "atol" in p:
+        atol = p.pop("atol")
+        said["absolute tolerance (atol)"] = (f"the assignment kernel's resolution ({effective_atol(None):g})"
+                                             if atol is None else f"{atol:g}")
+    if "reflection" in p:
+        said["reflections"] = "allowed (rotations and mirror images)" if p.pop("reflection") else "not allowed"
+    if "time_limit" in p:
+        limit = p.pop("time_limit")
+        said["time limit"] = "none" if limit is None else f"{limit:g} s per pair"
+    chosen = p.pop("reference", None)
+    said["reference"] = f"{result.sync.reference} (chosen)" if chosen else f"medoid ({result.sync.reference})"
+    p.pop("sync", None)
+    said["synchronisation"] = result.sync.method
+    said["landmark frame"] = str(p.pop("landmark_frame", None) or "common")
+    if "input" in p:
+        said["input folder"] = str(p.pop("input"))
+    p.pop("input_from_out", None)
+    hashes = p.pop("sha256", None)
+    if isinstance(hashes, dict):
+        said["mesh files"] = f"{len(hashes)} (their content hashes are checked when the report reads them)"
+    said.update({k: str(v) for k, v in sorted(p.items())})
+    return said
+
+
+@dataclass(frozen=True)
+class MDSRecord:
+    """One row of ``mds.csv``: a specimen's classical MDS coordinates (the MDS figure's points)."""
+
+    specimen: str
+    mds_1: float
+    mds_2: float
 
 
 #: CSV tables written beside the page: ``(file, description)``.
 _TABLE_FILES = (("pairs.csv", "every pair's energy, bounds, gap and work"),
-                ("specimens.csv", "mirroring, synchronisation residual and centroid size of each specimen"))
+                ("specimens.csv", "mirroring, synchronisation residual and centroid size of each specimen"),
+                ("mds.csv", "every specimen's coordinates in the MDS figure"))
 
 
 def _write_page(data: ReportData, figures: list[Figure], problems: list[FigureProblem], folder: Path) -> list[Path]:
@@ -609,6 +724,8 @@ def _write_page(data: ReportData, figures: list[Figure], problems: list[FigurePr
     tables = [folder / name for name, _ in _TABLE_FILES]
     write_records_csv(tables[0], data.pairs)
     write_records_csv(tables[1], data.specimens)
+    write_records_csv(tables[2], [MDSRecord(s, float(x), float(y)) for s, (x, y) in
+                                  zip(data.ids, data.mds.coordinates[:, :2])])
     entries = [(f.path.name, f.title, f.caption) for f in figures if f.path.exists()]
     if data.notes:
         entries = [(n, t, c + " Notes: " + "; ".join(data.notes) + ".") if n == "gallery.png" else (n, t, c)
@@ -617,12 +734,16 @@ def _write_page(data: ReportData, figures: list[Figure], problems: list[FigurePr
         folder / "index.html",
         title="morphoalign report",
         lead=f"{len(data.ids)} specimens, {len(data.pairs)} pairs, common frame of {data.reference}. "
-             "Energies are on normalised clouds (unit centroid size), so E lies in [0, 4] and distance = sqrt(E).",
+             "Energies are on normalised clouds (unit centroid size), so E lies in [0, 4] and distance = sqrt(E)."
+             + (f" {sum(data.mirrored)} specimens are mirrored relative to the reference: their best alignment to "
+                "it is a reflection. When a whole species comes out mirrored, the mirror images of its shapes fit "
+                "the reference's species better than the shapes themselves (as between the synthetic species of "
+                "sample_meshes); with --no-reflection only rotations are searched." if any(data.mirrored) else ""),
         summary=page_summary(data),
         figures=entries,
         not_rendered=[(p.title, p.reason) for p in problems],
         tables=page_tables(data),
-        parameters=page_parameters(data.result.parameters),
+        parameters=page_parameters(data.result),
         downloads=list(_TABLE_FILES),
     )
     return tables

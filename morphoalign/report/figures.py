@@ -20,23 +20,23 @@ from typing import Iterable
 
 import numpy as np
 from matplotlib.collections import LineCollection
-from matplotlib.colors import Normalize
+from matplotlib.colors import Normalize, hsv_to_rgb
 from matplotlib.patches import Rectangle
-from matplotlib.ticker import NullFormatter
+from matplotlib.ticker import MaxNLocator, NullFormatter
 from scipy.cluster import hierarchy
 
 from morphoalign.registration.result import PairAlignment, relative_gap
-from morphoalign.report.geometry import Clustering, MDSResult, View
+from morphoalign.report.geometry import Clustering, MDSResult, View, hull_points
 from morphoalign.report.style import (
     FLAG_COLOUR,
     OKABE_ITO,
     REFERENCE_COLOUR,
     SEQUENTIAL,
     FigureStyle,
-    category_style,
     new_figure,
     report_rc,
     save_figure,
+    specimen_colours,
 )
 
 #: Floor for gaps on logarithmic axes (a zero gap is drawn here).
@@ -238,6 +238,72 @@ def gallery_figure(
         save_figure(fig, path)
 
 
+# ---------------------------------------------------------------- labels that avoid each other
+
+
+def place_labels(ax, xy: np.ndarray, labels: list[str], order: list[int], *, fontsize: float,
+                 point_size: float, leader_beyond: float = 14.0) -> list[int]:
+    """Label points of ``ax`` so that no label covers another label or a point; returns the indices labelled.
+
+    Labels are placed in ``order`` (most important first). Each tries
+    offsets at growing distance in eight directions, in screen pixels of the
+    finished layout, and takes the first whose box stays inside the axes and
+    clear of every placed label and every point (``point_size`` is the
+    markers' size in points^2); far offsets get a thin leader line. A label
+    with no free place is left out. Deterministic. Cost ``O(L^2 + L N)`` box
+    tests for ``L`` labels and ``N`` points.
+    """
+    fig = ax.figure
+    fig.canvas.draw()  # the layout, hence the data-to-pixel transform, is final from here on
+    renderer = fig.canvas.get_renderer()
+    to_pixels = ax.transData.transform
+    points = to_pixels(np.asarray(xy, dtype=float)) if len(xy) else np.zeros((0, 2))
+    radius = 0.5 * math.sqrt(point_size) * fig.dpi / 72.0 + 1.5
+    frame = ax.get_window_extent(renderer)
+    placed: list[tuple[float, float, float, float]] = []
+    done = []
+    directions = [(1, 1), (1, -1), (-1, 1), (-1, -1), (1, 0), (-1, 0), (0, 1), (0, -1)]
+    for i in order:
+        text = ax.annotate(labels[i], xy[i], xytext=(0, 0), textcoords="offset pixels", fontsize=fontsize,
+                           ha="left", va="bottom", zorder=5, annotation_clip=False)
+        text.set_in_layout(False)
+        box = text.get_window_extent(renderer)
+        w, h = box.width, box.height
+        found = None
+        for distance in (radius, radius + 6, radius + 14, radius + 26, radius + 42):
+            for dx, dy in directions:
+                ox = dx * distance - (w if dx < 0 else (w / 2 if dx == 0 else 0))
+                oy = dy * distance - (h if dy < 0 else (h / 2 if dy == 0 else 0))
+                x0, y0 = points[i, 0] + ox, points[i, 1] + oy
+                candidate = (x0, y0, x0 + w, y0 + h)
+                if not (frame.x0 <= x0 and x0 + w <= frame.x1 and frame.y0 <= y0 and y0 + h <= frame.y1):
+                    continue
+                if any(x0 < b[2] and b[0] < x0 + w and y0 < b[3] and b[1] < y0 + h for b in placed):
+                    continue
+                nearest_x = np.clip(points[:, 0], x0, x0 + w)
+                nearest_y = np.clip(points[:, 1], y0, y0 + h)
+                if np.any(np.hypot(points[:, 0] - nearest_x, points[:, 1] - nearest_y) < radius):
+                    continue
+                found = (ox, oy, distance, candidate)
+                break
+            if found:
+                break
+        if found is None:
+            text.remove()
+            continue
+        ox, oy, distance, candidate = found
+        text.xyann = (ox, oy)
+        if distance > leader_beyond:
+            # a thin line from the point to the label's nearest corner
+            x0, y0, x1, y1 = candidate
+            corner = (np.clip(points[i, 0], x0, x1), np.clip(points[i, 1], y0, y1))
+            end = ax.transData.inverted().transform(corner)
+            ax.plot([xy[i][0], end[0]], [xy[i][1], end[1]], color="#aaaaaa", linewidth=0.5, zorder=4)
+        placed.append(candidate)
+        done.append(i)
+    return done
+
+
 # ---------------------------------------------------------------- clouds
 
 
@@ -247,20 +313,39 @@ def _square_limits(ax, half: float) -> None:
     ax.set_aspect("equal")
 
 
-def overlay_figure(
+def _view_axes(ax, view: View, half: float) -> None:
+    """Equal square limits, the screen axes named after the reference's principal axes, few ticks."""
+    _square_limits(ax, half)
+    ax.set_title(f"view along {view.name}")
+    ax.set_xlabel(f"{view.axis_labels[0]} (unit centroid size)" if view.axis_labels[0] else "")
+    ax.set_ylabel(view.axis_labels[1])
+    ax.xaxis.set_major_locator(MaxNLocator(3, symmetric=True))
+    ax.yaxis.set_major_locator(MaxNLocator(3, symmetric=True))
+    ax.tick_params(labelsize=8)
+
+
+#: Specimens drawn one by one in the overlay; a larger collection is drawn
+#: as a density with a few chosen specimens on top.
+OVERLAY_SPECIMENS = 8
+
+
+def draw_overlay(
     clouds: list[np.ndarray],
     labels: list[str],
     reference: str,
     views: list[View],
     half_extent: float,
     style: FigureStyle,
-    path: Path,
-) -> None:
-    """All sampled clouds superimposed in the common frame.
+    shown: list[int] | None = None,
+):
+    """All sampled clouds superimposed in the common frame; returns the Figure.
 
-    One orthographic panel per standard view (same limits in all), each
-    cloud coloured and shaped by specimen (Okabe-Ito colours, markers cycled
-    beyond seven); the reference is drawn last, in black.
+    One orthographic panel per standard view (same limits in all, axes
+    named after the reference's principal axes). Up to
+    :data:`OVERLAY_SPECIMENS` specimens each get their own colour (the
+    reference black, the others Okabe-Ito, all distinct); a larger
+    collection is drawn as the density of all its points (grey) with the
+    specimens ``shown`` (default: the first few) coloured on top.
 
     Parameters
     ----------
@@ -268,59 +353,71 @@ def overlay_figure(
         ``T_i x`` for each specimen's normalised cloud.
     half_extent : float
         Axis limits are ``[-half_extent, half_extent]`` (normalised units).
+    shown : list of int, optional
+        Specimens to colour when the collection is larger than
+        :data:`OVERLAY_SPECIMENS`, reference first.
     """
+    n = len(labels)
+    ref = labels.index(reference) if reference in labels else 0
+    if n <= OVERLAY_SPECIMENS:
+        shown = [i for i in range(n) if i != ref] + [ref]
+        density = False
+    else:
+        shown = [i for i in (shown or list(range(OVERLAY_SPECIMENS - 1))) if i != ref][: OVERLAY_SPECIMENS - 2] + [ref]
+        density = True
+    palette = specimen_colours(len(shown) - 1)
     with report_rc():
         fig = new_figure(style)
-        axes = fig.subplots(2, 2).ravel()
-        order = [i for i, s in enumerate(labels) if s != reference] + [i for i, s in enumerate(labels) if s == reference]
-        marker_size = max(2.0, 14.0 / math.sqrt(max(len(labels), 1)))
-        handles = {}
-        for ax, view in zip(axes, views):
-            for colour_index, i in enumerate(order):
+        grid = fig.subplots(2, 2).ravel()
+        axes, legend_ax = grid[: len(views)], grid[3]
+        handles, names = [], []
+        everything = np.concatenate([np.asarray(c, dtype=float) for c in clouds])
+        for panel, (ax, view) in enumerate(zip(axes, views)):
+            if density:
+                xy = view.project(everything)
+                ax.hexbin(xy[:, 0], xy[:, 1], gridsize=45, extent=(-half_extent, half_extent, -half_extent, half_extent),
+                          cmap="Greys", bins="log", mincnt=1, linewidths=0, zorder=1)
+            for slot, i in enumerate(shown):
                 xy = view.project(clouds[i])
-                if labels[i] == reference:
-                    colour, marker = REFERENCE_COLOUR, "o"
-                else:
-                    colour, marker = category_style(colour_index)
-                h = ax.scatter(xy[:, 0], xy[:, 1], s=marker_size, c=colour, marker=marker,
-                               linewidths=0, alpha=0.75 if labels[i] != reference else 0.9)
-                handles.setdefault(i, h)
-            _square_limits(ax, half_extent)
-            ax.set_title(f"view along {view.name}")
-            ax.tick_params(labelsize=8)
-        legend_ax = axes[len(views)] if len(views) < 4 else None
-        if legend_ax is not None:
-            legend_ax.axis("off")
-            names = [labels[i] + (" (reference)" if labels[i] == reference else "") for i in order]
-            ncol = 1 if len(order) <= 12 else 2 if len(order) <= 28 else 3
-            legend = legend_ax.legend(
-                [handles[i] for i in order], names, loc="center", ncol=ncol, markerscale=2.5,
-                fontsize=label_fontsize(len(order) / ncol, 9.0, 6.0), frameon=False,
-                title="specimen",
-            )
-            for handle in legend.legend_handles:
-                handle.set_alpha(1.0)  # full colour in the key, whatever the points' alpha
-        fig.suptitle("Sampled clouds in the common frame (normalised units)")
-        save_figure(fig, path)
+                colour = REFERENCE_COLOUR if i == ref else palette[slot]
+                h = ax.scatter(xy[:, 0], xy[:, 1], s=6 if density else 9, color=colour, linewidths=0,
+                               alpha=0.9, zorder=3 if i == ref else 2)
+                if panel == 0:
+                    handles.append(h)
+                    names.append(labels[i] + (" (reference)" if i == ref else ""))
+            _view_axes(ax, view, half_extent)
+        if density:
+            handles.append(Rectangle((0, 0), 1, 1, color="#888888"))
+            names.append(f"all {n} specimens (density)")
+        legend_ax.axis("off")
+        legend_ax.legend(handles, names, loc="center", fontsize=8.5, markerscale=2.5, frameon=False,
+                         title="specimens drawn one by one" if density else "specimen")
+        fig.suptitle("Sampled clouds in the common frame")
+        return fig
 
 
-def pair_figure(
+def overlay_figure(clouds, labels, reference, views, half_extent, style, path, shown=None) -> None:
+    """:func:`draw_overlay` written to ``path``."""
+    save_figure(draw_overlay(clouds, labels, reference, views, half_extent, style, shown), path)
+
+
+def draw_pair(
     moved: np.ndarray,
     matched: np.ndarray,
     names: tuple[str, str],
     alignment: PairAlignment,
     views: list[View],
+    half_extent: float,
     style: FigureStyle,
-    path: Path,
-) -> None:
-    """Side-by-side view of one pair with correspondence lines.
+):
+    """One pair's correspondences: the two aligned clouds overlaid, each match a short segment; returns the Figure.
 
-    Left: ``R p_i`` (the first specimen aligned onto the second); right:
-    ``q_pi(i)``, shifted sideways; each line joins a point to its match and
-    is coloured by the residual ``||R p_i - q_pi(i)||`` (viridis), the
-    largest drawn on top. Both clouds are shown in the common frame (the
-    second specimen's synchronised transform applied to both), so the
-    panels line up with the gallery.
+    Blue: ``R p_i`` (the first specimen aligned onto the second); orange:
+    ``q_pi(i)``; each segment joins a point to its match and is coloured by
+    its length, the residual ``||R p_i - q_pi(i)||`` (viridis), the longest
+    drawn on top. Both clouds are shown in the common frame (the second
+    specimen's synchronised transform applied to both), so the panels line
+    up with the gallery.
 
     Parameters
     ----------
@@ -335,59 +432,59 @@ def pair_figure(
     a, b = names
     with report_rc():
         fig = new_figure(style)
-        axes = fig.subplots(len(views), 1)
-        axes = np.atleast_1d(axes)
+        axes = fig.subplots(1, len(views), squeeze=False)[0]
         for ax, view in zip(axes, views):
-            p = view.project(moved)
-            q = view.project(matched)
-            shift = (p[:, 0].max() - q[:, 0].min()) + 0.4 * (np.ptp(p[:, 0]) + 1e-12)
-            q = q + np.array([shift, 0.0])
-            segments = np.stack([p[order], q[order]], axis=1)
-            lines = LineCollection(segments, cmap=SEQUENTIAL, norm=norm, linewidths=0.6, alpha=0.85)
+            p, q = view.project(moved), view.project(matched)
+            lines = LineCollection(np.stack([p[order], q[order]], axis=1), cmap=SEQUENTIAL, norm=norm, linewidths=1.0,
+                                   zorder=2)
             lines.set_array(residual[order])
             ax.add_collection(lines)
-            ax.scatter(p[:, 0], p[:, 1], s=5, c=OKABE_ITO["blue"], linewidths=0, zorder=3, label=f"{a} aligned")
-            ax.scatter(q[:, 0], q[:, 1], s=5, c=OKABE_ITO["orange"], linewidths=0, zorder=3, label=b)
-            ax.set_aspect("equal")
-            ax.autoscale_view()
-            ax.set_title(f"view along {view.name}: {a} (left, aligned) and {b} (right)")
-            ax.set_yticks([])
-            ax.set_xticks([])
-            for side in ("left", "bottom"):
-                ax.spines[side].set_visible(False)
+            ax.scatter(p[:, 0], p[:, 1], s=7, color=OKABE_ITO["blue"], linewidths=0, zorder=3, label=f"{a} aligned")
+            ax.scatter(q[:, 0], q[:, 1], s=7, color=OKABE_ITO["orange"], linewidths=0, zorder=3, label=b)
+            _view_axes(ax, view, half_extent)
         bar = fig.colorbar(lines, ax=list(axes), shrink=0.8, location="right")
-        bar.set_label("residual $\\|R p_i - q_{\\pi(i)}\\|$ (normalised units)")
+        bar.set_label("residual $\\|R p_i - q_{\\pi(i)}\\|$ (unit centroid size)")
         status = "certified" if alignment.certified else "NOT certified"
         mirror = ", reflection" if alignment.is_reflection else ""
-        fig.suptitle(
-            f"{a} \u2192 {b}: E = {alignment.energy:.4g}, distance = {alignment.distance:.4g}, "
-            f"gap = {alignment.gap:.2g} ({status}{mirror})"
-        )
+        fig.suptitle(f"{a} \u2192 {b}: E = {alignment.energy:.4g}, distance = {alignment.distance:.4g}, "
+                     f"gap = {alignment.gap:.2g} ({status}{mirror})")
         fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=9,
                    markerscale=2.5, frameon=False)
-        save_figure(fig, path)
+        return fig
+
+
+def pair_figure(moved, matched, names, alignment, views, half_extent, style, path) -> None:
+    """:func:`draw_pair` written to ``path``."""
+    save_figure(draw_pair(moved, matched, names, alignment, views, half_extent, style), path)
 
 
 # ---------------------------------------------------------------- distances
 
+#: Most specimen names written along one axis of the heatmap; beyond, every
+#: ``ceil(N / MAX_TICK_LABELS)``-th.
+MAX_TICK_LABELS = 40
 
-def distance_figure(
-    distances: np.ndarray,
-    labels: list[str],
-    clustering: Clustering,
-    style: FigureStyle,
-    path: Path,
-) -> None:
-    """Heatmap of the distance matrix in clustering order, with its dendrogram.
+
+def label_stride(n: int, most: int = MAX_TICK_LABELS) -> int:
+    """Every how many rows a name is written so that at most ``most`` names share an axis."""
+    return max(1, math.ceil(n / most))
+
+
+def draw_distances(distances: np.ndarray, labels: list[str], clustering: Clustering, style: FigureStyle):
+    """Heatmap of the distance matrix in clustering order, with its dendrogram; returns the Figure.
 
     Rows and columns are sorted by the leaf order of the average-linkage
     dendrogram drawn on the left (its leaves line up with the rows); values
-    are written in the cells for up to 12 specimens.
+    are written in the cells for up to 12 specimens; at most
+    :data:`MAX_TICK_LABELS` names are written along each axis (every
+    :func:`label_stride`-th row beyond that).
     """
     n = len(labels)
     order = clustering.order
     ordered = np.asarray(distances, dtype=float)[np.ix_(order, order)]
-    fs = label_fontsize(n)
+    stride = label_stride(n)
+    shown = np.arange(0, n, stride)
+    fs = label_fontsize(len(shown))
     with report_rc():
         fig = new_figure(style)
         grid = fig.add_gridspec(1, 3, width_ratios=[1.0, 4.0, 0.18])
@@ -406,12 +503,11 @@ def distance_figure(
         for side in ("left", "top", "right"):
             ax_d.spines[side].set_visible(False)
         image = ax_h.imshow(ordered, cmap=SEQUENTIAL, extent=(0, n, n, 0), interpolation="nearest", aspect="auto")
-        ticks = np.arange(n) + 0.5
-        ordered_labels = [labels[i] for i in order]
-        ax_h.set_xticks(ticks, ordered_labels, rotation=90, fontsize=fs)
-        ax_h.set_yticks(ticks, ordered_labels, fontsize=fs)
+        ordered_labels = [labels[order[k]] for k in shown]
+        ax_h.set_xticks(shown + 0.5, ordered_labels, rotation=90, fontsize=fs)
+        ax_h.set_yticks(shown + 0.5, ordered_labels, fontsize=fs)
         ax_h.yaxis.tick_right()
-        ax_h.tick_params(length=0)
+        ax_h.tick_params(length=2 if stride > 1 else 0)
         for side in ax_h.spines.values():
             side.set_visible(False)
         if n <= 12:
@@ -424,89 +520,205 @@ def distance_figure(
                     ax_h.text(c + 0.5, r + 0.5, f"{value:.3f}", ha="center", va="center", fontsize=7.5, color=colour)
         bar = fig.colorbar(image, cax=ax_c)
         bar.set_label("Procrustes distance $\\sqrt{E}$")
-        fig.suptitle("Pairwise distances, ordered by average-linkage clustering")
-        save_figure(fig, path)
+        every = f" (one name in {stride} shown)" if stride > 1 else ""
+        fig.suptitle(f"Pairwise distances, ordered by average-linkage clustering{every}")
+        return fig
 
 
-def _spread_labels(xy: np.ndarray, span: float, steps: int = 60) -> np.ndarray:
-    """Label anchor offsets that keep labels off each other and off points.
+def distance_figure(distances, labels, clustering, style, path) -> None:
+    """:func:`draw_distances` written to ``path``."""
+    save_figure(draw_distances(distances, labels, clustering, style), path)
 
-    A few deterministic repulsion steps in data units: each label starts
-    just above-right of its point and is pushed away from nearby labels and
-    points, with a spring back to its point. Cost: O(steps N^2).
-    """
+
+#: Up to this many specimens the MDS names them all; beyond, only those that matter.
+MDS_ALL_LABELS = 30
+#: Most names written in a larger collection's MDS.
+MDS_FEW_LABELS = 12
+
+
+def mds_label_order(xy: np.ndarray, reference: int, outliers: list[int], mirrored: list[bool]) -> list[int]:
+    """Which points the MDS names, most important first: all up to :data:`MDS_ALL_LABELS`; beyond, the
+    reference, the outliers and the points on the convex hull (the extremes), at most
+    :data:`MDS_FEW_LABELS`."""
     n = len(xy)
-    base = np.array([0.02, 0.02]) * span
-    pos = xy + base
-    radius = 0.06 * span
-    for _ in range(steps):
-        force = np.zeros_like(pos)
-        for others, weight, same in ((pos, 1.0, True), (xy, 0.6, False)):
-            diff = pos[:, None, :] - others[None, :, :]
-            dist = np.linalg.norm(diff, axis=2)
-            if same:
-                np.fill_diagonal(dist, np.inf)
-            overlap = np.clip(radius - dist, 0.0, None)
-            push = diff / np.maximum(dist, 1e-9)[..., None] * overlap[..., None]
-            force += weight * push.sum(axis=1)
-        force += 0.1 * (xy + base - pos)
-        pos = pos + 0.3 * force
-    return pos if n else xy
+    first = [reference] + [i for i in outliers if i != reference]
+    if n <= MDS_ALL_LABELS:
+        return first + [i for i in range(n) if i not in first]
+    hull = [i for i in hull_points(xy) if i not in first]
+    return (first + hull)[:MDS_FEW_LABELS]
 
 
-def mds_figure(
+def draw_mds(
     mds: MDSResult,
     labels: list[str],
     tree_edges: list[tuple[int, int]],
     reference: str,
     mirrored: list[bool],
     style: FigureStyle,
-    path: Path,
-) -> None:
-    """Classical MDS scatter with the minimum spanning tree and point labels.
+    outliers: list[str] = (),
+):
+    """Classical MDS scatter with the minimum spanning tree and names that avoid each other; returns the Figure.
 
-    The reference is a black diamond; mirrored specimens are hollow
-    vermillion circles; the tree's edges are grey lines.
+    The reference is a black diamond; specimens are blue circles and
+    mirrored ones vermillion triangles, each with a white rim and the same
+    size, so neither hides the other; the tree's edges are grey lines. Names
+    (:func:`mds_label_order`) are placed by :func:`place_labels`.
     """
     xy = mds.coordinates[:, :2]
+    n = len(labels)
+    ref = labels.index(reference) if reference in labels else 0
+    size = float(np.clip(1800.0 / max(n, 1), 14.0, 46.0))
     with report_rc():
         fig = new_figure(style)
         ax = fig.add_subplot()
         for i, j in tree_edges:
-            ax.plot(xy[[i, j], 0], xy[[i, j], 1], color="#888888", linewidth=1.0, zorder=1)
-        for i, label in enumerate(labels):
-            if label == reference:
-                ax.scatter(*xy[i], s=60, marker="D", c=REFERENCE_COLOUR, zorder=3)
-            elif mirrored[i]:
-                ax.scatter(*xy[i], s=50, marker="o", facecolors="white", edgecolors=FLAG_COLOUR, linewidths=1.8, zorder=3)
-            else:
-                ax.scatter(*xy[i], s=45, marker="o", c=OKABE_ITO["blue"], zorder=3)
+            ax.plot(xy[[i, j], 0], xy[[i, j], 1], color="#aaaaaa", linewidth=0.8, zorder=1)
+        plain = [i for i in range(n) if not mirrored[i] and i != ref]
+        flipped = [i for i in range(n) if mirrored[i] and i != ref]
+        rim = dict(edgecolors="white", linewidths=0.6, zorder=3)
+        ax.scatter(xy[plain, 0], xy[plain, 1], s=size, marker="o", color=OKABE_ITO["blue"], label="specimen", **rim)
+        if flipped:
+            ax.scatter(xy[flipped, 0], xy[flipped, 1], s=size * 1.15, marker="^", color=FLAG_COLOUR,
+                       label="mirrored relative to the reference", **rim)
+        ax.scatter(xy[[ref], 0], xy[[ref], 1], s=size * 1.6, marker="D", color=REFERENCE_COLOUR,
+                   label=f"reference ({reference})", edgecolors="white", linewidths=0.6, zorder=4)
+        ax.plot([], [], color="#aaaaaa", label="minimum spanning tree")
         span = float(max(np.ptp(xy[:, 0]), np.ptp(xy[:, 1]), 1e-12))
-        anchors = _spread_labels(xy, span)
-        fs = label_fontsize(len(labels), 9.0, 6.0)
-        for i, label in enumerate(labels):
-            ax.annotate(label, xy[i], xytext=anchors[i], textcoords="data", fontsize=fs,
-                        ha="left", va="bottom", zorder=4,
-                        arrowprops=dict(arrowstyle="-", color="#bbbbbb", linewidth=0.5, shrinkA=0, shrinkB=2))
-        # room for the labels, which extend right of and above their anchors
-        pad = 0.12 * span
-        ax.update_datalim(np.vstack([anchors + [2 * pad, pad], xy - pad]))
+        ax.update_datalim(np.vstack([xy.min(axis=0) - 0.12 * span, xy.max(axis=0) + 0.12 * span]))
         ax.set_aspect("equal", adjustable="datalim")
         ax.autoscale_view()
         ax.set_xlabel(f"MDS 1 ({100 * mds.explained[0]:.0f}% of variance)")
         ax.set_ylabel(f"MDS 2 ({100 * mds.explained[1]:.0f}% of variance)")
-        handles = [
-            ax.scatter([], [], s=60, marker="D", c=REFERENCE_COLOUR, label=f"reference ({reference})"),
-            ax.scatter([], [], s=45, marker="o", c=OKABE_ITO["blue"], label="specimen"),
-        ]
-        if any(mirrored):
-            handles.append(ax.scatter([], [], s=50, marker="o", facecolors="white", edgecolors=FLAG_COLOUR,
-                                      linewidths=1.8, label="mirrored"))
-        handles.append(ax.plot([], [], color="#888888", label="minimum spanning tree")[0])
+        named = "" if n <= MDS_ALL_LABELS else f" (named: the reference, outliers and the extremes of {n})"
+        ax.set_title(f"Classical MDS of Procrustes distances{named}")
         # below the axes, where it cannot cover a point or a label
-        fig.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize=8.5, frameon=False)
-        ax.set_title("Classical MDS of Procrustes distances")
-        save_figure(fig, path)
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncols=4, fontsize=8.5, frameon=False)
+        order = mds_label_order(xy, ref, [labels.index(o) for o in outliers if o in labels], mirrored)
+        place_labels(ax, xy, labels, order, fontsize=8.0 if n <= 15 else 7.0, point_size=size * 1.6)
+        return fig
+
+
+def mds_figure(mds, labels, tree_edges, reference, mirrored, style, path, outliers=()) -> None:
+    """:func:`draw_mds` written to ``path``."""
+    save_figure(draw_mds(mds, labels, tree_edges, reference, mirrored, style, outliers), path)
+
+
+# ---------------------------------------------------------------- landmarks and synchronisation
+
+
+#: Landmarks named by number in the landmarks figure (the first farthest-point samples, spread out).
+NAMED_LANDMARKS = 6
+
+
+def landmark_colours(reference_points: np.ndarray, view: View) -> np.ndarray:
+    """RGB colour of each landmark from its place on the reference (as seen in ``view``): hue the angle
+    around the centre, saturation the distance from it. Landmarks in correspondence share a colour, so a
+    specimen whose landmarks are mismatched shows it as a break in the colour pattern. Shape (k, 3)."""
+    xy = view.project(reference_points)
+    hue = (np.arctan2(xy[:, 1], xy[:, 0]) / (2 * np.pi)) % 1.0
+    radius = np.hypot(xy[:, 0], xy[:, 1])
+    saturation = 0.25 + 0.75 * radius / max(float(radius.max()), 1e-12)
+    return hsv_to_rgb(np.column_stack([hue, saturation, np.full(len(xy), 0.85)]))
+
+
+def draw_landmarks(
+    landmarks: dict[str, np.ndarray],
+    shown: list[str],
+    reference: str,
+    view: View,
+    half_extent: float,
+    style: FigureStyle,
+):
+    """Pseudo-landmarks of a few specimens by index, as exported; returns the Figure.
+
+    One panel per specimen in ``shown`` (the reference first), all seen in
+    ``view`` at one scale; each landmark is coloured by its place on the
+    reference (:func:`landmark_colours`) and landmarks 1 to
+    :data:`NAMED_LANDMARKS` carry their number, so the same number and
+    colour should sit on the same part of every specimen.
+
+    Parameters
+    ----------
+    landmarks : dict of str -> ndarray, shape (k, 3)
+        In the common frame, unit centroid size, in landmark order.
+    """
+    colours = landmark_colours(landmarks[reference], view)
+    columns = 1 if len(shown) == 1 else 2
+    rows = math.ceil(len(shown) / columns)
+    with report_rc():
+        fig = new_figure(style)
+        axes = fig.subplots(rows, columns, squeeze=False).ravel()
+        for ax in axes[len(shown):]:
+            ax.axis("off")
+        for ax, sid in zip(axes, shown):
+            xy = view.project(landmarks[sid])
+            ax.scatter(xy[:, 0], xy[:, 1], s=14, c=colours, edgecolors="#333333", linewidths=0.3, zorder=2)
+            for k in range(min(NAMED_LANDMARKS, len(xy))):
+                ax.annotate(str(k + 1), xy[k], xytext=(3, 3), textcoords="offset points", fontsize=8,
+                            fontweight="bold", zorder=3)
+            _view_axes(ax, view, half_extent)
+            ax.set_title(sid + (" (reference)" if sid == reference else ""), fontsize=10)
+        fig.suptitle(f"Pseudo-landmarks by index, 1\u2013{NAMED_LANDMARKS} numbered (colour: place on the reference)")
+        return fig
+
+
+def landmarks_figure(landmarks, shown, reference, view, half_extent, style, path) -> None:
+    """:func:`draw_landmarks` written to ``path``."""
+    save_figure(draw_landmarks(landmarks, shown, reference, view, half_extent, style), path)
+
+
+def draw_residuals(
+    residuals: dict[str, float],
+    edge_residuals: dict[tuple[str, str], float],
+    threshold: float,
+    outliers: list[str],
+    style: FigureStyle,
+):
+    """Synchronisation residuals in degrees against the outlier threshold; returns the Figure.
+
+    Left: every specimen's residual, sorted, with the threshold (dashed)
+    and the outliers in vermillion, named. Right: the histogram of the
+    pairs' disagreements with the synchronised frames.
+    """
+    names = sorted(residuals, key=lambda s: (residuals[s], s))
+    values = np.array([residuals[s] for s in names], dtype=float)
+    flagged = np.array([s in outliers for s in names])
+    top = max(float(values.max(initial=0.0)), threshold) * 1.15 + 1e-9
+    with report_rc():
+        fig = new_figure(style)
+        ax_s, ax_e = fig.subplots(1, 2, width_ratios=[1.4, 1.0])
+        rank = np.arange(1, len(values) + 1)
+        ax_s.scatter(rank[~flagged], values[~flagged], s=14, color=OKABE_ITO["blue"], linewidths=0, label="specimen")
+        if flagged.any():
+            ax_s.scatter(rank[flagged], values[flagged], s=30, marker="X", color=FLAG_COLOUR, label="outlier")
+        ax_s.axhline(threshold, color="#666666", linestyle="--", linewidth=1,
+                     label=f"outlier threshold ({threshold:.3g}\u00b0)")
+        ax_s.set_ylim(0, top)
+        ax_s.set_xlabel("specimens, by residual")
+        ax_s.set_ylabel("residual (degrees)")
+        ax_s.set_title("each specimen: median disagreement of its closest pairs")
+        ax_s.xaxis.set_major_locator(MaxNLocator(6, integer=True))
+        ax_s.legend(fontsize=8, frameon=False, loc="upper left")
+        order = [int(k) for k in np.flatnonzero(flagged)[::-1]][:10]
+        if order:
+            place_labels(ax_s, np.column_stack([rank, values]), names, order, fontsize=7.5, point_size=30)
+        edges = np.array(list(edge_residuals.values()), dtype=float)
+        if edges.size:
+            ax_e.hist(edges, bins=np.linspace(0.0, 180.0, 37), color=OKABE_ITO["sky blue"], edgecolor="white")
+            ax_e.set_yscale("log")
+        ax_e.axvline(threshold, color="#666666", linestyle="--", linewidth=1)
+        ax_e.set_xlim(0, 180)
+        ax_e.xaxis.set_major_locator(MaxNLocator(6))
+        ax_e.set_xlabel("a pair's disagreement (degrees)")
+        ax_e.set_ylabel("pairs")
+        ax_e.set_title("every pair")
+        fig.suptitle("Synchronisation residuals")
+        return fig
+
+
+def residuals_figure(residuals, edge_residuals, threshold, outliers, style, path) -> None:
+    """:func:`draw_residuals` written to ``path``."""
+    save_figure(draw_residuals(residuals, edge_residuals, threshold, outliers, style), path)
 
 
 # ---------------------------------------------------------------- certificates
@@ -573,7 +785,7 @@ def convergence_pair_figure(
             ax_b.plot(x, upper, "-o", color=OKABE_ITO["vermillion"], markersize=3, label="upper bound (best E)")
             ax_b.plot(x, lower, "-s", color=OKABE_ITO["blue"], markersize=3, label="lower bound")
             _decades(ax_b, "x")
-            ax_b.legend(fontsize=8, frameon=False)
+            ax_b.legend(fontsize=8, frameon=False, loc="center right")
             ax_g.plot(x, log_gap(upper, lower), "-o", color=OKABE_ITO["bluish green"], markersize=3)
             if rtol:
                 ax_g.axhline(rtol, color="#666666", linestyle="--", linewidth=1)
@@ -653,7 +865,7 @@ def convergence_summary_figure(
             median = np.array([np.nanmedian(padded[:, k]) if counts[k] else np.nan for k in range(longest)])
             ax_e.plot(np.arange(longest), np.maximum(median, 1.0), color=OKABE_ITO["blue"], linewidth=2.2,
                       marker="o" if longest < 3 else "", label="median")
-            ax_e.legend(fontsize=8, frameon=False)
+            ax_e.legend(fontsize=8, frameon=False, loc="upper right")
             ax_e.set_xticks(np.arange(longest) if longest <= 15 else np.arange(0, longest, math.ceil(longest / 15)))
             _decades(ax_e, "y", floor=1.0)
         ax_e.set_xlabel("depth of the breadth-first search")
@@ -672,7 +884,7 @@ def convergence_summary_figure(
         ax_s.set_xlabel("total evaluations of F")
         ax_s.set_ylabel("final relative gap")
         ax_s.set_title("final certificate of each pair")
-        ax_s.legend(fontsize=8, frameon=False)
+        ax_s.legend(fontsize=8, frameon=False, loc="upper right")
         n_bad = int((~ok).sum())
         fig.suptitle(f"Certificates over {len(alignments)} pairs: {len(alignments) - n_bad} certified, {n_bad} not")
         save_figure(fig, path)

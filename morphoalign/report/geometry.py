@@ -30,12 +30,16 @@ class View:
         Unit vector drawn pointing right on screen: ``up x direction``, so the
         screen basis ``(right, up, direction)`` is right-handed and a view
         never mirrors the scene.
+    axis_labels : (str, str)
+        What the screen's horizontal and vertical axes are, e.g.
+        ``("axis 1", "axis 2")``.
     """
 
     name: str
     direction: np.ndarray
     up: np.ndarray
     right: np.ndarray
+    axis_labels: tuple[str, str] = ("", "")
 
     def project(self, points: np.ndarray) -> np.ndarray:
         """Screen coordinates ``(x . right, x . up)`` of ``points`` (m, 3) -> (m, 2)."""
@@ -131,12 +135,14 @@ def standard_views(frame: PrincipalFrame) -> list[View]:
     For every view the screen basis is right-handed, so none is a mirror image.
     """
     e1, e2, e3 = frame.axes
-    # (camera direction, up); right = up x direction keeps the basis proper.
-    specs = [("axis 3", e3, e2), ("axis 2", -e2, e3), ("axis 1", e1, e3)]
+    # (camera direction, up, the axes seen across and up); right = up x direction keeps the basis proper:
+    # e2 x e3 = e1, e3 x -e2 = e1, e3 x e1 = e2.
+    specs = [("axis 3", e3, e2, ("axis 1", "axis 2")), ("axis 2", -e2, e3, ("axis 1", "axis 3")),
+             ("axis 1", e1, e3, ("axis 2", "axis 3"))]
     views = []
-    for name, direction, up in specs:
+    for name, direction, up, labels in specs:
         right = np.cross(up, direction)
-        views.append(View(name=name, direction=direction.copy(), up=up.copy(), right=right))
+        views.append(View(name=name, direction=direction.copy(), up=up.copy(), right=right, axis_labels=labels))
     return views
 
 
@@ -242,3 +248,34 @@ def cluster_order(distances: np.ndarray) -> Clustering:
     else:
         z = hierarchy.linkage(condensed, method="average", optimal_ordering=True)
     return Clustering(linkage=z, order=np.asarray(hierarchy.leaves_list(z), dtype=int))
+
+
+
+def spread_choice(distances: np.ndarray, start: int, count: int) -> list[int]:
+    """``count`` indices spread over a collection: farthest-point selection on ``distances`` (N, N) from
+    ``start`` (each next one the farthest from those chosen; the lowest index on ties). Deterministic;
+    ``O(N count)``."""
+    d = np.asarray(distances, dtype=float)
+    n = d.shape[0]
+    chosen = [int(start)]
+    nearest = d[start].copy()
+    while len(chosen) < min(count, n):
+        nearest[chosen] = -1.0
+        nxt = int(np.argmax(nearest))
+        chosen.append(nxt)
+        nearest = np.minimum(nearest, d[nxt])
+    return chosen
+
+
+def hull_points(xy: np.ndarray) -> list[int]:
+    """Indices of the points of ``xy`` (N, 2) on its convex hull, in counter-clockwise order (all points
+    when fewer than three or collinear)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    xy = np.asarray(xy, dtype=float)
+    if len(xy) < 3:
+        return list(range(len(xy)))
+    try:
+        return [int(i) for i in ConvexHull(xy).vertices]
+    except QhullError:
+        return list(range(len(xy)))

@@ -112,7 +112,7 @@ def write_index(
         Figures that could not be made, with the reason, shown in a warning box.
     tables : list of Table
     parameters : dict
-        The run's parameters, one row each.
+        The run's parameters, one row each, in order (label -> text).
     downloads : list of (file name, description)
         Other files of the report (CSV tables), linked.
     """
@@ -152,7 +152,7 @@ def write_index(
     parts.extend(_table(t) for t in tables)
     parts.append("<h2>Run parameters</h2>")
     parts.append("<table>")
-    for key in sorted(parameters):
+    for key in parameters:
         parts.append(f"<tr><th>{escape(str(key))}</th><td><code>{escape(_parameter_value(parameters[key]))}</code></td></tr>")
     parts.append("</table>")
     if downloads:

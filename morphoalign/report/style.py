@@ -23,9 +23,6 @@ OKABE_ITO = {
     "black": "#000000",
 }
 CATEGORY_COLOURS = [OKABE_ITO[k] for k in ("blue", "orange", "bluish green", "vermillion", "reddish purple", "sky blue", "yellow")]
-#: Marker shapes cycled together with the colours, so that more than seven
-#: specimens stay distinguishable without relying on colour alone.
-CATEGORY_MARKERS = ["o", "s", "^", "D", "v", "P", "X", "<", ">", "h"]
 REFERENCE_COLOUR = OKABE_ITO["black"]
 FLAG_COLOUR = OKABE_ITO["vermillion"]
 #: Sequential maps: perceptually uniform and readable in grey and by
@@ -74,11 +71,22 @@ class FigureStyle:
         return round(self.size[0] * self.dpi), round(self.size[1] * self.dpi)
 
 
-def category_style(index: int) -> tuple[str, str]:
-    """Colour and marker of the ``index``-th specimen (cycled)."""
-    return CATEGORY_COLOURS[index % len(CATEGORY_COLOURS)], CATEGORY_MARKERS[
-        (index // len(CATEGORY_COLOURS)) % len(CATEGORY_MARKERS)
-    ]
+def specimen_colours(n: int) -> list[str]:
+    """``n`` distinct colours for specimens drawn one by one (black is kept for the reference).
+
+    Okabe-Ito up to seven, which stay apart for the common colour-vision
+    deficiencies; up to twenty matplotlib's ``tab20``; beyond, evenly spaced
+    hues, which no longer stay distinct: the figures draw at most a few
+    specimens one by one and the rest as a density or by name.
+    """
+    if n <= len(CATEGORY_COLOURS):
+        return CATEGORY_COLOURS[:n]
+    from matplotlib import colormaps
+    from matplotlib.colors import to_hex
+
+    if n <= 20:
+        return [to_hex(c) for c in colormaps["tab20"].colors[:n]]
+    return [to_hex(colormaps["hsv"](k / n)) for k in range(n)]
 
 
 @contextmanager
