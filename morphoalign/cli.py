@@ -9,7 +9,9 @@ format appears here without an edit. Library errors name parameters
 
 from __future__ import annotations
 
+import os
 import re
+import time
 import warnings
 from typing import Any
 
@@ -18,7 +20,13 @@ import click
 from morphoalign import __version__
 from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES
 from morphoalign.collection.sync import SYNC_METHODS
-from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError, StoredResultsMismatch
+from morphoalign.errors import (
+    Interrupted,
+    MorphoalignError,
+    MorphoalignWarning,
+    ParameterError,
+    StoredResultsMismatch,
+)
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
 from morphoalign.sampling import SAMPLING_MODES
@@ -88,6 +96,10 @@ class _Group(click.Group):
     def _invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except (Interrupted, KeyboardInterrupt) as exc:
+            # What is finished is stored; say so, and exit as a shell expects after Ctrl-C.
+            click.echo(str(exc) if isinstance(exc, Interrupted) else "interrupted", err=True)
+            ctx.exit(130)
         except MorphoalignError as exc:
             if isinstance(exc, ParameterError) and exc.usage:
                 raise UsageProblem(cli_message(exc)) from None
@@ -176,7 +188,8 @@ def _options(*decorators):
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="morphoalign")
-def cli() -> None:
+@click.pass_context
+def cli(ctx: click.Context) -> None:
     """morphoalign: certified global alignment of specimen surface meshes.
 
     Point it at a folder of meshes (OFF, PLY, OBJ, STL). It samples each
@@ -186,6 +199,7 @@ def cli() -> None:
 
     Start with `morphoalign align DIR --out OUT`; every command has --help.
     """
+    ctx.meta.setdefault("started", time.monotonic())
 
 
 def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet: bool = False):
@@ -199,6 +213,37 @@ def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet:
         for problem in report.problems:
             click.echo(f"warning: skipping {problem}", err=True)
     return report
+
+
+def names(items, most: int = 10) -> str:
+    """``a, b, c`` for a short list; the first ``most`` and how many more for a long one."""
+    items = list(items)
+    shown = ", ".join(items[:most])
+    return shown if len(items) <= most else f"{shown} and {len(items) - most} more"
+
+
+#: When this process started (set by :func:`main`); None inside a test runner.
+_PROCESS_STARTED: float | None = None
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux), so that the summary counts start-up and imports too."""
+    try:
+        with open("/proc/self/stat") as fh:
+            ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return max(uptime - ticks / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def elapsed(ctx: click.Context) -> float:
+    """The real wall time of the command: since the process started when run from the console script, else
+    since the command was invoked."""
+    if _PROCESS_STARTED is not None:
+        return time.monotonic() - _PROCESS_STARTED
+    return time.monotonic() - ctx.find_root().meta.setdefault("started", time.monotonic())
 
 
 def echo_skipped(problems) -> None:
@@ -279,7 +324,8 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
                  help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`)."),
     quiet_option("No progress or summary; only errors and warnings."),
 )
-def align_command(directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
+@click.pass_context
+def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
                   recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, overwrite, with_report,
                   quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
@@ -321,23 +367,31 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
         return
     click.echo(f"aligned {len(summary.specimens)} specimens, {summary.pairs_total} pairs "
                f"({summary.pairs_computed} computed, {summary.pairs_resumed} already stored) "
-               f"in {summary.seconds:.1f} s -> {summary.out}")
-    if summary.added:
-        click.echo(f"added {len(summary.added)} specimen(s): {', '.join(summary.added)}")
+               f"in {elapsed(ctx):.1f} s -> {summary.out}")
+    if summary.added and summary.pairs_resumed:
+        click.echo(f"added {len(summary.added)} specimen(s): {names(summary.added)}")
     if summary.removed:
         click.echo(f"removed {len(summary.removed)} specimen(s) no longer in {directory} and their "
-                   f"{summary.pairs_dropped} pair(s): {', '.join(summary.removed)}")
+                   f"{summary.pairs_dropped} pair(s): {names(summary.removed)}")
     if summary.pairs_resolved:
         click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
-    click.echo(f"reference: {summary.reference}")
-    if summary.mirrored:
-        click.echo(f"mirrored relative to the reference: {', '.join(summary.mirrored)}")
-    if summary.outliers:
-        click.echo(f"placed against their own pairwise alignments (check these): {', '.join(summary.outliers)}")
+    certified = summary.pairs_total - len(summary.uncertified)
+    if method == "qbnb":
+        click.echo(f"{certified} of {summary.pairs_total} pairs certified to rtol {rtol:g}")
+    else:
+        click.echo(f"{summary.pairs_total} pairs aligned by the local method (no certificate; --method qbnb certifies)")
     if method == "qbnb" and summary.uncertified:
         advice = ("run the same command without --time-limit (or with a longer one) to finish them"
                   if time_limit is not None else "their stop_reason is in pairs.csv")
         click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
+    out_path = summary.out
+    click.echo(f"distance matrix: {out_path / 'distances.csv'}; landmarks: {out_path / 'landmarks.tps'} "
+               f"(also morphologika, CSV and {out_path / 'landmarks'}/ for 3D Slicer)")
+    click.echo(f"reference: {summary.reference}")
+    if summary.mirrored:
+        click.echo(f"mirrored relative to the reference ({len(summary.mirrored)}): {names(summary.mirrored)}")
+    if summary.outliers:
+        click.echo(f"placed against their own pairwise alignments (check these): {names(summary.outliers)}")
     if report is not None:
         click.echo(f"report: {report.index}")
     echo_skipped(summary.skipped)
@@ -538,4 +592,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
 
 def main() -> None:
     """Console-script entry point."""
+    global _PROCESS_STARTED
+    age = _process_age()
+    if age is not None:
+        _PROCESS_STARTED = time.monotonic() - age
     cli()

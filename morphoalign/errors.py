@@ -73,6 +73,23 @@ class StoredResultsMismatch(MorphoalignError):
         super().__init__(f"{self.out}: {reason}; {self.ADVICE}")
 
 
+class Interrupted(MorphoalignError):
+    """A run stopped by the user (Ctrl-C); what it finished is kept.
+
+    Attributes
+    ----------
+    saved, total : int
+        Pairs stored so far, and all pairs of the run.
+    out : str
+        The output folder holding them.
+    """
+
+    def __init__(self, saved: int, total: int, out):
+        self.saved, self.total, self.out = int(saved), int(total), str(out)
+        super().__init__(f"interrupted: {self.saved} of {self.total} pairs saved in {self.out}; "
+                         "run the same command to resume")
+
+
 class MorphoalignWarning(UserWarning):
     """A result that may be unreliable; the CLI prints it as one ``warning:`` line."""
 

@@ -246,8 +246,11 @@ def load_specimens(
             problems.append(exc)
             warnings.warn(f"skipping {exc}", stacklevel=2)
     if len(specimens) < 2:
-        detail = f" ({len(problems)} refused: " + "; ".join(str(p) for p in problems) + ")" if problems else ""
-        raise MorphoalignError(f"{path}: fewer than two usable specimens{detail}")
+        found = f"found {len(specimens)} usable specimen" + ("" if len(specimens) == 1 else "s")
+        if specimens:
+            found += f" ({specimens[0].path.name})"
+        why = (f"; skipped {len(problems)}: " + "; ".join(str(p) for p in problems)) if problems else ""
+        raise MorphoalignError(f"{path}: {found} of {len(files)} mesh file(s), fewer than two usable specimens{why}")
     specimens.sort(key=lambda s: s.id)
     return LoadReport(specimens, problems)
 

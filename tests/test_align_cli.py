@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -38,6 +39,10 @@ def test_align_writes_everything_and_resumes(folder, tmp_path):
     assert (out / "report" / "index.html").is_file()
     assert f"report: {out / 'report' / 'index.html'}" in first.stdout
     assert "6/6 pairs" in first.stderr  # plain progress lines: stderr is not a terminal
+    # the closing summary: the certificate, where the results are, the wall time
+    assert "6 pairs aligned by the local method (no certificate" in first.stdout
+    assert f"distance matrix: {out / 'distances.csv'}; landmarks: {out / 'landmarks.tps'}" in first.stdout
+    assert re.search(r"\(6 computed, 0 already stored\) in \d+\.\d s ->", first.stdout)
     for name in ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv",
                  "transforms.json", "landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"):
         assert (out / name).is_file(), name
@@ -132,6 +137,7 @@ def test_qbnb_is_certified_and_never_worse_than_local(folder, tmp_path):
                   "--points", "12").exit_code == 0
     result = _align(folder, "--out", tmp_path / "qbnb", "--points", "12", "--method", "qbnb", "--workers", "1")
     assert result.exit_code == 0, result.output
+    assert "6 of 6 pairs certified to rtol 0.0001" in result.stdout
     rows = read_pairs_csv(tmp_path / "qbnb" / "pairs.csv")
     assert all(r.certified and r.gap <= 1e-4 * r.energy + 1e-12 for r in rows)
     assert all(r.lower_bound <= r.energy for r in rows)

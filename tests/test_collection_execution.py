@@ -109,30 +109,46 @@ class _Terminal(io.StringIO):
         return True
 
 
-def test_progress_plain_lines_when_not_a_terminal():
-    stream = io.StringIO()
-    progress = Progress(20, 0, stream=stream)
+class _Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_progress_plain_lines_every_few_seconds_when_not_a_terminal():
+    stream, clock = io.StringIO(), _Clock()
+    progress = Progress(20, 0, stream=stream, clock=clock, interval=5.0)
     progress.start()
     for _ in range(20):
+        clock.now += 1.0  # a pair a second: a line every five pairs, not every pair
         progress.advance()
     progress.close()
     lines = stream.getvalue().splitlines()
     assert lines[0] == "aligning 20 of 20 pairs"
-    assert lines[-1].startswith("20/20 pairs") and "pairs/s" in lines[-1] and "ETA 00:00" in lines[-1]
+    assert lines[-1] == "20/20 pairs  1.00 pairs/s  ETA 00:00"
+    assert "5/20 pairs  1.00 pairs/s  ETA 00:15" in lines
     assert "\r" not in stream.getvalue()
-    assert 10 <= len(lines) <= 13  # one line per tenth, not one per pair
+    assert len(lines) == 1 + 4  # at 5, 10, 15 and 20 pairs
 
 
-def test_progress_redraws_in_place_on_a_terminal_and_resumes_count():
-    stream = _Terminal()
-    progress = Progress(10, 4, stream=stream)
+def test_progress_bar_with_rate_and_eta_on_a_terminal_resumes_count():
+    stream, clock = _Terminal(), _Clock()
+    progress = Progress(10, 4, stream=stream, clock=clock)
     progress.start()
-    for _ in range(6):
+    for _ in range(3):
+        clock.now += 2.0
+        progress.advance()
+    text = stream.getvalue()
+    assert "7/10" in text and "0.50 pairs/s" in text  # three pairs in six seconds
+    assert "0:00:06" in text  # three left at half a pair a second
+    assert "\x1b[" in text or "\r" in text  # drawn in place
+    for _ in range(3):
+        clock.now += 2.0
         progress.advance()
     progress.close()
-    text = stream.getvalue()
-    assert text.startswith("\r[") and text.endswith("\n")
-    assert "4/10 pairs" in text and "10/10 pairs" in text and "#" * 24 in text
+    assert "10/10" in stream.getvalue()
 
 
 def test_quiet_progress_writes_nothing():

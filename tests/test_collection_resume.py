@@ -133,3 +133,27 @@ def test_sigkill_then_resume_is_byte_identical(tmp_path, phase, kill_after):
     before = (killed / "pairs.csv").read_bytes()
     assert CliRunner().invoke(cli, ["align", str(tmp_path / "in"), "--out", str(killed), *ARGS]).exit_code == 0
     assert (killed / "pairs.csv").read_bytes() == before
+
+
+@pytest.mark.parametrize("phase", ["pairs"])
+def test_ctrl_c_says_what_is_saved_and_exits_130(tmp_path, phase):
+    ids = write_family(tmp_path / "in", 5, seed=22)
+    total = len(ids) * (len(ids) - 1) // 2
+    out = tmp_path / "out"
+    process = subprocess.Popen(
+        [sys.executable, "-c", SLOW_CLI, phase, "align", str(tmp_path / "in"), "--out", str(out), *ARGS],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )
+    deadline = time.monotonic() + 120
+    while _stored_pairs(out) < 2:
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.005)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130
+    saved = _stored_pairs(out)
+    assert 2 <= saved < total
+    assert f"interrupted: {saved} of {total} pairs saved in {out}; run the same command to resume" in stderr
+    assert "Traceback" not in stderr
+    resumed = CliRunner().invoke(cli, ["align", str(tmp_path / "in"), "--out", str(out), *ARGS])
+    assert resumed.exit_code == 0 and f"({total - saved} computed, {saved} already stored)" in resumed.stdout

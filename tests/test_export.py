@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 from collection_fixtures import blob, random_orthogonal, write_family
+from scipy.spatial import cKDTree
 
 from morphoalign.collection.export import (
     MARKUPS_SCHEMA,

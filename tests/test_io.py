@@ -143,9 +143,14 @@ def test_folder_skips_bad_files_and_reports_them(tmp_path):
 def test_folder_needs_two_specimens(tmp_path):
     _box().export(tmp_path / "a.ply")
     _write(tmp_path / "b.ply", b"")
-    with pytest.raises(MorphoalignError, match="fewer than two usable specimens.*b.ply"):
+    with pytest.raises(MorphoalignError, match=r"found 1 usable specimen \(a.ply\) of 2 mesh file\(s\), fewer than two "
+                                               r"usable specimens; skipped 1: .*b.ply: empty file"):
         with pytest.warns(UserWarning):
             load_specimens(tmp_path)
+    # fewer vertices than points is a reason to skip only where the sample takes vertices
+    from morphoalign.sampling import required_vertices
+
+    assert required_vertices(500, "surface") == 0 and required_vertices(500, "vertices") == 500
 
 
 def test_duplicate_stems_name_both_files(tmp_path):

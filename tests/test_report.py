@@ -12,14 +12,13 @@ import pytest
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
+import click  # noqa: E402
 import trimesh  # noqa: E402
 from matplotlib.image import imread  # noqa: E402
 from scipy.spatial.distance import cdist  # noqa: E402
 
 from morphoalign.collection.result import CollectionResult, SyncResult, to_common_frame  # noqa: E402
 from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
-import click  # noqa: E402
-
 from morphoalign.errors import ParameterError  # noqa: E402
 from morphoalign.io import write_ply  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
@@ -27,7 +26,6 @@ from morphoalign.report import build as build_module  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
 from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
 from morphoalign.report.figures import gallery_layout  # noqa: E402
-from morphoalign.report.html import MAX_PAIR_ROWS  # noqa: E402
 from morphoalign.report.geometry import (  # noqa: E402
     classical_mds,
     cluster_order,
@@ -35,6 +33,7 @@ from morphoalign.report.geometry import (  # noqa: E402
     principal_frame,
     standard_views,
 )
+from morphoalign.report.html import MAX_PAIR_ROWS  # noqa: E402
 from morphoalign.report.style import FigureStyle  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"

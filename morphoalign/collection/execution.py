@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import signal
 import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -60,80 +61,91 @@ def default_workers() -> int:
 # -- progress -----------------------------------------------------------------
 
 
+#: Seconds between two plain progress lines when the output is not a terminal (a log).
+PLAIN_INTERVAL = 5.0
+
+
 class Progress:
     """Pairs done, rate and ETA on a stream (standard error by default).
 
-    On a terminal the line is redrawn in place; otherwise a plain line is
-    written at every tenth of the work and at least every 30 s, so logs stay
-    short. ``quiet`` silences it.
+    On a terminal, a live bar drawn with :mod:`rich` (pairs done, pairs per
+    second, time left), redrawn in place; otherwise a plain line when the
+    work starts, every :data:`PLAIN_INTERVAL` seconds and when it ends, so
+    logs stay short. ``quiet`` silences both. ``clock`` (seconds,
+    monotonic) is for tests.
     """
 
-    def __init__(
-        self, total: int, done: int = 0, *, quiet: bool = False, stream: TextIO | None = None, label: str = "pairs"
-    ):
+    def __init__(self, total: int, done: int = 0, *, quiet: bool = False, stream: TextIO | None = None,
+                 label: str = "pairs", interval: float = PLAIN_INTERVAL, clock: Callable[[], float] = time.monotonic):
         self.total = int(total)
         self.done = int(done)
         self.quiet = quiet
         self.stream = stream if stream is not None else sys.stderr
         self.label = label
+        self.interval = float(interval)
+        self._clock = clock
         self._start_done = self.done
-        self._start = time.monotonic()
-        self._last_draw = 0.0
-        self._last_decile = self._decile()
+        self._start = clock()
+        self._last_line = self._start
+        self._bar = None
         try:
             self._tty = bool(self.stream.isatty())
         except (AttributeError, ValueError):
             self._tty = False
 
-    def _decile(self) -> int:
-        return (10 * self.done) // self.total if self.total else 10
+    @property
+    def rate(self) -> float:
+        """Pairs per second solved by this run so far (0 before the first)."""
+        elapsed = self._clock() - self._start
+        fresh = self.done - self._start_done
+        return fresh / elapsed if elapsed > 0 and fresh > 0 else 0.0
 
     def _line(self) -> str:
-        elapsed = time.monotonic() - self._start
-        fresh = self.done - self._start_done
-        rate = fresh / elapsed if elapsed > 0 and fresh > 0 else 0.0
-        if rate > 0:
-            eta = _format_seconds((self.total - self.done) / rate)
-        else:
-            eta = "--:--"
-        text = f"{self.done}/{self.total} {self.label}  {rate:.2f} {self.label}/s  ETA {eta}"
-        if self._tty:
-            width = 24
-            filled = width * self.done // self.total if self.total else width
-            text = "[" + "#" * filled + "-" * (width - filled) + "] " + text
-        return text
+        rate = self.rate
+        eta = _format_seconds((self.total - self.done) / rate) if rate > 0 else "--:--"
+        return f"{self.done}/{self.total} {self.label}  {rate:.2f} {self.label}/s  ETA {eta}"
 
     def start(self) -> None:
-        if not self.quiet and not self._tty:
-            self.stream.write(f"aligning {self.total - self.done} of {self.total} {self.label}\n")
-            self.stream.flush()
-        self._draw(force=True)
+        if self.quiet:
+            return
+        if self._tty:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+            from rich.progress import Progress as Bar
+
+            console = Console(file=self.stream, force_terminal=True)
+            self._bar = Bar(TextColumn("aligning"), BarColumn(), MofNCompleteColumn(), TextColumn(self.label),
+                            TextColumn("{task.fields[rate]}"), TextColumn("ETA"), TimeRemainingColumn(),
+                            TextColumn("elapsed"), TimeElapsedColumn(), console=console, auto_refresh=False, transient=False,
+                            get_time=self._clock)
+            self._bar.start()
+            self._task = self._bar.add_task("pairs", total=self.total, completed=self.done, rate="")
+            self._bar.refresh()
+            return
+        self.stream.write(f"aligning {self.total - self.done} of {self.total} {self.label}\n")
+        self.stream.flush()
 
     def advance(self, n: int = 1) -> None:
         self.done += n
-        self._draw(force=self.done >= self.total)
-
-    def _draw(self, force: bool = False) -> None:
         if self.quiet:
             return
-        now = time.monotonic()
-        if self._tty:
-            if force or now - self._last_draw >= 0.1:
-                self.stream.write("\r" + self._line())
-                self.stream.flush()
-                self._last_draw = now
+        now = self._clock()
+        if self._bar is not None:
+            self._bar.update(self._task, advance=n, rate=f"{self.rate:.2f} {self.label}/s")
+            if self.done >= self.total or now - self._last_line >= 0.1:
+                self._bar.refresh()
+                self._last_line = now
             return
-        decile = self._decile()
-        if force or decile > self._last_decile or now - self._last_draw >= 30.0:
+        if self.done >= self.total or now - self._last_line >= self.interval:
             self.stream.write(self._line() + "\n")
             self.stream.flush()
-            self._last_draw = now
-            self._last_decile = decile
+            self._last_line = now
 
     def close(self) -> None:
-        if not self.quiet and self._tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        if self._bar is not None:
+            self._bar.refresh()
+            self._bar.stop()
+            self._bar = None
 
 
 def _format_seconds(seconds: float) -> str:
@@ -211,8 +223,21 @@ _WORKER_OPTIONS: PairOptions | None = None
 
 def _initialise_worker(clouds: dict[str, np.ndarray], options: PairOptions) -> None:
     global _WORKER_CLOUDS, _WORKER_OPTIONS
+    # Ctrl-C reaches the whole process group: the parent alone handles it
+    # (it stops the workers), so that no worker prints a traceback.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     _WORKER_CLOUDS = clouds
     _WORKER_OPTIONS = options
+
+
+def _stop_workers(executor: ProcessPoolExecutor) -> None:
+    """End the pool's worker processes now, without waiting for the pairs they are solving.
+
+    ``ProcessPoolExecutor`` offers no way to do so before Python 3.14
+    (``terminate_workers``); its ``_processes`` mapping is the only handle.
+    """
+    for process in list(getattr(executor, "_processes", {}).values()):
+        process.terminate()
 
 
 def _solve_in_worker(a: str, b: str) -> tuple[str, str, PairAlignment]:
@@ -245,7 +270,11 @@ def _run_process_pool(
             if len(in_flight) >= window:
                 break
         while in_flight:
-            finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            try:
+                finished, in_flight = wait(in_flight, return_when=FIRST_COMPLETED)
+            except KeyboardInterrupt:
+                _stop_workers(executor)
+                raise
             for future in finished:
                 try:
                     a, b, alignment = future.result()

@@ -40,7 +40,7 @@ from morphoalign.collection.store import (
     store_path,
 )
 from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, synchronise
-from morphoalign.errors import MeshError, MorphoalignError, ParameterError
+from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError
 from morphoalign.io import load_specimens
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
@@ -294,12 +294,19 @@ def align_collection(
         try:
             run_pairs(clouds, todo, options, save, workers=workers if workers is not None else default_workers(),
                       scheduler=scheduler, progress=progress)
+        except KeyboardInterrupt:
+            progress.close()
+            todo = []  # the bar is closed
+            raise Interrupted(len(store.finished_pairs()), total, out) from None
         finally:
             if todo:
                 progress.close()
 
-    result = read_results(out)
-    write_exports(out, result, FORMATS, landmark_frame=stored_landmark_frame(result))
+    try:
+        result = read_results(out)
+        write_exports(out, result, FORMATS, landmark_frame=stored_landmark_frame(result))
+    except KeyboardInterrupt:
+        raise Interrupted(total, total, out) from None
     return AlignSummary(
         out=out,
         specimens=ids,
