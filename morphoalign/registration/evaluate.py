@@ -45,7 +45,9 @@ class InnerMatch:
     value : float
         Benefit ``sum_i <x_i, y_pi(i)>`` of ``permutation`` (a lower bound on the maximum).
     upper : float
-        Certified upper bound on the maximum benefit (``== value`` for an exact solve).
+        Certified upper bound on the maximum benefit; for an exact solve
+        ``upper - value`` is at most the kernel's resolution (``n`` quanta plus
+        rounding, about ``2e-9 max|x| max|y|``), not zero.
     prices : ndarray of float64, shape (n,) or None
         Dual prices on ``y`` for warm starts, when the kernel provides them.
     """
@@ -71,18 +73,23 @@ def scipy_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
                                    np.ascontiguousarray(Y, dtype=np.float64))
 
 
-def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
+def max_inner_assignment(X: np.ndarray, Y: np.ndarray, *, warm: InnerMatch | None = None) -> InnerMatch:
     """Exact maximum-benefit assignment of the rows of ``X`` to the rows of ``Y``.
 
     Parameters
     ----------
     X, Y : ndarray, shape (n, 3)
         Point sets (``X`` typically the rotated ``P``).
+    warm : InnerMatch, optional
+        The solve of a nearby problem (e.g. the previous rotation of an
+        alternating refinement): its prices and permutation warm-start the
+        auction, which changes the work, not the guarantee.
 
     Returns
     -------
     InnerMatch
-        Optimal permutation; ``value == upper`` is the maximum benefit.
+        Permutation optimal to the kernel's resolution: ``value <= max <=
+        upper`` with ``upper - value`` about ``2e-9 max|x| max|y|``.
 
     Notes
     -----
@@ -90,7 +97,10 @@ def max_inner_assignment(X: np.ndarray, Y: np.ndarray) -> InnerMatch:
     about ``1e-9 (max B - min B)`` in benefit (see :mod:`morphoalign.assignment`),
     and ``upper`` is a certified upper bound.  ``O(n^2)`` per scaling phase.
     """
-    match = assign_inner_product(X, Y)
+    if warm is not None and warm.prices is not None:
+        match = assign_inner_product(X, Y, prices=warm.prices, permutation=warm.permutation)
+    else:
+        match = assign_inner_product(X, Y)
     return InnerMatch(permutation=match.permutation, value=match.value, upper=match.upper,
                       prices=match.prices)
 
