@@ -57,7 +57,8 @@ def test_serial_run_solves_each_pair_like_align_pair():
 
 
 def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatch):
-    """The pool's initializer carries the clouds; each task carries two IDs only."""
+    """The pool's initializer carries the clouds; each task carries two IDs only (and the seed of a pair solved
+    again, none here)."""
     recorded = {"init": [], "tasks": []}
     real = execution.ProcessPoolExecutor
 
@@ -79,8 +80,8 @@ def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatc
     assert len(recorded["init"]) == 1
     sent_clouds, _ = recorded["init"][0]
     assert all(np.array_equal(sent_clouds[i], clouds[i]) for i in clouds)
-    assert sorted(recorded["tasks"]) == all_pairs(clouds)
-    assert all(len(t) == 2 and all(isinstance(x, str) for x in t) for t in recorded["tasks"])
+    assert sorted(t[:2] for t in recorded["tasks"]) == all_pairs(clouds)
+    assert all(len(t) == 3 and all(isinstance(x, str) for x in t[:2]) and t[2] is None for t in recorded["tasks"])
     for (a, b), r in got.items():
         assert r.energy == align_pair(clouds[a], clouds[b], method="local").energy
 
@@ -158,3 +159,22 @@ def test_quiet_progress_writes_nothing():
     progress.advance(3)
     progress.close()
     assert stream.getvalue() == ""
+
+
+def test_a_seeded_pair_starts_from_its_seed(monkeypatch):
+    """Pairs solved again get their stored rotation as the solver's initial rotation, on every back end."""
+    import morphoalign.registration.pair as pair
+
+    seen = {}
+    real = pair.align_pair
+
+    def recording(P, Q, **kwargs):
+        seen[len(seen)] = kwargs.get("initial_rotation")
+        return real(P, Q, **kwargs)
+
+    monkeypatch.setattr(pair, "align_pair", recording)
+    clouds = _clouds()
+    keys = all_pairs(clouds)[:2]
+    seed = np.diag([1.0, -1.0, -1.0])
+    run_pairs(clouds, keys, PairOptions(method="local"), lambda *a: None, workers=1, seeds={keys[1]: seed})
+    assert seen[0] is None and np.array_equal(seen[1], seed)

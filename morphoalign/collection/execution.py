@@ -43,11 +43,13 @@ class PairOptions:
         return asdict(self)
 
 
-def solve_pair(clouds: Mapping[str, np.ndarray], a: str, b: str, options: PairOptions) -> PairAlignment:
-    """Align ``clouds[a]`` onto ``clouds[b]`` single-threaded."""
+def solve_pair(clouds: Mapping[str, np.ndarray], a: str, b: str, options: PairOptions,
+               seed: np.ndarray | None = None) -> PairAlignment:
+    """Align ``clouds[a]`` onto ``clouds[b]`` single-threaded, from the rotation ``seed`` when given (a stored
+    result being continued under a tighter request)."""
     from morphoalign.registration.pair import align_pair
 
-    return align_pair(clouds[a], clouds[b], workers=1, **options.kwargs())
+    return align_pair(clouds[a], clouds[b], workers=1, initial_rotation=seed, **options.kwargs())
 
 
 def default_workers() -> int:
@@ -167,6 +169,7 @@ def run_pairs(
     workers: int | None = None,
     scheduler: str | None = None,
     progress: Progress | None = None,
+    seeds: Mapping[tuple[str, str], np.ndarray] | None = None,
 ) -> None:
     """Solve every pair and hand each result to ``on_result(a, b, alignment)``.
 
@@ -186,13 +189,17 @@ def run_pairs(
         Address of a running Dask distributed scheduler (``tcp://host:port``).
     progress : Progress, optional
         Advanced once per finished pair.
+    seeds : mapping of (str, str) -> ndarray, shape (3, 3), optional
+        Starting rotations of pairs solved again (their stored result): the
+        search refines from there instead of from the principal axes.
 
     Notes
     -----
     At most a few tasks per worker are in flight at once, so memory stays
     ``O(workers)`` whatever the number of pairs (``O(N^2)``).
     """
-    pairs = list(pairs)
+    seeds = dict(seeds or {})
+    pairs = [(a, b, seeds.get((a, b))) for a, b in pairs]
     if not pairs:
         return
 
@@ -210,8 +217,8 @@ def run_pairs(
         raise ParameterError("workers", f"must be at least 1, not {workers}")
     workers = min(workers, len(pairs))
     if workers == 1:
-        for a, b in pairs:
-            deliver(a, b, solve_pair(clouds, a, b, options))
+        for a, b, seed in pairs:
+            deliver(a, b, solve_pair(clouds, a, b, options, seed))
         return
     _run_process_pool(clouds, pairs, options, deliver, workers)
 
@@ -240,14 +247,14 @@ def _stop_workers(executor: ProcessPoolExecutor) -> None:
         process.terminate()
 
 
-def _solve_in_worker(a: str, b: str) -> tuple[str, str, PairAlignment]:
+def _solve_in_worker(a: str, b: str, seed: np.ndarray | None) -> tuple[str, str, PairAlignment]:
     assert _WORKER_OPTIONS is not None, "worker not initialised"
-    return a, b, solve_pair(_WORKER_CLOUDS, a, b, _WORKER_OPTIONS)
+    return a, b, solve_pair(_WORKER_CLOUDS, a, b, _WORKER_OPTIONS, seed)
 
 
 def _run_process_pool(
     clouds: Mapping[str, np.ndarray],
-    pairs: list[tuple[str, str]],
+    pairs: list[tuple[str, str, np.ndarray | None]],
     options: PairOptions,
     deliver: ResultCallback,
     workers: int,
@@ -265,8 +272,8 @@ def _run_process_pool(
     )
     try:
         in_flight = set()
-        for a, b in todo:
-            in_flight.add(executor.submit(_solve_in_worker, a, b))
+        for task in todo:
+            in_flight.add(executor.submit(_solve_in_worker, *task))
             if len(in_flight) >= window:
                 break
         while in_flight:
@@ -291,13 +298,13 @@ def _run_process_pool(
         executor.shutdown(wait=True, cancel_futures=True)
 
 
-def _solve_on_dask(payload: dict[str, Any], a: str, b: str) -> tuple[str, str, PairAlignment]:
-    return a, b, solve_pair(payload["clouds"], a, b, payload["options"])
+def _solve_on_dask(payload: dict[str, Any], a: str, b: str, seed: np.ndarray | None) -> tuple[str, str, PairAlignment]:
+    return a, b, solve_pair(payload["clouds"], a, b, payload["options"], seed)
 
 
 def _run_dask(
     clouds: Mapping[str, np.ndarray],
-    pairs: list[tuple[str, str]],
+    pairs: list[tuple[str, str, np.ndarray | None]],
     options: PairOptions,
     deliver: ResultCallback,
     address: str,
@@ -321,8 +328,8 @@ def _run_dask(
         window = 2 * n_workers
         todo = iter(pairs)
         first = []
-        for a, b in todo:
-            first.append(client.submit(_solve_on_dask, payload, a, b, pure=False))
+        for task in todo:
+            first.append(client.submit(_solve_on_dask, payload, *task, pure=False))
             if len(first) >= window:
                 break
         running = as_completed(first, loop=client.loop)

@@ -232,8 +232,8 @@ def align_collection(
     to the folder are sampled and aligned against all others; specimens no
     longer there are dropped with their pairs; stored pairs that do not meet
     a tighter request (a smaller ``rtol`` or ``atol``, no or a longer
-    ``time_limit``) are solved again; every other stored pair is kept as it
-    is. Specimens are matched by ID, and a kept specimen whose file content
+    ``time_limit``) are solved again, from their stored rotation; every other
+    stored pair is kept as it is. Specimens are matched by ID, and a kept specimen whose file content
     changed is refused, as is a folder that shares no specimen with the
     store, unless ``overwrite``. ``N(N-1)/2`` pair solves, then ``O(N^3)``
     synchronisation.
@@ -292,8 +292,10 @@ def align_collection(
         if todo:
             progress.start()
         try:
+            # A pair solved again continues from its stored rotation.
+            seeds = {k: stored[k].alignment.rotation for k in again}
             run_pairs(clouds, todo, options, save, workers=workers if workers is not None else default_workers(),
-                      scheduler=scheduler, progress=progress)
+                      scheduler=scheduler, progress=progress, seeds=seeds)
         except KeyboardInterrupt:
             progress.close()
             todo = []  # the bar is closed
