@@ -225,7 +225,7 @@ def load_specimens(
     if not files:
         raise MorphoalignError(
             f"{path}: no mesh files found (looked for {', '.join(MESH_EXTENSIONS)}"
-            + ("" if recursive else "; use --recursive for sub-folders")
+            + ("" if recursive else "; sub-folders are read only when reading recursively")
             + ")"
         )
     by_stem: dict[str, Path] = {}

@@ -360,7 +360,7 @@ def report_data(result: CollectionResult, out_dir: Path, pair: tuple[str, str] |
         typical = ChosenPair(*median_pair(result), None, "a typical pair: the one of median Procrustes distance")
         weakest = ChosenPair(*default_pair(result), None, "the pair with the largest optimality gap")
     else:
-        typical = weakest = ChosenPair(*pair, None, "the pair asked for (report --pair)")
+        typical = weakest = ChosenPair(*pair, None, "the pair asked for")
     typical.alignment = pair_alignment(result, typical.a, typical.b)
     weakest.alignment = pair_alignment(result, weakest.a, weakest.b)
     rtol = result.parameters.get("rtol")
@@ -738,7 +738,7 @@ def _write_page(data: ReportData, figures: list[Figure], problems: list[FigurePr
              + (f" {sum(data.mirrored)} specimens are mirrored relative to the reference: their best alignment to "
                 "it is a reflection. When a whole species comes out mirrored, the mirror images of its shapes fit "
                 "the reference's species better than the shapes themselves (as between the synthetic species of "
-                "sample_meshes); with --no-reflection only rotations are searched." if any(data.mirrored) else ""),
+                "sample_meshes); aligning without reflections searches rotations only." if any(data.mirrored) else ""),
         summary=page_summary(data),
         figures=entries,
         not_rendered=[(p.title, p.reason) for p in problems],
