@@ -96,7 +96,7 @@ def run(ns: list[int], pair_spec: str, methods: list[str], rtol: float, raw: Pat
                     "n": n, "a": a, "b": b, "method": method, "rtol": rtol, "workers": workers,
                     "seconds": result.seconds, "evaluations": result.evaluations,
                     "energy": result.energy, "lower_bound": result.lower_bound,
-                    "certified": result.certified, "reflection": result.reflection,
+                    "certified": result.certified, "reflection": result.is_reflection,
                     "depths": len(result.evaluations_per_depth),
                     "load_average": os.getloadavg()[0],
                 }
