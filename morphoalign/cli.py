@@ -319,6 +319,13 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     time_limit_option("Seconds per pair; a pair that runs out is kept uncertified (its result then depends on "
                       "machine speed)."),
     landmark_frame_option,
+    click.option("--landmarks", "landmarks", type=click.IntRange(min=4), default=None, metavar="N",
+                 help="Pseudo-landmarks per specimen [default: --points]. More than --points gives dense "
+                      "landmarks: the rotations are certified at --points, and each correspondence along the "
+                      "minimum spanning tree is refined from there on a nested N-point sample (not certified "
+                      "unless --certify-landmarks)."),
+    click.option("--certify-landmarks", "certify_landmarks", is_flag=True,
+                 help="Also certify each dense correspondence by qBnB at --landmarks points (much slower)."),
     click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh."),
     click.option("--report/--no-report", "with_report", default=True, show_default=True,
                  help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`)."),
@@ -326,8 +333,8 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
 )
 @click.pass_context
 def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
-                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, overwrite, with_report,
-                  quiet):
+                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks, certify_landmarks,
+                  overwrite, with_report, quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -349,7 +356,8 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
         directory, out, points=points, method=method, bound=bound, rtol=rtol, atol=atol,
         reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
         strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
-        time_limit=time_limit, landmark_frame=landmark_frame,
+        time_limit=time_limit, landmark_frame=landmark_frame, landmarks=landmarks,
+        certify_landmarks=certify_landmarks,
     )
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)

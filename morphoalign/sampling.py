@@ -248,6 +248,29 @@ def required_vertices(k: int, mode: str) -> int:
     return int(k) if mode == "vertices" else 0
 
 
+def sample_points(specimen: Specimen, k: int, *, mode: str = "surface", seed: int = 0) -> np.ndarray:
+    """A specimen's ``k``-point farthest-point sample in the mesh's coordinates, shape (k, 3).
+
+    Samples are nested: the first ``k1`` points of a ``k2``-point sample
+    (same mode and seed) are the ``k1``-point sample, bit for bit.
+
+    Raises
+    ------
+    MorphoalignError
+        As :func:`sample_specimen`.
+    """
+    try:
+        if mode == "surface":
+            if specimen.n_faces == 0:
+                raise ValueError("surface sampling needs faces")
+            return sample_surface(specimen.vertices, specimen.faces, k, seed=seed)
+        if mode == "vertices":
+            return sample_vertices(specimen.vertices, k)
+        raise ParameterError("mode", f"must be one of {', '.join(SAMPLING_MODES)}, not {mode!r}")
+    except ValueError as exc:
+        raise MorphoalignError(f"{specimen.path}: cannot sample {k} points ({exc})") from None
+
+
 def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: int = 0) -> SampledCloud:
     """Sample a specimen into a normalised ``k``-point cloud.
 
@@ -270,15 +293,8 @@ def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: 
         Naming the mesh file when it cannot give ``k`` points (no faces for
         surface sampling, too few vertices, zero area).
     """
+    raw = sample_points(specimen, k, mode=mode, seed=seed)
     try:
-        if mode == "surface":
-            if specimen.n_faces == 0:
-                raise ValueError("surface sampling needs faces")
-            raw = sample_surface(specimen.vertices, specimen.faces, k, seed=seed)
-        elif mode == "vertices":
-            raw = sample_vertices(specimen.vertices, k)
-        else:
-            raise ParameterError("mode", f"must be one of {', '.join(SAMPLING_MODES)}, not {mode!r}")
         return normalise(raw)
     except ValueError as exc:
         raise MorphoalignError(f"{specimen.path}: cannot sample {k} points ({exc})") from None

@@ -18,6 +18,7 @@ import networkx as nx
 import numpy as np
 
 from morphoalign.collection.sync import edge_permutation, minimum_spanning_tree, tree_parents
+from morphoalign.errors import MorphoalignError
 
 
 @dataclass
@@ -37,16 +38,29 @@ class Correspondences:
     tree_edges: list[tuple[str, str]]
 
 
-def tree_correspondences(graph: nx.Graph, reference: str) -> Correspondences:
+def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None = None) -> Correspondences:
     """Compose pairwise bijections along the minimum spanning tree from ``reference``.
 
-    Cost ``O(N k)`` after the tree.
+    The tree is that of ``graph`` (the certified pairs); the bijections
+    composed along it are ``graph``'s, or those of ``dense`` (the same
+    specimens' dense pseudo-landmark correspondences, one edge per tree edge
+    at least) when given.  Cost ``O(N k)`` after the tree.
+
+    Raises
+    ------
+    MorphoalignError
+        When ``dense`` lacks a tree edge.
     """
     tree = minimum_spanning_tree(graph)
-    k = len(next(iter(graph.edges(data="permutation")))[2])
+    source = graph if dense is None else dense
+    missing = [e for e in tree.edges if not source.has_edge(*e)]
+    if missing:
+        a, b = sorted(missing[0])
+        raise MorphoalignError(f"the dense correspondence of {a} and {b} is not computed; run 'morphoalign align' again")
+    k = len(next(iter(source.edges(data="permutation")))[2]) if source.number_of_edges() else 0
     order = {reference: np.arange(k, dtype=np.int64)}
     for child, parent in tree_parents(tree, reference):
-        order[child] = edge_permutation(graph, parent, child)[order[parent]]
+        order[child] = edge_permutation(source, parent, child)[order[parent]]
     edges = sorted(tuple(sorted(e)) for e in tree.edges)
     return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges)
 

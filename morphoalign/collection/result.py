@@ -123,8 +123,13 @@ class CollectionResult:
     mst_edges : list of (str, str)
         Edges of the minimum spanning tree on ``distances``.
     correspondences : dict of str -> ndarray of int, shape (k,)
-        ``correspondences[i][l]`` is the index in ``clouds[i]`` of landmark
-        ``l`` (the identity for the reference), composed along the tree.
+        ``correspondences[i][l]`` is the index in ``landmark_clouds[i]`` of
+        landmark ``l`` (the identity for the reference), composed along the tree.
+    landmark_clouds : dict of str -> ndarray, shape (k, 3)
+        The clouds the pseudo-landmarks are taken from, in the normalised
+        frame of ``clouds`` (``clouds`` themselves unless dense landmarks
+        were asked for: then a larger nested sample whose first points are
+        ``clouds``).
     """
 
     specimens: list[str]
@@ -140,6 +145,7 @@ class CollectionResult:
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
+    landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
 
     def common_frame_faces(self, specimen: str, faces) -> np.ndarray:
         """:func:`orient_faces` of ``specimen``'s mesh triangles for the common frame."""

@@ -39,12 +39,12 @@ from morphoalign.collection.store import (
     relative_mesh_path,
     store_path,
 )
-from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, synchronise
+from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, minimum_spanning_tree, synchronise
 from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError
 from morphoalign.io import load_specimens
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
-from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_specimens
+from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_points, sample_specimens
 
 
 @dataclass
@@ -172,6 +172,8 @@ def align_collection(
     scheduler: str | None = None,
     time_limit: float | None = None,
     landmark_frame: str | None = None,
+    landmarks: int | None = None,
+    certify_landmarks: bool = False,
     progress_stream: TextIO | None = None,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
@@ -218,6 +220,19 @@ def align_collection(
         :func:`morphoalign.collection.export.landmark_coordinates`); kept in
         the store for later exports. Default: the stored choice, else
         ``"common"``.
+    landmarks : int, optional
+        Pseudo-landmarks per specimen (default: ``points``).  More than
+        ``points`` gives dense landmarks: each specimen gets a nested
+        ``landmarks``-point sample (its first ``points`` points are the
+        search cloud), and along each edge of the minimum spanning tree the
+        dense correspondence starts from the pair's certified rotation, takes
+        the exact assignment there and refines it by alternating assignment
+        and Procrustes (:func:`dense_correspondences`).  The rotations and
+        distances stay those certified at ``points``; the dense
+        correspondences are local refinements unless ``certify_landmarks``.
+    certify_landmarks : bool
+        Certify each dense correspondence too (a qBnB search at
+        ``landmarks`` points seeded with the refinement; much slower).
     progress_stream : text stream, optional
         Where progress goes (default: standard error).
 
@@ -244,6 +259,7 @@ def align_collection(
     started = time.monotonic()
     _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
               time_limit=time_limit, landmark_frame=landmark_frame)
+    landmarks = _landmark_count(points, landmarks, sampling)
     directory = Path(directory)
     out = Path(out)
     if directory.is_file():
@@ -277,7 +293,8 @@ def align_collection(
     with ResultsStore(store_path(out), create=True) as store:
         changes, dropped = _prepare_store(
             store, out, directory, specimens, parameters,
-            {"reference": reference, "sync": sync, "landmark_frame": landmark_frame}, points=points,
+            {"reference": reference, "sync": sync, "landmark_frame": landmark_frame, "landmarks": landmarks,
+             "certify_landmarks": bool(certify_landmarks)}, points=points,
             sampling=sampling, seed=seed)
         clouds = {s.id: s.cloud for s in store.specimens()}
         stored = store.stored_pairs()
@@ -303,6 +320,11 @@ def align_collection(
         finally:
             if todo:
                 progress.close()
+        try:
+            dense_correspondences(store, specimens, options, workers=workers, scheduler=scheduler,
+                                  quiet=quiet, progress_stream=progress_stream)
+        except KeyboardInterrupt:
+            raise Interrupted(total, total, out) from None
 
     try:
         result = read_results(out)
@@ -361,6 +383,8 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
                             for s in specimens})
     # Without --landmark-frame a later run keeps the earlier choice.
     choices = {**choices, "landmark_frame": choices["landmark_frame"] or stored_parameters.get("landmark_frame")}
+    if choices["certify_landmarks"] != bool(stored_parameters.get("certify_landmarks", False)):
+        store.clear_landmark_pairs()
     store.update_parameters({**{k: parameters[k] for k in REQUEST_PARAMETERS}, **choices, **where})
     return changes, dropped
 
@@ -398,8 +422,19 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
     sync_result = synchronise(graph, chosen, sync_method)
-    correspondences = tree_correspondences(graph, chosen)
     clouds = {s.id: s.cloud for s in specimens}
+    count = landmark_count(parameters)
+    if count > int(parameters["points"]):
+        with ResultsStore(store_path(out), read_only=True) as store:
+            landmark_clouds = store.landmark_clouds(count)
+            dense = alignment_graph(ids, store.landmark_pairs(count))
+        if sorted(landmark_clouds) != ids:
+            raise MorphoalignError(f"{out}: the {count}-point landmark clouds are not all sampled; "
+                                   "run 'morphoalign align' again")
+        correspondences = tree_correspondences(graph, chosen, dense)
+    else:
+        landmark_clouds = clouds
+        correspondences = tree_correspondences(graph, chosen)
     return CollectionResult(
         specimens=ids,
         parameters=parameters,
@@ -411,10 +446,83 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         energies=matrices.energies,
         distances=matrices.distances,
         sync=sync_result,
-        landmarks=landmarks_in_common_frame(clouds, sync_result.transforms, correspondences.order),
+        landmarks=landmarks_in_common_frame(landmark_clouds, sync_result.transforms, correspondences.order),
         mst_edges=correspondences.tree_edges,
         correspondences=correspondences.order,
+        landmark_clouds=landmark_clouds,
     )
+
+
+def landmark_count(parameters: dict) -> int:
+    """Pseudo-landmarks per specimen of a run: its ``landmarks`` parameter, else its ``points``."""
+    return int(parameters.get("landmarks") or parameters["points"])
+
+
+def _landmark_count(points: int, landmarks: int | None, sampling: str) -> int:
+    if landmarks is None:
+        return int(points)
+    if landmarks < points:
+        raise ParameterError("landmarks", f"must be at least points ({points}), not {landmarks}")
+    check_sample_size(landmarks, sampling)
+    return int(landmarks)
+
+
+def dense_correspondences(store: ResultsStore, specimens, options: PairOptions, *, workers: int | None = None,
+                          scheduler: str | None = None, quiet: bool = True,
+                          progress_stream: TextIO | None = None) -> int:
+    """Compute what dense pseudo-landmarks need and the store lacks; returns the correspondences computed.
+
+    For a run whose ``landmarks`` exceed its ``points``: each specimen's
+    nested ``landmarks``-point sample, expressed in the normalised frame of
+    its search cloud (``(x - centroid) / scale``, so its first ``points``
+    rows are the search cloud bit for bit), and, for each edge ``(a, b)`` of
+    the minimum spanning tree of the certified pairs, the correspondence of
+    the two dense clouds: the exact assignment at the pair's certified
+    rotation, refined by alternating assignment and Procrustes
+    (``align_pair(..., method="local", initial_rotation=R_ab)``), or, with
+    ``certify_landmarks``, certified by qBnB from there.  Only the ``N - 1``
+    tree edges are needed, since landmarks are composed along the tree.
+    Each result is committed as it finishes, so an interrupted run resumes.
+    """
+    parameters = store.parameters()
+    points, count = int(parameters["points"]), landmark_count(parameters)
+    if count <= points:
+        return 0
+    stored = {s.id: s for s in store.specimens()}
+    have = store.landmark_clouds(count)
+    meshes = {s.id: s for s in specimens}
+    missing = [sid for sid in sorted(stored) if sid not in have]
+    if missing:
+        dense = {}
+        for sid in missing:
+            raw = sample_points(meshes[sid], count, mode=parameters["sampling"], seed=int(parameters["seed"]))
+            dense[sid] = (raw - stored[sid].centroid) / stored[sid].scale
+        store.add_landmark_clouds(dense)
+        have.update(dense)
+    ids = sorted(stored)
+    pairs = {k: p.alignment for k, p in store.stored_pairs().items()}
+    tree = minimum_spanning_tree(alignment_graph(ids, pairs))
+    done = store.landmark_pairs(count)
+    todo = sorted(tuple(sorted(e)) for e in tree.edges if tuple(sorted(e)) not in done)
+    if not todo:
+        return 0
+    certify = bool(parameters.get("certify_landmarks"))
+    dense_options = PairOptions(method="qbnb" if certify else "local", bound=options.bound, rtol=options.rtol,
+                                atol=options.atol, reflection=options.reflection,
+                                time_limit=options.time_limit if certify else None)
+    progress = Progress(len(todo), 0, quiet=quiet, stream=progress_stream, label="dense correspondences")
+    progress.start()
+    # A refinement takes a fraction of a second: worker processes would cost
+    # more to start than they save; certified ones are worth spreading.
+    if not certify:
+        workers, scheduler = 1, None
+    try:
+        run_pairs(have, todo, dense_options, store.add_landmark_pair,
+                  workers=workers if workers is not None else default_workers(), scheduler=scheduler,
+                  progress=progress, seeds={k: pairs[k].rotation for k in todo})
+    finally:
+        progress.close()
+    return len(todo)
 
 
 def mesh_location(out: Path, parameters: dict, specimen: StoredSpecimen) -> Path:

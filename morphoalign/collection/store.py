@@ -41,7 +41,7 @@ from morphoalign.registration.result import PairAlignment
 STORE_NAME = "results.sqlite"
 #: Version of the tables below; a store of an older version is migrated when
 #: opened for writing (see ``MIGRATIONS``) and read as it is when opened read-only.
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 
 #: Parameters fixed for the life of a study: a change changes every pair, so
 #: a store made with other values cannot be continued.
@@ -82,6 +82,19 @@ CREATE TABLE IF NOT EXISTS pairs (
     rtol        REAL,
     atol        REAL,
     time_limit  REAL,
+    PRIMARY KEY (a, b),
+    CHECK (a < b)
+);
+CREATE TABLE IF NOT EXISTS landmark_clouds (
+    id     TEXT PRIMARY KEY REFERENCES specimens(id),
+    points INTEGER NOT NULL,
+    cloud  BLOB NOT NULL
+);
+CREATE TABLE IF NOT EXISTS landmark_pairs (
+    a         TEXT NOT NULL REFERENCES specimens(id),
+    b         TEXT NOT NULL REFERENCES specimens(id),
+    points    INTEGER NOT NULL,
+    alignment TEXT NOT NULL,
     PRIMARY KEY (a, b),
     CHECK (a < b)
 );
@@ -181,8 +194,12 @@ def _migrate_1_to_2(db: sqlite3.Connection) -> None:
                tuple(parameters.get(k) for k in REQUEST_PARAMETERS))
 
 
+def _migrate_2_to_3(db: sqlite3.Connection) -> None:
+    """Version 2 -> 3: dense pseudo-landmarks (their tables are created with the schema; nothing to move)."""
+
+
 #: ``MIGRATIONS[v]`` takes a store of schema version ``v`` to ``v + 1``.
-MIGRATIONS = {1: _migrate_1_to_2}
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
 
 
 class ResultsStore:
@@ -339,6 +356,8 @@ class ResultsStore:
         marks = ", ".join("?" * len(ids))
         with self._transaction():
             dropped = self._db.execute(f"DELETE FROM pairs WHERE a IN ({marks}) OR b IN ({marks})", ids + ids).rowcount
+            self._db.execute(f"DELETE FROM landmark_pairs WHERE a IN ({marks}) OR b IN ({marks})", ids + ids)
+            self._db.execute(f"DELETE FROM landmark_clouds WHERE id IN ({marks})", ids)
             self._db.execute(f"DELETE FROM specimens WHERE id IN ({marks})", ids)
         return int(dropped)
 
@@ -462,6 +481,49 @@ class ResultsStore:
         """All stored pairs, keyed ``(a, b)`` with ``a < b``, in sorted order."""
         rows = self._db.execute("SELECT a, b, alignment FROM pairs ORDER BY a, b").fetchall()
         return {(a, b): PairAlignment.from_json(text) for a, b, text in rows}
+
+    # -- dense pseudo-landmarks ------------------------------------------
+    def _has_landmark_tables(self) -> bool:
+        # A version-2 store opened read-only has none.
+        return bool(self._db.execute(
+            "SELECT count(*) FROM sqlite_master WHERE type = 'table' AND name = 'landmark_clouds'").fetchone()[0])
+
+    def landmark_clouds(self, points: int) -> dict[str, np.ndarray]:
+        """Each specimen's ``points``-point landmark cloud (in the frame of its search cloud), by id."""
+        if not self._has_landmark_tables():
+            return {}
+        rows = self._db.execute("SELECT id, cloud FROM landmark_clouds WHERE points = ? ORDER BY id",
+                                (int(points),)).fetchall()
+        return {sid: _from_blob(blob, (int(points), 3)) for sid, blob in rows}
+
+    def add_landmark_clouds(self, clouds: dict[str, np.ndarray]) -> None:
+        """Store landmark clouds (replacing a specimen's cloud of another size), in one transaction."""
+        with self._transaction():
+            for sid, cloud in sorted(clouds.items()):
+                cloud = np.asarray(cloud, dtype=np.float64)
+                self._db.execute("INSERT OR REPLACE INTO landmark_clouds (id, points, cloud) VALUES (?, ?, ?)",
+                                 (sid, int(cloud.shape[0]), _to_blob(cloud)))
+
+    def landmark_pairs(self, points: int) -> dict[tuple[str, str], PairAlignment]:
+        """The stored dense correspondences at ``points`` points, keyed ``(a, b)``, sorted."""
+        if not self._has_landmark_tables():
+            return {}
+        rows = self._db.execute("SELECT a, b, alignment FROM landmark_pairs WHERE points = ? ORDER BY a, b",
+                                (int(points),)).fetchall()
+        return {(a, b): PairAlignment.from_json(text) for a, b, text in rows}
+
+    def add_landmark_pair(self, a: str, b: str, alignment: PairAlignment) -> None:
+        """Commit the dense correspondence of ``a`` onto ``b`` (``a < b``), replacing one of another size."""
+        if not a < b:
+            raise ValueError(f"pair ({a!r}, {b!r}) must be ordered a < b")
+        with self._transaction():
+            self._db.execute("INSERT OR REPLACE INTO landmark_pairs (a, b, points, alignment) VALUES (?, ?, ?, ?)",
+                             (a, b, len(alignment.permutation), alignment.to_json()))
+
+    def clear_landmark_pairs(self) -> None:
+        """Forget every dense correspondence (their method changed)."""
+        with self._transaction():
+            self._db.execute("DELETE FROM landmark_pairs")
 
     # -- helpers ---------------------------------------------------------
     def _transaction(self):
