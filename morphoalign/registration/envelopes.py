@@ -21,7 +21,8 @@ Construction
 ------------
 :func:`monomial_facets` enumerates every ``(d + 1)``-subset of vertices,
 interpolates, keeps the functions below ``f`` at all vertices and removes
-duplicates: these are the facets of the envelope.  For ``d = 2`` they are
+duplicates: these are the facets of the envelope (solved in the box's unit
+coordinates, so that thin boxes are as well conditioned as wide ones).  For ``d = 2`` they are
 the two McCormick inequalities
 
 .. math:: xy \ge \underline{x} y + x \underline{y} - \underline{x}\,\underline{y},
@@ -53,13 +54,16 @@ and hence, by the argument above, on the whole box.
 
 Complexity
 ----------
-``C(2^d, d + 1)`` small solves per monomial (70 for trilinear, 4 for
-bilinear), each ``O(d^3)``: a few microseconds per trilinear monomial.
+``C(2^d, d + 1)`` candidate facets per monomial (at most 70 for trilinear,
+4 for bilinear), each a precomputed ``(d + 1)``-square inverse applied to
+vertex values and checked at ``2^d`` vertices: about a microsecond per
+trilinear monomial.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import combinations
 
 import numpy as np
 from numba import njit
@@ -96,50 +100,50 @@ class Minorants:
         return np.sum(self.coefficients * np.asarray(x, dtype=np.float64), axis=-1) + self.constants
 
 
-@njit(cache=True, nogil=True)
-def _solve(A, b):
-    """Solve the small square system ``A c = b`` (partial pivoting); ``None``-like flag on singularity.
+def _interpolation_tables(dimension: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every affinely independent ``(d + 1)``-subset of the unit cube's vertices, with its inverse.
 
-    Returns ``(ok, c)``; ``A`` and ``b`` are overwritten.
+    Vertex ``m`` of ``{0, 1}^d`` has coordinates ``u_q = (m >> q) & 1``.  For a
+    subset ``S`` (rows of ``subsets``) the affine function through the values
+    ``f(v), v in S`` has coefficients ``inverses[s] @ f[S]`` (``u``
+    coefficients, then the constant).  Precomputed once: the interpolation
+    systems of every box are these, in unit coordinates.
     """
-    m = A.shape[0]
-    scale = 0.0
-    for r in range(m):
-        for c in range(m):
-            scale = max(scale, abs(A[r, c]))
-    for col in range(m):
-        piv = col
-        for r in range(col + 1, m):
-            if abs(A[r, col]) > abs(A[piv, col]):
-                piv = r
-        if abs(A[piv, col]) <= 1e-12 * scale:
-            return False, b
-        if piv != col:
-            for c in range(m):
-                A[col, c], A[piv, c] = A[piv, c], A[col, c]
-            b[col], b[piv] = b[piv], b[col]
-        for r in range(col + 1, m):
-            f = A[r, col] / A[col, col]
-            for c in range(col, m):
-                A[r, c] -= f * A[col, c]
-            b[r] -= f * b[col]
-    x = np.zeros(m)
-    for r in range(m - 1, -1, -1):
-        s = b[r]
-        for c in range(r + 1, m):
-            s -= A[r, c] * x[c]
-        x[r] = s / A[r, r]
-    return True, x
+    vertices = np.array([[(m >> q) & 1 for q in range(dimension)] for m in range(1 << dimension)], dtype=float)
+    subsets, inverses = [], []
+    for subset in combinations(range(1 << dimension), dimension + 1):
+        A = np.c_[vertices[list(subset)], np.ones(dimension + 1)]
+        if abs(np.linalg.det(A)) > 0.5:  # 0/1 matrices: determinants are integers
+            subsets.append(subset)
+            inverses.append(np.linalg.inv(A))
+    return np.array(subsets, dtype=np.int64), np.array(inverses)
+
+
+_SUBSETS_1, _INVERSES_1 = _interpolation_tables(1)
+_SUBSETS_2, _INVERSES_2 = _interpolation_tables(2)
+_SUBSETS_3, _INVERSES_3 = _interpolation_tables(3)
+
+
+@njit(cache=True, nogil=True)
+def _tables(na):
+    if na == 1:
+        return _SUBSETS_1, _INVERSES_1
+    if na == 2:
+        return _SUBSETS_2, _INVERSES_2
+    return _SUBSETS_3, _INVERSES_3
 
 
 @njit(cache=True, nogil=True)
 def _facets(lo, hi, scale):
     """Facets of the lower hull of ``scale * prod x`` over the box, in the box's varying variables.
 
-    Returns ``(active, facets, count, vertices, values)``: ``active`` lists the
-    variables whose range is not a single value (``d'`` of them), ``facets``
-    (``count`` rows) holds ``(coefficients of the active variables, constant)``
-    and ``vertices`` (``2^d'`` rows, full coordinates) with ``values = f(v)``.
+    Computed in unit coordinates ``u_a = (x_a - lo_a) / (hi_a - lo_a)`` (vertices
+    in ``{0, 1}^d'``, so the interpolation systems are well conditioned
+    whatever the widths).  Returns ``(active, facets, count, vertices,
+    values)``: ``active`` lists the variables whose range is not a single
+    value (``d'`` of them), ``facets`` (``count`` rows) holds ``(coefficients
+    of the active variables, constant)`` *in x*, and ``vertices`` (``2^d'``
+    rows, full coordinates) with ``values = f(v)``.
     """
     d = lo.shape[0]
     active = np.empty(d, dtype=np.int64)
@@ -164,58 +168,52 @@ def _facets(lo, hi, scale):
             val *= vertices[m, a]
         values[m] = val
         vmax = max(vmax, abs(val))
-    tol = 1e-10 * max(vmax, 1e-300)
+    tol = 1e-12 * max(vmax, 1e-300)
     # At most C(nv, na + 1) candidate facets (70 for na = 3).
-    max_facets = 1
-    for q in range(na + 1):
-        max_facets = max_facets * (nv - q) // (q + 1)
-    facets = np.empty((max_facets, na + 1))
+    facets = np.empty((70, na + 1))
     count = 0
     if na == 0:
         facets[0, 0] = values[0]
         return active, facets, 1, vertices, values
-    idx = np.arange(na + 1)
-    while True:
-        A = np.empty((na + 1, na + 1))
-        b = np.empty(na + 1)
+    subsets, inverses = _tables(na)
+    c = np.empty(na + 1)
+    for s in range(subsets.shape[0]):
         for r in range(na + 1):
+            acc = 0.0
+            for q in range(na + 1):
+                acc += inverses[s, r, q] * values[subsets[s, q]]
+            c[r] = acc
+        below = True
+        for m in range(nv):
+            g = c[na]
             for q in range(na):
-                A[r, q] = vertices[idx[r], active[q]]
-            A[r, na] = 1.0
-            b[r] = values[idx[r]]
-        ok, c = _solve(A, b)
-        if ok:
-            below = True
-            for m in range(nv):
-                g = c[na]
-                for q in range(na):
-                    g += c[q] * vertices[m, active[q]]
-                if g > values[m] + tol:
-                    below = False
+                if (m >> q) & 1:
+                    g += c[q]
+            if g > values[m] + tol:
+                below = False
+                break
+        if not below:
+            continue
+        new = True
+        for f in range(count):
+            same = True
+            for q in range(na + 1):
+                if abs(facets[f, q] - c[q]) > 1e-9 * (vmax + abs(c[q])):
+                    same = False
                     break
-            if below:
-                new = True
-                for f in range(count):
-                    same = True
-                    for q in range(na + 1):
-                        if abs(facets[f, q] - c[q]) > 1e-9 * (1.0 + abs(c[q])):
-                            same = False
-                            break
-                    if same:
-                        new = False
-                        break
-                if new:
-                    facets[count] = c
-                    count += 1
-        # next combination of na + 1 indices out of nv
-        pos = na
-        while pos >= 0 and idx[pos] == nv - (na + 1) + pos:
-            pos -= 1
-        if pos < 0:
-            break
-        idx[pos] += 1
-        for q in range(pos + 1, na + 1):
-            idx[q] = idx[q - 1] + 1
+            if same:
+                new = False
+                break
+        if new:
+            facets[count] = c
+            count += 1
+    # back to x: g = sum_q c_q (x_q - lo_q) / w_q + c_0
+    for f in range(count):
+        for q in range(na):
+            a = active[q]
+            coef = facets[f, q] / (hi[a] - lo[a])
+            facets[f, na] -= coef * lo[a]
+            facets[f, q] = coef
     return active, facets, count, vertices, values
 
 
@@ -242,8 +240,8 @@ def minorant_nb(lo, hi, scale, coefficients):
         coefficients[a] = 0.0
     constant = 0.0
     if count == 0:
-        # Not reached for boxes of positive width (the lifted vertices always
-        # have a lower hull); the smallest vertex value is a valid constant minorant.
+        # Not reached (the lifted vertices always have a lower hull); the
+        # smallest vertex value is a valid constant minorant.
         return values.min() - 8.0 * _U * np.abs(values).max()
     for f in range(count):
         for q in range(na):
