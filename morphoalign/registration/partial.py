@@ -101,14 +101,27 @@ between the means of its ``k`` smallest and ``k`` largest values, so
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import time
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
+from morphoalign.partial_assignment import STOP_OPTIMAL, partial_assignment_nb, partial_dual_bound_nb
 from morphoalign.registration.bounds import singular_values
+from morphoalign.registration.local import principal_axis_starts
+from morphoalign.registration.qbnb import rotations_from_exponential
+from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.search import Boxes, Evaluation
+
+#: Unit roundoff of float64.
+_U = 2.0**-53
 
 __all__ = [
+    "METHODS",
+    "align_partial",
+    "partial_search",
+    "PartialProblem",
     "MatchedFit",
     "PartialBound",
     "fit_matched",
@@ -145,8 +158,8 @@ def matched_fit_nb(X, Y, row_to_col, determinant):
 
     Closed form: ``t = ybar - R xbar`` and ``R = U diag(1, 1, d) V^T`` from
     the SVD ``K = sum_M y~_j x~_i^T = U diag(k) V^T``, ``d = determinant *
-    sign(det(U V^T))``; the energy is ``sum ||x~||^2 + sum ||y~||^2 - 2 (k_1 +
-    k_2 + d k_3)``.  ``O(n_x)``.
+    sign(det(U V^T))`` (the minimum is ``sum ||x~||^2 + sum ||y~||^2 - 2 (k_1 +
+    k_2 + d k_3)``; the returned energy is summed directly).  ``O(n_x)``.
     """
     nx = X.shape[0]
     xbar = np.zeros(3)
@@ -167,16 +180,10 @@ def matched_fit_nb(X, Y, row_to_col, determinant):
     xbar /= k
     ybar /= k
     K = np.zeros((3, 3))
-    sx = 0.0
-    sy = 0.0
     for i in range(nx):
         j = row_to_col[i]
         if j >= 0:
             for a in range(3):
-                xa = X[i, a] - xbar[a]
-                ya = Y[j, a] - ybar[a]
-                sx += xa * xa
-                sy += ya * ya
                 for b in range(3):
                     K[a, b] += (Y[j, a] - ybar[a]) * (X[i, b] - xbar[b])
     U, s, Vt = np.linalg.svd(K)
@@ -187,9 +194,15 @@ def matched_fit_nb(X, Y, row_to_col, determinant):
     D[2, 2] = d
     R = U @ D @ Vt
     t = ybar - R @ xbar
-    energy = sx + sy - 2.0 * (s[0] + s[1] + d * s[2])
-    if energy < 0.0:
-        energy = 0.0
+    # The energy summed directly: sx + sy - 2 (k_1 + k_2 + d k_3) loses all
+    # precision near an exact match.
+    energy = 0.0
+    for i in range(nx):
+        j = row_to_col[i]
+        if j >= 0:
+            for a in range(3):
+                e = R[a, 0] * X[i, 0] + R[a, 1] * X[i, 1] + R[a, 2] * X[i, 2] + t[a] - Y[j, a]
+                energy += e * e
     return R, t, energy
 
 
@@ -288,11 +301,33 @@ class PartialBound:
         ``m``, bound on the norm of the mean of ``k`` points of ``X``.
     matches : int
         ``k``.
+    planar_x, planar_y : float
+        ``s_1^2 + s_2^2`` of ``X`` and of ``Y`` (see :meth:`with_incumbent`).
     """
 
     constant: float
     mean_bound: float
     matches: int
+    planar_x: float = np.inf
+    planar_y: float = np.inf
+
+    def with_incumbent(self, upper: float) -> "PartialBound":
+        """The bound with ``B`` tightened by an upper bound ``upper >= F*`` (module docstring).
+
+        At the minimiser ``y~_j = R* x~_i - e_ij`` with ``sum ||e||^2 = F*``, so
+        ``B_w = sum <Pi_w x~_i, x~_i> - sum <Pi_w x~_i, R*^T e_ij> <= L + sqrt(L F*)``
+        with ``L = s_1(X)^2 + s_2(X)^2 >= max_w sum ||Pi_w x~_i||^2`` (Ky Fan and
+        interlacing again); the same holds with the roles of ``X`` and ``Y``
+        exchanged.  Only the scatter of one cloud enters, so outliers of the
+        other do not inflate it.
+        """
+        if not np.isfinite(upper):
+            return self
+        root = np.sqrt(max(float(upper), 0.0))
+        tighter = min(self.constant, self.planar_x + np.sqrt(self.planar_x) * root,
+                      self.planar_y + np.sqrt(self.planar_y) * root)
+        return PartialBound(constant=tighter, mean_bound=self.mean_bound, matches=self.matches,
+                            planar_x=self.planar_x, planar_y=self.planar_y)
 
     def joint(self, rotation_reach, translation_reach):
         """``Delta(rho, delta) = 4 sin^2(theta/2) B + k (2 sin(theta/2) m + delta)^2``, ``theta = min(rho, pi)``.
@@ -322,65 +357,559 @@ def make_partial_bound(X, Y, k: int) -> PartialBound:
     sx = singular_values(np.asarray(X, dtype=np.float64))
     sy = singular_values(np.asarray(Y, dtype=np.float64))
     return PartialBound(constant=float(sx[0] * sy[0] + sx[1] * sy[1]),
-                        mean_bound=subset_mean_bound(X, k), matches=int(k))
+                        mean_bound=subset_mean_bound(X, k), matches=int(k),
+                        planar_x=float(sx[0] ** 2 + sx[1] ** 2), planar_y=float(sy[0] ** 2 + sy[1] ** 2))
+
+
+# ---------------------------------------------------------------------------
+# evaluation of boxes: one k-cardinality assignment at each centre
+# ---------------------------------------------------------------------------
+
+#: Status of a box after :func:`evaluate_boxes`.
+SCREENED = 0  #: discarded by the dual bound of the parent's prices, no solve
+DISCARDED = 1  #: discarded by an early-stopped solve
+SOLVED = 2  #: solved exactly (kept, or discarded after the solve)
+
+
+@njit(cache=True, nogil=True)
+def _cost_matrix_nb(X, Y, R, t, C):
+    """``C_ij = ||R x_i + t - y_j||^2`` into ``C``; returns ``max C``."""
+    nx, ny = X.shape[0], Y.shape[0]
+    # Struct-of-arrays copy of Y: the inner loop is unit-stride and vectorises.
+    y0 = np.empty(ny)
+    y1 = np.empty(ny)
+    y2 = np.empty(ny)
+    for j in range(ny):
+        y0[j] = Y[j, 0]
+        y1[j] = Y[j, 1]
+        y2[j] = Y[j, 2]
+    cmax = 0.0
+    for i in range(nx):
+        m0 = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2] + t[0]
+        m1 = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2] + t[1]
+        m2 = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2] + t[2]
+        row = C[i]
+        for j in range(ny):
+            d0 = m0 - y0[j]
+            d1 = m1 - y1[j]
+            d2 = m2 - y2[j]
+            row[j] = d0 * d0 + d1 * d1 + d2 * d2
+        for j in range(ny):
+            cmax = max(cmax, row[j])
+    return cmax
+
+
+@njit(cache=True, nogil=True)
+def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices,
+                      screen, status, lower, value, row_to_col, prices, fit_rotation,
+                      fit_translation):
+    """Bound ``F`` at ``m`` box centres (outputs written in place, see :func:`evaluate_boxes`)."""
+    nx, ny = X.shape[0], Y.shape[0]
+    C = np.empty((nx, ny))
+    for b in range(rotations.shape[0]):
+        R = rotations[b]
+        cmax = _cost_matrix_nb(X, Y, R, translations[b], C)
+        # float64 rounding of the costs (relative ~4u each) over k terms.
+        rounding = 16.0 * (k + 4) * _U * k * cmax
+        margin = deltas[b] + rounding
+        # Discard iff F(c) - margin > incumbent.
+        threshold = incumbent + margin
+        p = parent_of[b]
+        if screen and p >= 0:
+            bound = partial_dual_bound_nb(C, k, parent_prices[p])
+            if bound > threshold:
+                status[b] = SCREENED
+                lower[b] = max(bound - margin, 0.0)
+                value[b] = np.inf
+                continue
+        rec = partial_assignment_nb(C, k, threshold)
+        lower[b] = max(rec.lower - margin, 0.0)
+        for j in range(ny):
+            prices[b, j] = rec.prices[j]
+        if rec.stop != STOP_OPTIMAL:
+            status[b] = DISCARDED
+            value[b] = np.inf
+            continue
+        status[b] = SOLVED
+        for i in range(nx):
+            row_to_col[b, i] = rec.row_to_col[i]
+        if lower[b] > incumbent:
+            # discarded after all: no fit needed, its matching is far from the best
+            continue
+        # The matching's own best motion (same component) is a feasible point
+        # at least as good as the centre.
+        Rf, tf, energy = matched_fit_nb(X, Y, rec.row_to_col, 1 if np.linalg.det(R) > 0 else -1)
+        value[b] = energy
+        for a in range(3):
+            fit_translation[b, a] = tf[a]
+            for c in range(3):
+                fit_rotation[b, a, c] = Rf[a, c]
 
 
 @dataclass
-class PartialAlignment:
-    """Rigid alignment of two clouds with ``matches`` one-to-one correspondences.
-
-    Maps onto :class:`morphoalign.registration.result.PairAlignment`.
+class BoxEvaluations:
+    """What :func:`evaluate_boxes` learnt about ``m`` boxes.
 
     Attributes
     ----------
-    rotation : ndarray, shape (3, 3)
-        Orthogonal; a reflection when ``reflection`` is true.
-    translation : ndarray, shape (3,)
-        ``R x + t`` takes the first cloud onto the second (caller's coordinates).
-    permutation : ndarray of int64, shape (n_x,)
-        Partner of ``x_i`` in the second cloud, ``-1`` for unmatched points.
-    energy : float
-        ``E`` at the returned motion and matching (upper bound on the minimum).
-    lower_bound : float
-        Lower bound on the minimum (certified for ``"qbnb"``; for
-        ``"rpm-htb"`` a true lower bound over its search box).
-    gap : float
-        ``energy - lower_bound``.
-    certified : bool
-        The gap met the requested tolerance.
+    status : ndarray of int8, shape (m,)
+        :data:`SCREENED`, :data:`DISCARDED` or :data:`SOLVED`.
+    lower : ndarray, shape (m,)
+        ``max(L(c) - margin, 0)`` with ``L(c)`` a certified lower bound on
+        ``F`` at the centre and ``margin = delta + rounding``.
+    value : ndarray, shape (m,)
+        Energy of the solved matching with its own best motion (``inf`` unless solved).
+    row_to_col : ndarray of int64, shape (m, n_x)
+    prices : ndarray, shape (m, n_y)
+        The solve's column prices (warm screening for the children).
+    rotation : ndarray, shape (m, 3, 3)
+        Best orthogonal map for the matching, with the determinant of the box's ``R_b``.
+    translation : ndarray, shape (m, 3)
+    """
+
+    status: np.ndarray
+    lower: np.ndarray
+    value: np.ndarray
+    row_to_col: np.ndarray
+    prices: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+
+
+def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices, *,
+                   screen: bool = True) -> BoxEvaluations:
+    """Certified lower bounds of ``F(R, t) = min_M E(R, t, M)`` minus each box's ``delta``, and feasible values.
+
+    For box ``b`` with centre motion ``(R_b, t_b)`` the cost matrix is
+    ``C_ij = ||R_b x_i + t_b - y_j||^2``.  The box is discarded (its bound
+    exceeds ``incumbent``) without a solve when the dual bound ``L`` of its
+    parent's prices (:func:`morphoalign.partial_assignment.partial_dual_bound`)
+    already shows ``F - delta > incumbent``; otherwise the ``k``-cardinality assignment runs, stopped early once it
+    certifies the discard.  A solved box reports the energy of its matching
+    with the matching's own best motion (:func:`fit_matched`), a feasible
+    value ``<= F(R_b, t_b)``.
+
+    Parameters
+    ----------
+    X, Y : ndarray, shape (n_x, 3), (n_y, 3)
+    k : int
+    rotations : ndarray, shape (m, 3, 3)
+    translations : ndarray, shape (m, 3)
+    deltas : ndarray, shape (m,)
+        Quasi-lower-bound margins of the boxes (energy units).
+    incumbent : float
+    parent_of : ndarray of int64, shape (m,)
+        Row of ``parent_prices`` for screening, ``-1`` for none.
+    parent_prices : ndarray, shape (p, n_y)
+    screen : bool
+
+    Returns
+    -------
+    BoxEvaluations
+        ``O(n_x n_y)`` per box plus its assignment, if any.
+    """
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
+    m, nx, ny = len(rotations), len(X), len(Y)
+    out = BoxEvaluations(status=np.zeros(m, np.int8), lower=np.zeros(m), value=np.full(m, np.inf),
+                         row_to_col=np.full((m, nx), -1, np.int64), prices=np.zeros((m, ny)),
+                         rotation=np.zeros((m, 3, 3)), translation=np.zeros((m, 3)))
+    evaluate_boxes_nb(X, Y, int(k), np.ascontiguousarray(rotations, dtype=np.float64),
+                      np.ascontiguousarray(translations, dtype=np.float64),
+                      np.ascontiguousarray(deltas, dtype=np.float64), float(incumbent),
+                      np.ascontiguousarray(parent_of, dtype=np.int64),
+                      np.ascontiguousarray(parent_prices, dtype=np.float64), bool(screen),
+                      out.status, out.lower, out.value, out.row_to_col, out.prices, out.rotation, out.translation)
+    return out
+
+
+# ---------------------------------------------------------------------------
+# the search: boxes of (r, t) on the shared engine
+# ---------------------------------------------------------------------------
+
+
+class PartialProblem:
+    """The partial problem as a :mod:`~morphoalign.registration.search` problem over ``(r, t)``.
+
+    Boxes are 6-dimensional: exponential coordinates ``r`` (the first three)
+    and a translation ``t`` (the last three); the component label ``k``
+    selects ``M_k`` (``I``, or ``-I`` for reflections) and the searched
+    motion is ``x -> exp([r]) M_k x + t``.  A box's bound is ``F(centre) -
+    Delta(rho, delta)`` (:meth:`PartialBound.joint`, ``rho`` and ``delta``
+    the Euclidean norms of its rotation and translation half-widths).  State
+    per box: its matching and prices (screening of its children) and the
+    matching's own best motion (the incumbent's solution).
+
+    Parameters
+    ----------
+    X, Y : ndarray
+        Centred clouds.
+    k : int
     reflection : bool
-    matches : int
+    screen : bool
+        Screen children with their parent's prices before solving.
+    translation_scale : float, optional
+        Length per unit of the translation search coordinates (default:
+        balanced against the rotation, see the constructor's comment).
+    polish_iterations : int
+        Refine each round's best solution by alternation (0: off).
+    """
+
+    groups = 1
+    dimension = 6
+
+    def __init__(self, X, Y, k: int, *, reflection: bool = True, screen: bool = True, translation_scale=None,
+                 polish_iterations: int = 0):
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.Y = np.ascontiguousarray(Y, dtype=np.float64)
+        self.k = int(k)
+        self.bound = make_partial_bound(self.X, self.Y, self.k)
+        self.components = np.array([np.eye(3), -np.eye(3)]) if reflection else np.eye(3)[None]
+        self.screen = screen
+        self.polish_iterations = int(polish_iterations)
+        self.t_lower, self.t_upper = translation_box(self.X, self.Y, self.k)
+        # Search coordinates u = t / scale: with scale^2 = (B + k m^2) / k a
+        # unit of u costs the bound about as much as a radian of rotation,
+        # so that splitting the longest edge refines what dominates Delta
+        # (measured on damaged molars: within 15% of the best factor tried
+        # between 0.5 and 1.5; B tightened by the incumbent did worse).
+        if translation_scale is None:
+            b = self.bound
+            translation_scale = np.sqrt((b.constant + b.matches * b.mean_bound**2) / max(b.matches, 1))
+        self.scale = float(translation_scale)
+
+    def roots(self) -> Boxes:
+        count = len(self.components)
+        centre = np.r_[np.zeros(3), 0.5 * (self.t_lower + self.t_upper) / self.scale]
+        # A translation range of zero width would be a degenerate box: keep it positive.
+        half = np.r_[np.full(3, np.pi), np.maximum(0.5 * (self.t_upper - self.t_lower) / self.scale, 1e-12)]
+        return Boxes.roots(np.tile(centre, (count, 1)), half, component=np.arange(count))
+
+    def admissible(self, boxes: Boxes) -> np.ndarray:
+        gap = np.maximum(np.abs(boxes.centres[:, :3]) - boxes.half_widths[:, :3], 0.0)
+        return np.sum(gap * gap, axis=1) <= np.pi * np.pi
+
+    def motions(self, boxes: Boxes) -> tuple[np.ndarray, np.ndarray]:
+        """``(exp([r]) M_k, t)`` at each box centre."""
+        return (rotations_from_exponential(boxes.centres[:, :3]) @ self.components[boxes.component],
+                boxes.centres[:, 3:] * self.scale)
+
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
+        rotations, translations = self.motions(boxes)
+        rho = np.linalg.norm(boxes.half_widths[:, :3], axis=1)
+        reach = self.scale * np.linalg.norm(boxes.half_widths[:, 3:], axis=1)
+        deltas = self.bound.with_incumbent(float(incumbent[0])).joint(rho, reach)
+        parent_prices = parent_state.get("prices", np.zeros((0, len(self.Y))))
+        result = evaluate_boxes(self.X, self.Y, self.k, rotations, translations, deltas, float(incumbent[0]),
+                                boxes.parent if len(parent_prices) else np.full(len(boxes), -1),
+                                parent_prices, screen=self.screen)
+        return Evaluation(lower=result.lower, value=result.value,
+                          evaluations=int(np.count_nonzero(result.status != SCREENED)),
+                          screened=int(np.count_nonzero(result.status == SCREENED)), split=result.status == SOLVED,
+                          state={"row_to_col": result.row_to_col, "prices": result.prices,
+                                 "rotation": result.rotation, "translation": result.translation})
+
+    def polish(self, values, state, groups):
+        """Alternate matching and fit from the round's best solution (:func:`refine_partial`)."""
+        if self.polish_iterations <= 0:
+            return None
+        R, t = state["rotation"][0], state["translation"][0]
+        local = refine_partial(self.X, self.Y, self.k, R, t, max_iterations=self.polish_iterations)
+        return (np.array([local.energy]),
+                {"row_to_col": local.row_to_col[None], "prices": np.zeros((1, len(self.Y))),
+                 "rotation": local.rotation[None], "translation": local.translation[None]},
+                local.evaluations)
+
+
+# ---------------------------------------------------------------------------
+# local refinement (seeds and polish) and the search driver
+# ---------------------------------------------------------------------------
+
+
+@dataclass
+class LocalPartial:
+    """A local optimum of the partial energy: alternating matching and fit.
+
+    Attributes
+    ----------
+    rotation, translation : ndarray
+    row_to_col : ndarray of int64, shape (n_x,)
+    energy : float
     evaluations : int
-        Assignment problems solved.
-    evaluations_per_depth : list of int
-    seconds : float
-    method : str
-        ``"qbnb"`` or ``"rpm-htb"``.
-    stop_reason : str
-    history : list of (int, float, float)
-        ``(evaluations, upper, lower)`` per round of the search.
+        ``k``-cardinality assignments solved.
     """
 
     rotation: np.ndarray
     translation: np.ndarray
-    permutation: np.ndarray
+    row_to_col: np.ndarray
+    energy: float
+    evaluations: int
+
+
+def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int = 100) -> LocalPartial:
+    """Alternate ``M <- argmin_M E(R, t, M)`` and ``(R, t) <- argmin E(., ., M)`` (determinant kept).
+
+    Both steps never increase ``E``; the loop stops when a matching repeats
+    or after ``max_iterations`` assignments.  No certificate.
+    """
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
+    R = np.asarray(rotation, dtype=np.float64)
+    t = np.asarray(translation, dtype=np.float64)
+    determinant = 1 if np.linalg.det(R) > 0 else -1
+    C = np.empty((len(X), len(Y)))
+    seen: set[bytes] = set()
+    best = LocalPartial(R, t, np.full(len(X), -1, np.int64), np.inf, 0)
+    evaluations = 0
+    for _ in range(max(int(max_iterations), 1)):
+        _cost_matrix_nb(X, Y, np.ascontiguousarray(R), t, C)
+        record = partial_assignment_nb(C, k, np.inf)
+        evaluations += 1
+        key = record.row_to_col.tobytes()
+        R, t, energy = matched_fit_nb(X, Y, record.row_to_col, determinant)
+        if energy < best.energy:
+            best = LocalPartial(R, t, record.row_to_col, float(energy), 0)
+        if key in seen:
+            break
+        seen.add(key)
+    best.evaluations = evaluations
+    return best
+
+
+def local_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
+    """Best of :func:`refine_partial` from the principal-axis starts (translation 0 for centred clouds)."""
+    best = None
+    evaluations = 0
+    for R in principal_axis_starts(np.asarray(X, dtype=np.float64), np.asarray(Y, dtype=np.float64),
+                                   reflection=reflection):
+        local = refine_partial(X, Y, k, R, np.zeros(3))
+        evaluations += local.evaluations
+        if best is None or local.energy < best.energy:
+            best = local
+    best.evaluations = evaluations
+    return best
+
+
+@dataclass
+class PartialSearch:
+    """Result of :func:`partial_search` and of RPM-HTB's search (units of their input).
+
+    Attributes
+    ----------
+    rotation, translation : ndarray
+        Best motion found, ``x -> R x + t``.
+    row_to_col : ndarray of int64, shape (n_x,)
+    energy : float
+        ``E`` of that solution (upper bound on the minimum).
+    lower_bound : float
+        Certified lower bound on the minimum (``>= 0``, ``<= energy``).
+    certified : bool
+    stop_reason : str
+    evaluations : int
+        Assignments solved (seeding and polish included).
+    screened : int
+        Boxes discarded by a parent's dual bound without a solve.
+    evaluations_per_round : list of int
+    history : list of (int, float, float)
+        ``(evaluations, upper, lower)`` after each round.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    row_to_col: np.ndarray
     energy: float
     lower_bound: float
-    gap: float
     certified: bool
-    reflection: bool
-    matches: int
-    evaluations: int
-    evaluations_per_depth: list[int]
-    seconds: float
-    method: str
     stop_reason: str
-    history: list[tuple[int, float, float]] = field(default_factory=list)
+    evaluations: int
+    screened: int
+    evaluations_per_round: list[int]
+    history: list[tuple[int, float, float]]
 
-    @property
-    def matrix(self) -> np.ndarray:
-        """Homogeneous ``4 x 4`` matrix ``[[R, t], [0, 1]]``."""
-        M = np.eye(4)
-        M[:3, :3] = self.rotation
-        M[:3, 3] = self.translation
-        return M
+
+#: Memory allowed for the live boxes' state (bytes); the default ``max_boxes`` follows from it.
+FRONTIER_MEMORY = 1 << 30
+
+
+def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, reflection: bool = True,
+                   max_evaluations: int | None = None, deadline: float | None = None,
+                   max_boxes: int | None = None, polish_iterations: int = 20) -> PartialSearch:
+    """Certified minimum of the partial energy by qBnB over ``(r, t)`` (module docstring).
+
+    Seeded with :func:`local_partial`; the search is
+    :func:`morphoalign.registration.search.search` over
+    :class:`PartialProblem`, breadth first, splitting the longest edge of
+    each box (in coordinates where rotation and translation weigh alike in
+    the bound), until ``upper - lower <= max(atol, rtol * upper)``.
+
+    Parameters
+    ----------
+    X, Y : ndarray, shape (n_x, 3), (n_y, 3)
+        Centred clouds.
+    k : int
+    rtol, atol : float
+    reflection : bool
+    max_evaluations : int, optional
+    deadline : float, optional
+        A ``time.perf_counter()`` value.
+    max_boxes : int, optional
+        Live boxes at most (default: what fits in :data:`FRONTIER_MEMORY`).
+    polish_iterations : int
+        Alternation steps from each round's best box (0: off).
+
+    Returns
+    -------
+    PartialSearch
+    """
+    from morphoalign.registration.search import search
+
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
+    seed = local_partial(X, Y, k, reflection=reflection)
+    problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations)
+    if max_boxes is None:
+        max_boxes = max(1024, FRONTIER_MEMORY // (8 * (len(X) + len(Y)) + 256))
+    state = {"row_to_col": seed.row_to_col[None], "prices": np.zeros((1, len(Y))),
+             "rotation": seed.rotation[None], "translation": seed.translation[None]}
+    result = search(problem, rtol=rtol, atol=atol, max_evaluations=None if max_evaluations is None else
+                    max(max_evaluations - seed.evaluations, 0), deadline=deadline, max_boxes=max_boxes,
+                    selection="breadth", split="longest", chunk=256, incumbent=seed.energy, incumbent_state=state)
+    best = result.best_state
+    energy = float(result.upper[0])
+    lower = float(min(max(result.lower[0], 0.0), energy))
+    history = [(seed.evaluations + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
+    return PartialSearch(rotation=best["rotation"][0].copy(), translation=best["translation"][0].copy(),
+                         row_to_col=best["row_to_col"][0].copy(), energy=energy, lower_bound=lower,
+                         certified=bool(result.certified[0]), stop_reason=result.stop_reason[0],
+                         evaluations=seed.evaluations + result.evaluations, screened=result.screened,
+                         evaluations_per_round=list(result.evaluations_per_round), history=history)
+
+
+# ---------------------------------------------------------------------------
+# the library entry point
+# ---------------------------------------------------------------------------
+
+#: Methods of :func:`align_partial`.
+METHODS = ("qbnb", "rpm-htb")
+#: Smallest certifiable gap relative to ``||X - xbar||^2 + ||Y - ybar||^2`` (the default ``atol``).
+RESOLUTION = 1e-8
+
+
+def matches_for(overlap: float, size: int) -> int:
+    """``round(overlap * size)`` matches for an overlap fraction ``overlap`` in ``(0, 1]``."""
+    if not 0.0 < overlap <= 1.0:
+        raise ValueError(f"overlap must be in (0, 1], got {overlap}")
+    return max(1, int(round(overlap * size)))
+
+
+def align_partial(P, Q, *, matches: int | None = None, overlap: float | None = None, method: str = "qbnb",
+                  rtol: float = 1e-4, atol: float | None = None, reflection: bool = True,
+                  max_evaluations: int | None = None, time_limit: float | None = None,
+                  max_boxes: int | None = None, max_depth: int | None = None, grid_points: int | None = None,
+                  rotation_box=None, translation_box=None) -> PairAlignment:
+    """Rigid alignment of two clouds with ``matches`` one-to-one correspondences (partial overlap).
+
+    Minimises ``E(R, t, M) = sum_{(i,j) in M} ||R p_i + t - q_j||^2`` over
+    orthogonal ``R``, translations ``t`` and partial matchings ``M`` of
+    ``matches`` pairs (module docstring).
+
+    Parameters
+    ----------
+    P, Q : array_like, shape (n, 3), (m, 3)
+        The clouds (any sizes; units of length).
+    matches : int, optional
+        ``k``, with ``1 <= k <= min(n, m)``.
+    overlap : float, optional
+        Instead of ``matches``: ``k = round(overlap * min(n, m))``, ``0 < overlap <= 1``.
+        Exactly one of the two must be given.
+    method : {"qbnb", "rpm-htb"}
+        ``"qbnb"``: certified quasi branch and bound over ``(r, t)``
+        (:func:`partial_search`), to ``max(atol, rtol * energy)``.
+        ``"rpm-htb"``: Lian & Zuo's branch and bound
+        (:func:`morphoalign.registration.rpm_htb.rpm_htb_search`), stopped at
+        ``max_depth`` (default 10) or the same gap; its ``lower_bound`` is a
+        true lower bound over its initial box.
+    rtol, atol : float
+        ``atol`` in the units of ``E``; default ``1e-8 (||P - pbar||^2 + ||Q - qbar||^2)``.
+    reflection : bool
+        Allow ``det R = -1`` (both methods search both components).
+    max_evaluations : int, optional
+        Budget in assignment solves.
+    time_limit : float, optional
+        Seconds for the whole call.
+    max_boxes : int, optional
+        qBnB: cap on live boxes.
+    max_depth, grid_points, rotation_box, translation_box
+        RPM-HTB options (:func:`~morphoalign.registration.rpm_htb.rpm_htb_search`);
+        ``translation_box`` in unit-sized coordinates.
+
+    Returns
+    -------
+    PairAlignment
+        ``permutation[i]`` is the partner of ``p_i`` in ``Q`` or ``-1``;
+        ``target_size`` is ``m``; ``energy`` is recomputed from the returned
+        ``(R, t, M)``; ``translation`` and ``matrix`` map ``P`` onto ``Q``.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, non-finite coordinates or bad options, naming the parameter.
+    """
+    from morphoalign.registration.pair import normalising_scale
+    from morphoalign.registration.rpm_htb import GRID_POINTS, MAX_DEPTH, rpm_htb_search
+
+    start = time.perf_counter()
+    deadline = None if time_limit is None else start + time_limit
+    P = _cloud(P, "P")
+    Q = _cloud(Q, "Q")
+    if len(P) < 1 or len(Q) < 1:
+        raise ValueError("P and Q must each hold at least one point")
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if (matches is None) == (overlap is None):
+        raise ValueError("give exactly one of matches and overlap")
+    k = matches_for(overlap, min(len(P), len(Q))) if matches is None else int(matches)
+    if matches is not None and (k != matches or not 1 <= k <= min(len(P), len(Q))):
+        raise ValueError(f"matches must be an integer in [1, {min(len(P), len(Q))}], got {matches!r}")
+    if not rtol >= 0:
+        raise ValueError(f"rtol must be non-negative, got {rtol}")
+    if atol is not None and not atol >= 0:
+        raise ValueError(f"atol must be non-negative, got {atol}")
+    if time_limit is not None and not time_limit > 0:
+        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    if max_evaluations is not None and max_evaluations < 1:
+        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
+
+    centroid_p, centroid_q = P.mean(axis=0), Q.mean(axis=0)
+    Pc, Qc = P - centroid_p, Q - centroid_q
+    scale = normalising_scale(Pc, Qc) or 1.0
+    Pn, Qn = Pc / scale, Qc / scale
+    unit = scale * scale
+    floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
+    atol_n = floor if atol is None else atol / unit
+    if method == "qbnb":
+        found = partial_search(Pn, Qn, k, rtol=rtol, atol=atol_n, reflection=reflection,
+                               max_evaluations=max_evaluations, deadline=deadline, max_boxes=max_boxes)
+        bound_name = "partial"
+    else:
+        found = rpm_htb_search(Pn, Qn, k, rotation_box=rotation_box, translation_box=translation_box,
+                               max_depth=MAX_DEPTH if max_depth is None else max_depth, rtol=rtol, atol=atol_n,
+                               reflection=reflection, grid_points=GRID_POINTS if grid_points is None else grid_points,
+                               max_evaluations=max_evaluations, deadline=deadline)
+        bound_name = "envelopes"
+    rotation, t_n, row_to_col = found.rotation, found.translation, found.row_to_col
+    energy_n = partial_energy(Pn, Qn, rotation, t_n, row_to_col)
+    lower_n = max(min(found.lower_bound, energy_n), 0.0)
+    gap_n = energy_n - lower_n
+    tolerance_n = max(atol_n, rtol * energy_n)
+    certified = gap_n <= tolerance_n
+    stop_reason = "certified" if certified else found.stop_reason
+    history = [(int(e), u * unit, lo * unit) for e, u, lo in found.history]
+    return PairAlignment(
+        rotation=rotation, translation=centroid_q - rotation @ centroid_p + scale * t_n,
+        permutation=row_to_col, energy=energy_n * unit, lower_bound=lower_n * unit, gap=gap_n * unit,
+        certified=certified, is_reflection=bool(np.linalg.det(rotation) < 0), evaluations=found.evaluations,
+        evaluations_per_depth=[int(x) for x in found.evaluations_per_round],
+        seconds=time.perf_counter() - start, method=method, bound=bound_name, history=history,
+        stop_reason=stop_reason, tolerance=tolerance_n * unit, reflection_allowed=bool(reflection),
+        target_size=len(Q))

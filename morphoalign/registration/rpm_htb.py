@@ -84,7 +84,8 @@ from numba import njit
 
 from morphoalign.partial_assignment import partial_assignment_nb
 from morphoalign.registration.envelopes import minorant_nb
-from morphoalign.registration.partial import matched_fit_nb
+from morphoalign.registration.partial import PartialSearch, matched_fit_nb
+from morphoalign.registration.search import Boxes, Evaluation
 
 __all__ = [
     "GRID_POINTS",
@@ -94,6 +95,8 @@ __all__ = [
     "correspondence_ranges",
     "htb_bounds",
     "unit_scale",
+    "HtbProblem",
+    "rpm_htb_search",
 ]
 
 #: Grid points per axis of the precomputed rotation grid (the paper's choice).
@@ -435,3 +438,169 @@ def htb_bounds(X, Y, k, ranges: CorrespondenceRanges, grid: RotationRangeGrid, r
     return HtbBound(lower=float(lower), upper=float(energy), row_to_col=row_to_col,
                     rotation=determinant * rotation, translation=translation,
                     relaxed_rotation=R, relaxed_translation=t)
+
+
+# ---------------------------------------------------------------------------
+# the search (Algorithm 1 with the 3D initial box) on the shared engine
+# ---------------------------------------------------------------------------
+
+#: The paper's maximum branching depth.
+MAX_DEPTH = 10
+#: The paper's initial ranges in unit-sized coordinates (Sec. 5.6).
+ROTATION_RANGE = (-np.pi, np.pi)
+TRANSLATION_RANGE = (-3.0, 3.0)
+
+
+@njit(cache=True, nogil=True)
+def _evaluate_boxes_nb(Xs, Y, k, z_lo, z_hi, u_lo, u_hi, v_lo, v_hi, values, origin, step, lower_r, upper_r,
+                       lower_t, upper_t, component, out_lower, out_value, out_matching, out_rotation,
+                       out_translation):
+    R_lo = np.empty(9)
+    R_hi = np.empty(9)
+    for b in range(lower_r.shape[0]):
+        c = component[b]
+        X = Xs[c]
+        grid_ranges_nb(values, origin, step, lower_r[b], upper_r[b], R_lo, R_hi)
+        lower, matching, _, _ = htb_lower_bound_nb(
+            X, Y, k, z_lo[c], z_hi[c], u_lo[c], u_hi[c], v_lo[c], v_hi[c],
+            R_lo.reshape(3, 3).copy(), R_hi.reshape(3, 3).copy(), lower_t[b], upper_t[b])
+        R, t, energy = matched_fit_nb(X, Y, matching, 1)
+        out_lower[b] = lower
+        out_value[b] = energy
+        out_matching[b] = matching
+        sign = 1.0 if c == 0 else -1.0
+        for a in range(3):
+            out_translation[b, a] = t[a]
+            for e in range(3):
+                # the fit is for the component's cloud (-X when reflected): the map of X is sign * R
+                out_rotation[b, a, e] = sign * R[a, e]
+
+
+class HtbProblem:
+    """RPM-HTB (Sec. 5) as a :mod:`~morphoalign.registration.search` problem over boxes of ``(r, t)``.
+
+    Coordinates: ``r`` (radians) then ``t`` (unit-sized lengths), unscaled,
+    so that bisecting the longest edge is the paper's rule.  Component 1
+    (reflections, when allowed) is the same search on ``-X``.  A box's
+    ``lower`` is Eq. 24 minimised (a true lower bound over the box), its
+    ``value`` the energy of Eq. 27 for the lower bound's matching.
+
+    Parameters
+    ----------
+    X, Y : ndarray
+        Centred, unit-sized clouds.
+    k : int
+    rotation_box, translation_box : (ndarray (3,), ndarray (3,))
+        Initial ranges of ``r`` and ``t``.
+    grid_points : int
+        Points per axis of the rotation grid over ``rotation_box``.
+    reflection : bool
+    """
+
+    dimension = 6
+    groups = 1
+
+    def __init__(self, X, Y, k: int, rotation_box, translation_box, *, grid_points: int = GRID_POINTS,
+                 reflection: bool = False):
+        self.Y = np.ascontiguousarray(Y, dtype=np.float64)
+        X = np.ascontiguousarray(X, dtype=np.float64)
+        self.k = int(k)
+        signs = (1.0, -1.0) if reflection else (1.0,)
+        self.Xs = np.ascontiguousarray(np.stack([s * X for s in signs]))
+        ranges = [correspondence_ranges(x, self.Y, self.k) for x in self.Xs]
+        self.z_lo = np.stack([r.z_lower for r in ranges])
+        self.z_hi = np.stack([r.z_upper for r in ranges])
+        self.u_lo = np.stack([r.u_lower for r in ranges])
+        self.u_hi = np.stack([r.u_upper for r in ranges])
+        self.v_lo = np.stack([r.v_lower for r in ranges])
+        self.v_hi = np.stack([r.v_upper for r in ranges])
+        self.r_box = tuple(np.asarray(b, dtype=np.float64) for b in rotation_box)
+        self.t_box = tuple(np.asarray(b, dtype=np.float64) for b in translation_box)
+        self.grid = RotationRangeGrid(self.r_box[0], self.r_box[1], points=grid_points)
+
+    def roots(self) -> Boxes:
+        lo = np.r_[self.r_box[0], self.t_box[0]]
+        hi = np.r_[self.r_box[1], self.t_box[1]]
+        count = len(self.Xs)
+        return Boxes.roots(np.tile(0.5 * (lo + hi), (count, 1)), 0.5 * (hi - lo), component=np.arange(count))
+
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
+        m, n = len(boxes), len(self.Xs[0])
+        lo = np.ascontiguousarray(boxes.centres - boxes.half_widths)
+        hi = np.ascontiguousarray(boxes.centres + boxes.half_widths)
+        lower = np.empty(m)
+        value = np.empty(m)
+        matching = np.empty((m, n), dtype=np.int64)
+        rotation = np.empty((m, 3, 3))
+        translation = np.empty((m, 3))
+        _evaluate_boxes_nb(self.Xs, self.Y, self.k, self.z_lo, self.z_hi, self.u_lo, self.u_hi, self.v_lo, self.v_hi,
+                           self.grid.values, self.grid.origin, self.grid.step,
+                           np.ascontiguousarray(lo[:, :3]), np.ascontiguousarray(hi[:, :3]),
+                           np.ascontiguousarray(lo[:, 3:]), np.ascontiguousarray(hi[:, 3:]),
+                           np.ascontiguousarray(boxes.component), lower, value, matching, rotation, translation)
+        return Evaluation(lower=lower, value=value, evaluations=m,
+                          state={"row_to_col": matching, "rotation": rotation, "translation": translation})
+
+
+def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max_depth: int = MAX_DEPTH,
+                   rtol: float = 1e-4, atol: float = 0.0, reflection: bool = False,
+                   grid_points: int = GRID_POINTS, max_evaluations: int | None = None,
+                   deadline: float | None = None) -> PartialSearch:
+    """RPM-HTB's branch and bound (Algorithm 1, Sec. 5.6) for centred clouds ``X``, ``Y``.
+
+    The clouds are scaled to unit size (:func:`unit_scale`); best-first: the
+    box of lowest lower bound is bisected along its longest edge, both halves
+    bounded, until the gap meets ``max(atol, rtol * upper)`` or no box above
+    ``max_depth`` splits is left to split.
+
+    Parameters
+    ----------
+    X, Y : ndarray, shape (n_x, 3), (n_y, 3)
+        Centred clouds (any units).
+    k : int
+    rotation_box : (array_like (3,), array_like (3,)), optional
+        Initial range of ``r`` (default ``[-pi, pi]^3``).
+    translation_box : (array_like (3,), array_like (3,)), optional
+        Initial range of ``t`` *in unit-sized coordinates* (default ``[-3, 3]^3``).
+    max_depth : int
+    rtol, atol : float
+        ``atol`` in the units of ``E`` (of the input clouds).
+    reflection : bool
+        Also search ``det R = -1`` (the paper: rotations only).
+    grid_points : int
+    max_evaluations : int, optional
+    deadline : float, optional
+        A ``time.perf_counter()`` value.
+
+    Returns
+    -------
+    PartialSearch
+        Motions and energies in the input's units; ``lower_bound`` is the
+        smallest lower bound over the boxes left (a true lower bound of the
+        minimum over the initial ranges); ``certified`` is rare (the paper
+        stops by depth); ``evaluations`` counts bounded boxes (one
+        assignment each) and ``history`` has one entry per iteration (split).
+    """
+    from morphoalign.registration.search import search
+
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    scale = unit_scale(X, Y)
+    rotation_box = (np.full(3, ROTATION_RANGE[0]), np.full(3, ROTATION_RANGE[1])) if rotation_box is None \
+        else rotation_box
+    translation_box = (np.full(3, TRANSLATION_RANGE[0]), np.full(3, TRANSLATION_RANGE[1])) if translation_box is None \
+        else translation_box
+    problem = HtbProblem(X / scale, Y / scale, k, rotation_box, translation_box, grid_points=grid_points,
+                         reflection=reflection)
+    unit = scale * scale
+    result = search(problem, rtol=rtol, atol=atol / unit, max_depth=max_depth, selection="best", split="longest",
+                    batch=1, chunk=2, max_evaluations=max_evaluations, deadline=deadline)
+    best = result.best_state
+    energy = float(result.upper[0])
+    lower = float(min(result.lower[0], energy))
+    return PartialSearch(rotation=best["rotation"][0].copy(), translation=scale * best["translation"][0],
+                         row_to_col=best["row_to_col"][0].copy(), energy=energy * unit, lower_bound=lower * unit,
+                         certified=bool(result.certified[0]), stop_reason=result.stop_reason[0],
+                         evaluations=result.evaluations, screened=0,
+                         evaluations_per_round=list(result.evaluations_per_round),
+                         history=[(e, float(u[0]) * unit, float(lo[0]) * unit) for e, u, lo in result.history])

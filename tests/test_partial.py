@@ -1,0 +1,130 @@
+"""align_partial (qBnB and RPM-HTB) against brute force, and on damaged molars with known truth."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from partial_oracles import brute_force_partial
+from scipy.spatial.transform import Rotation
+
+from morphoalign.damage import damaged_copy, protocol_pair
+from morphoalign.registration.pair import align_pair
+from morphoalign.registration.partial import align_partial, partial_energy
+
+
+def expm(r):
+    return Rotation.from_rotvec(r).as_matrix()
+
+
+def tiny_problem(seed, nx, ny, k, mirror=False):
+    """k shared points under a random rigid (or mirrored) motion, noise, unrelated extra points."""
+    rng = np.random.default_rng(seed)
+    X = rng.normal(size=(nx, 3)) * [1.4, 1.0, 0.6]
+    Y = rng.normal(size=(ny, 3))
+    M = expm(rng.normal(size=3)) @ (np.diag([1.0, 1.0, -1.0]) if mirror else np.eye(3))
+    Y[:k] = X[:k] @ M.T + 0.1 * rng.normal(size=(k, 3)) + rng.normal(size=3)
+    return X, Y[rng.permutation(ny)]
+
+
+def check_against_brute_force(X, Y, k, reflection, rtol=1e-3):
+    opt = brute_force_partial(X, Y, k, reflection=reflection)
+    q = align_partial(X, Y, matches=k, reflection=reflection, rtol=rtol, time_limit=60)
+    assert q.certified and q.stop_reason == "certified"
+    assert q.lower_bound <= opt.energy + 1e-12
+    assert opt.energy - 1e-12 <= q.energy <= opt.energy + rtol * opt.energy + 1e-12
+    assert q.matches == k and q.target_size == len(Y)
+    assert q.is_reflection == (np.linalg.det(q.rotation) < 0)
+    # the reported energy is that of the reported motion and matching, in the caller's coordinates
+    assert q.energy == pytest.approx(partial_energy(X, Y, q.rotation, q.translation, q.permutation), abs=1e-12)
+    h = align_partial(X, Y, matches=k, reflection=reflection, method="rpm-htb", grid_points=20)
+    assert h.lower_bound <= opt.energy + 1e-12
+    assert h.energy >= opt.energy - 1e-12
+    assert h.energy == pytest.approx(partial_energy(X, Y, h.rotation, h.translation, h.permutation), abs=1e-12)
+    return opt, q, h
+
+
+@pytest.mark.parametrize("shape", [(6, 6, 5), (5, 5, 4), (4, 4, 4)])
+def test_rotations_match_brute_force(shape):
+    X, Y = tiny_problem(sum(shape), *shape)
+    check_against_brute_force(X, Y, shape[2], reflection=False)
+
+
+def test_reflections_match_brute_force():
+    X, Y = tiny_problem(3, 6, 6, 5, mirror=True)
+    opt, q, _ = check_against_brute_force(X, Y, 5, reflection=True)
+    assert opt.determinant == -1 and q.is_reflection
+    rotations_only = brute_force_partial(X, Y, 5, reflection=False)
+    assert rotations_only.energy > 2 * opt.energy  # the test is about the reflected optimum
+
+
+def test_overlap_sets_the_number_of_matches_and_f1_is_the_bijective_energy():
+    X, Y = tiny_problem(4, 5, 5, 5)
+    full = align_partial(X, Y, overlap=1.0, time_limit=60)
+    assert full.matches == 5 and full.certified
+    assert full.energy == pytest.approx(align_pair(X, Y).energy, rel=2e-4)
+    assert align_partial(X, Y, overlap=0.7, rtol=1e-2, time_limit=60).matches == 4  # round(0.7 * 5)
+
+
+@pytest.mark.parametrize("bad, message", [
+    (dict(matches=0), "matches"),
+    (dict(matches=9), "matches"),
+    (dict(matches=2, overlap=0.5), "exactly one"),
+    (dict(), "exactly one"),
+    (dict(overlap=1.5), "overlap"),
+    (dict(matches=2, method="icp"), "method"),
+    (dict(matches=2, rtol=-1.0), "rtol"),
+])
+def test_bad_options_name_the_parameter(bad, message):
+    X, Y = tiny_problem(5, 5, 4, 3)
+    with pytest.raises(ValueError, match=message):
+        align_partial(X, Y, **bad)
+
+
+def test_bad_points():
+    with pytest.raises(ValueError, match="P must have shape"):
+        align_partial(np.zeros((4, 2)), np.zeros((4, 3)), matches=2)
+    with pytest.raises(ValueError, match="Q contains NaN"):
+        align_partial(np.zeros((4, 3)), np.full((4, 3), np.nan), matches=2)
+
+
+@pytest.fixture
+def molar(shared_data):
+    from morphoalign.io import load_mesh
+    from morphoalign.sampling import normalise, sample_surface
+
+    mesh = load_mesh(shared_data / "teeth15" / "meshes" / "001.off")
+    return normalise(sample_surface(mesh.vertices, mesh.faces, 24)).points
+
+
+@pytest.mark.parametrize("outliers", ["separate", "mixed"])
+def test_damaged_molar_is_recovered_at_the_true_overlap_and_not_bijectively(molar, outliers):
+    """A molar and a copy with 25% of it replaced by debris, under a known rigid motion.
+
+    At n_p = the true overlap the motion is recovered; forcing all n points to
+    match (F = 1, the bijective problem) drags it towards the debris.
+    """
+    pair = damaged_copy(molar, np.random.default_rng(7), removed=0.25, outliers=outliers, noise=0.005)
+    radius = float(np.sqrt(np.mean(np.sum(molar**2, axis=1))))
+    partial = align_partial(pair.model, pair.scene, matches=pair.inliers, max_evaluations=20000)
+    full = align_pair(pair.model, pair.scene)
+    partial_error = pair.registration_error(partial.rotation, partial.translation)
+    full_error = pair.registration_error(full.rotation, full.translation)
+    assert partial.lower_bound <= partial.energy
+    assert np.degrees(pair.rotation_error(partial.rotation)) < 2.0
+    assert partial_error < 0.02 * radius
+    # F = 1 is visibly worse: by more than an order of magnitude in the paper's error
+    assert full_error > 10 * partial_error
+    assert full_error > 0.1 * radius
+
+
+def test_protocol_pairs_know_their_truth():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(40, 3))
+    for test, level in (("noise", 0.0), ("deformation", 0.0), ("mixed", 0.5), ("separate", 0.5), ("occlusion", 0.2)):
+        pair = protocol_pair(points, rng, test, level)
+        assert pair.model.shape == pair.scene.shape == (40, 3)
+        # the true motion has zero error on the noiseless, undeformed tests
+        assert pair.registration_error(pair.rotation, pair.translation) < 1e-12
+    assert protocol_pair(points, rng, "mixed", 1.0).inliers == 20
+    with pytest.raises(ValueError, match="unknown test"):
+        protocol_pair(points, rng, "shear", 0.1)
