@@ -97,19 +97,48 @@ component is the same search on ``-X``.  Translations: ``t* = ybar - R*
 xbar`` and coordinate ``a`` of the mean of any ``k`` points of ``Y`` lies
 between the means of its ``k`` smallest and ``k`` largest values, so
 ``t*_a`` lies in that interval widened by ``m`` (:func:`translation_box`).
+
+Algorithm
+---------
+:func:`partial_search` runs the shared engine
+(:mod:`morphoalign.registration.search`) over :class:`PartialProblem`:
+6-dimensional boxes of ``(r, t)`` (the translation in units scaled so that
+a unit of it weighs in ``Delta`` about as much as a radian), one copy per
+component of ``O(3)``, breadth first, each round bisecting every live box
+along its longest edge.  A box costs one ``k``-cardinality assignment at its
+centre (:func:`evaluate_boxes`): children are first screened with the dual
+bound of their parent's prices, solves stop once they certify a discard,
+and a solved box offers its matching's own best motion as an incumbent.
+The incumbent is seeded by alternating matching and fit from 24 (48) starts
+(:func:`local_partial`) and polished from each round's best box.  The
+search stops when ``upper - lower <= max(atol, rtol * upper)``.
+
+Complexity and what it costs
+----------------------------
+Each box is ``O(n_x n_y)`` plus its assignment.  As for every qBnB, the
+number of boxes per round stays bounded once the boxes are small enough for
+the quadratic bound to bite (linear convergence, Dym & Kovalsky Theorem 2),
+but before that the six-dimensional frontier grows by up to a factor two
+per round: on damaged molars at ``n = 20-30`` the search evaluates a few
+hundred thousand boxes, nearly all in that early phase (see
+``benchmarks/results/partial.txt``).  A box that holds no minimiser is
+never discarded unless ``F(centre) - Delta`` exceeds the incumbent, and the
+partial energy is flat over wide ranges of motions (the matching picks the
+best ``k`` pairs for each), so the early phase is long.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from itertools import permutations, product
 
 import numpy as np
 from numba import njit
 
 from morphoalign.partial_assignment import STOP_OPTIMAL, partial_assignment_nb, partial_dual_bound_nb
 from morphoalign.registration.bounds import singular_values
-from morphoalign.registration.local import principal_axis_starts
+from morphoalign.registration.local import principal_axes
 from morphoalign.registration.qbnb import rotations_from_exponential
 from morphoalign.registration.result import PairAlignment
 from morphoalign.registration.search import Boxes, Evaluation
@@ -676,16 +705,44 @@ def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int =
     return best
 
 
+def _octahedral_rotations() -> np.ndarray:
+    """The 24 rotations mapping the coordinate axes onto themselves (signed permutation matrices, det +1)."""
+    out = []
+    for perm in permutations(range(3)):
+        for signs in product((1.0, -1.0), repeat=3):
+            M = np.zeros((3, 3))
+            M[np.arange(3), perm] = signs
+            if np.linalg.det(M) > 0:
+                out.append(M)
+    return np.array(out)
+
+
+_OCTAHEDRAL = _octahedral_rotations()
+
+
 def local_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
-    """Best of :func:`refine_partial` from the principal-axis starts (translation 0 for centred clouds)."""
+    """Best of :func:`refine_partial` from 24 (48 with reflections) starts (translation 0 for centred clouds).
+
+    The starts map the principal axes of ``X`` onto those of ``Y`` in every
+    order and orientation (``U_Y g U_X^T`` for the 24 rotations ``g`` of the
+    octahedral group, times ``diag(1, 1, -1)`` for the reflected ones):
+    with outliers the principal axes of the two clouds need not correspond.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    UX, UY = principal_axes(X), principal_axes(Y)
+    mirrors = [np.eye(3), np.diag([1.0, 1.0, -1.0])] if reflection else [np.eye(3)]
     best = None
     evaluations = 0
-    for R in principal_axis_starts(np.asarray(X, dtype=np.float64), np.asarray(Y, dtype=np.float64),
-                                   reflection=reflection):
-        local = refine_partial(X, Y, k, R, np.zeros(3))
-        evaluations += local.evaluations
-        if best is None or local.energy < best.energy:
-            best = local
+    for mirror in mirrors:
+        for g in _OCTAHEDRAL:
+            R = UY @ g @ mirror @ UX.T
+            if np.linalg.det(R) < 0 and not reflection:
+                R = R @ np.diag([1.0, 1.0, -1.0])
+            local = refine_partial(X, Y, k, R, np.zeros(3))
+            evaluations += local.evaluations
+            if best is None or local.energy < best.energy:
+                best = local
     best.evaluations = evaluations
     return best
 

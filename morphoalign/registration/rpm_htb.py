@@ -65,6 +65,16 @@ Upper bound (Sec. 5.3)
 The lower bound's ``P`` with ``R`` and ``t`` eliminated (Eq. 27): the
 closed-form fit of that matching (:func:`morphoalign.registration.partial.fit_matched`).
 
+Search (Algorithm 1, Sec. 5.6)
+------------------------------
+:func:`rpm_htb_search` runs the shared engine best first: the live box of
+lowest lower bound is bisected along its longest edge and both halves are
+bounded; the search stops when the gap meets the tolerance or no live box
+above the depth limit is left.  The paper stops as soon as the box it
+selects is at the depth limit; the engine instead splits every other live
+box down to that depth first (more boxes, never a worse result: both
+bounds can only improve).
+
 Normalisation (Secs. 5.5-5.6)
 -----------------------------
 Both clouds are centred (``sum_i x_i = 0`` makes the range of ``V`` contain
