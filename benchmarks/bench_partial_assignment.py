@@ -18,10 +18,10 @@ Run ``.venv/bin/python benchmarks/bench_partial_assignment.py``; writes
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
+from bench_assignment import median_time
 from bench_partial import molar_clouds
 from machine import describe
 from scipy.optimize import linear_sum_assignment
@@ -35,15 +35,6 @@ SIZES = (50, 100, 200)
 FRACTIONS = (0.5, 0.75, 1.0)
 INSTANCES = 4
 REPEAT = {50: 40, 100: 20, 200: 8}
-
-
-def median_time(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times))
 
 
 def costs(X, Y, R, t):
