@@ -138,3 +138,32 @@ def test_split_rules():
     hi = quarters.centres + quarters.half_widths
     assert np.allclose(lo.min(0), [-2, -1]) and np.allclose(hi.max(0), [2, 1])
     assert np.isclose(np.prod(2 * quarters.half_widths, axis=1).sum(), 8.0)
+
+
+def test_best_first_stops_when_its_lowest_box_reaches_the_depth_limit():
+    # Lian & Zuo's stopping rule: the bound is that of the lowest box, which
+    # cannot rise once that box may not be split; the rest of the tree is not expanded.
+    problem = WavyProblem(SHIFTS[0], 2)
+    result = search(problem, rtol=0.0, atol=1e-12, selection="best", split="longest", batch=1, max_depth=12)
+    truth, _ = grid_minimum(SHIFTS[0], 2)
+    assert result.stop_reason == ["max depth"] and not result.certified[0]
+    assert result.lower[0] <= truth + 1e-12
+    assert result.evaluations < 0.1 * (2 ** 13 - 1)
+
+
+def test_frontier_keeps_rows_and_state_through_compaction():
+    from morphoalign.registration.search import Frontier
+
+    frontier = Frontier(2)
+    for k in range(5):
+        boxes = Boxes.roots(np.full((100, 2), float(k)), 1.0)
+        state = {"tag": np.arange(100) + 100 * k}
+        frontier.append(boxes, np.arange(100) + 100.0 * k, np.ones(100, bool), np.ones(100, bool), state)
+        rows = frontier.live()
+        frontier.remove(rows[frontier.lower[rows] % 3 == 0])
+        frontier.tidy()
+    rows = frontier.live()
+    expected = [v for v in range(500) if v % 3]
+    np.testing.assert_array_equal(frontier.lower[rows], expected)
+    np.testing.assert_array_equal(frontier.take_state(rows)["tag"], expected)
+    np.testing.assert_array_equal(frontier.boxes(rows).centres[:, 0], np.array(expected) // 100)

@@ -252,16 +252,106 @@ def split_boxes(boxes: Boxes, rule: str) -> Boxes:
                  np.repeat(boxes.depth + 1, k), np.repeat(np.arange(m, dtype=np.int64), k))
 
 
-def _take_state(state: dict[str, np.ndarray], index) -> dict[str, np.ndarray]:
-    return {key: value[index] for key, value in state.items()}
+class Frontier:
+    """The live boxes of a search: geometry, bound, whether each may be split, and each one's state.
+
+    Rows live in arrays that grow geometrically; removed rows are only marked
+    dead and are compacted away once they make up half of the arrays.  A
+    round therefore costs ``O(live boxes)`` of vectorised bookkeeping plus
+    copying the state of the boxes it adds or splits, never a copy of the
+    whole frontier's state (which matters for best-first searches, whose
+    rounds split one box of a large frontier).
+    """
+
+    _FIELDS = ("centres", "half_widths", "group", "component", "depth", "parent", "lower", "split", "evaluated",
+               "alive")
+
+    def __init__(self, dimension: int):
+        self.size = 0
+        self.dead = 0
+        self.centres = np.zeros((0, dimension))
+        self.half_widths = np.zeros((0, dimension))
+        self.group = np.zeros(0, dtype=np.int64)
+        self.component = np.zeros(0, dtype=np.int64)
+        self.depth = np.zeros(0, dtype=np.int64)
+        self.parent = np.zeros(0, dtype=np.int64)
+        self.lower = np.zeros(0)
+        self.split = np.zeros(0, dtype=bool)
+        self.evaluated = np.zeros(0, dtype=bool)
+        self.alive = np.zeros(0, dtype=bool)
+        self.state: dict[str, np.ndarray] = {}
+
+    def live(self) -> np.ndarray:
+        """Rows of the live boxes, in the order they were added."""
+        return np.flatnonzero(self.alive[: self.size])
+
+    def boxes(self, rows) -> Boxes:
+        return Boxes(self.centres[rows], self.half_widths[rows], self.group[rows], self.component[rows],
+                     self.depth[rows], self.parent[rows])
+
+    def take_state(self, rows) -> dict[str, np.ndarray]:
+        return {key: value[rows] for key, value in self.state.items()}
+
+    def append(self, boxes: Boxes, lower: np.ndarray, split: np.ndarray, evaluated: np.ndarray,
+               state: dict[str, np.ndarray]) -> None:
+        m = len(boxes)
+        if not m:
+            return
+        if self.size == 0 and not self.state and state:
+            self.state = {key: np.zeros((0,) + v.shape[1:], dtype=v.dtype) for key, v in state.items()}
+        self._reserve(m)
+        rows = slice(self.size, self.size + m)
+        self.centres[rows] = boxes.centres
+        self.half_widths[rows] = boxes.half_widths
+        self.group[rows] = boxes.group
+        self.component[rows] = boxes.component
+        self.depth[rows] = boxes.depth
+        self.parent[rows] = boxes.parent
+        self.lower[rows] = lower
+        self.split[rows] = split
+        self.evaluated[rows] = evaluated
+        self.alive[rows] = True
+        for key, value in self.state.items():
+            value[rows] = state[key]
+        self.size += m
+
+    def remove(self, rows) -> None:
+        """Mark rows dead (row numbers of the others stay valid until :meth:`tidy`)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        self.alive[rows] = False
+        self.dead += len(rows)
+
+    def tidy(self) -> None:
+        """Compact the arrays once dead rows are half of them (renumbers the live rows)."""
+        if self.dead > 64 and 2 * self.dead > self.size:
+            self._compact()
+
+    def _reserve(self, extra: int) -> None:
+        need = self.size + extra
+        capacity = len(self.lower)
+        if need <= capacity:
+            return
+        capacity = max(need, 2 * capacity, 64)
+        for name in self._FIELDS:
+            setattr(self, name, _grown(getattr(self, name), capacity, self.size))
+        self.state = {key: _grown(value, capacity, self.size) for key, value in self.state.items()}
+
+    def _compact(self) -> None:
+        rows = self.live()
+        for name in self._FIELDS:
+            array = getattr(self, name)
+            array[: len(rows)] = array[rows]
+        for value in self.state.values():
+            value[: len(rows)] = value[rows]
+        self.alive[len(rows): self.size] = False
+        self.size = len(rows)
+        self.dead = 0
 
 
-def _concat_state(a: dict[str, np.ndarray], b: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    if not a:
-        return dict(b)
-    if not b:
-        return dict(a)
-    return {key: np.concatenate([a[key], b[key]]) for key in a}
+def _grown(array: np.ndarray, capacity: int, used: int) -> np.ndarray:
+    out = np.zeros((capacity,) + array.shape[1:], dtype=array.dtype)
+    out[:used] = array[:used]
+    return out
 
 
 def _group_min(values: np.ndarray, group: np.ndarray, groups: int) -> np.ndarray:
@@ -358,11 +448,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     history: list[tuple[int, np.ndarray, np.ndarray]] = []
     budget_reason = ""
 
-    # Live boxes, evaluated, with their state; and the boxes waiting for evaluation.
-    live = Boxes.roots(np.zeros((0, D)), np.zeros((0, D)))
-    live_lower = np.zeros(0)
-    live_split = np.zeros(0, dtype=bool)
-    live_state: dict[str, np.ndarray] = {}
+    frontier = Frontier(D)
     pending = problem.roots()
     if admissible is not None and len(pending):
         pending = pending.take(np.asarray(admissible(pending), dtype=bool))
@@ -373,12 +459,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         # Per group, the best new value replaces the incumbent if lower
         # (first minimiser on ties: deterministic).
         nonlocal best_state
-        if not len(values):
-            return
-        order = np.lexsort((np.arange(len(values)), values, boxes.group))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = boxes.group[order[1:]] != boxes.group[order[:-1]]
-        for k in order[first]:
+        for k in _group_argmin(values, boxes.group, G):
             g = boxes.group[k]
             if values[k] < upper[g]:
                 upper[g] = values[k]
@@ -388,6 +469,10 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
                     best_state = {key: np.zeros((G,) + v.shape[1:], dtype=v.dtype) for key, v in state.items()}
                 for key, v in state.items():
                     best_state[key][g] = v[k]
+
+    def stop_groups(mask: np.ndarray, reason: str) -> None:
+        for g in np.flatnonzero(mask & ~done):
+            done[g], reasons[g] = True, reason
 
     while True:
         # -- evaluate the pending boxes, chunk by chunk ---------------------
@@ -426,100 +511,94 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             groups_here = pending.group[:evaluated]
             best_rows = _group_argmin(values, groups_here, G)
             if len(best_rows):
-                polished = polish(values[best_rows], _take_state(new_state, best_rows), groups_here[best_rows])
+                polished = polish(values[best_rows], {k: v[best_rows] for k, v in new_state.items()},
+                                  groups_here[best_rows])
                 if polished is not None:
                     p_values, p_state, p_evaluations = polished
                     evaluations += int(p_evaluations)
                     round_evaluations += int(p_evaluations)
                     adopt(np.asarray(p_values, dtype=np.float64), p_state, pending.take(best_rows))
         per_round.append(round_evaluations)
-        unevaluated = np.arange(evaluated, m)
+        frontier.tidy()
+        frontier.append(pending, new_lower, new_split, np.arange(m) < evaluated, new_state)
 
-        # -- the frontier after this round ------------------------------------
-        all_boxes = _concat_boxes(live, pending)
-        all_lower = np.concatenate([live_lower, new_lower])
-        all_split = np.concatenate([live_split, new_split])
-        all_evaluated = np.concatenate([np.ones(len(live), bool), np.arange(m) < evaluated])
-        all_state = _concat_state(live_state, new_state) if new_state or live_state else {}
-
-        frontier_lower = np.minimum(_group_min(all_lower, all_boxes.group, G), parked)
-        # A group without boxes has ruled out everything but its incumbent.
-        # (the bound of a group that has stopped stays as it was when it stopped)
+        # -- the bound of every group after this round ----------------------
+        rows = frontier.live()
+        lows, groups = frontier.lower[rows], frontier.group[rows]
+        frontier_lower = np.minimum(_group_min(lows, groups, G), parked)
+        # A group without boxes has ruled out everything but its incumbent;
+        # the bound of a group that has stopped stays as it was.
         lower = np.where(done, lower, np.maximum(lower, np.minimum(frontier_lower, upper)))
         history.append((evaluations, upper.copy(), lower.copy()))
         tolerance = tolerance_of(upper, rtol, atol)
         with np.errstate(invalid="ignore"):
-            certified_now = np.isfinite(upper) & (upper - lower <= tolerance)
-        for g in np.flatnonzero(certified_now & ~done):
-            done[g], reasons[g] = True, "certified"
-        with np.errstate(invalid="ignore"):
-            unresolvable = np.isfinite(upper) & (upper - lower <= resolution) & ~done
-        for g in np.flatnonzero(unresolvable):
-            done[g], reasons[g] = True, "resolution"
+            stop_groups(np.isfinite(upper) & (upper - lower <= tolerance), "certified")
+            stop_groups(np.isfinite(upper) & (upper - lower <= resolution), "resolution")
         if stop_above is not None:
-            for g in np.flatnonzero((lower > stop_above) & ~done):
-                done[g], reasons[g] = True, DECIDED
-        if budget_reason or len(unevaluated):
-            break
-        if done.all():
+            stop_groups(lower > stop_above, DECIDED)
+        if budget_reason or evaluated < m or done.all():
             break
 
         # -- prune, park and choose the boxes to split ------------------------
-        g_of = all_boxes.group
-        alive = (all_lower <= upper[g_of]) & ~done[g_of]
+        bound = upper[groups]
+        alive = (lows <= bound) & ~done[groups]
         with np.errstate(invalid="ignore"):
-            settled = alive & (all_lower > upper[g_of] - tolerance[g_of]) & park
+            settled = alive & (lows > bound - tolerance[groups]) & park
         if settled.any():
-            np.minimum.at(parked, g_of[settled], all_lower[settled])
-        alive &= ~settled
-        splittable = alive & all_split & all_evaluated
-        if max_depth is not None:
-            splittable &= all_boxes.depth < max_depth
-        if min_half_width > 0:
-            splittable &= np.max(all_boxes.half_widths, axis=1) >= min_half_width
+            np.minimum.at(parked, groups[settled], lows[settled])
+        keep = alive & ~settled
+        frontier.remove(rows[~keep])
+        rows, lows, groups = rows[keep], lows[keep], groups[keep]
+        deep = np.zeros(len(rows), dtype=bool) if max_depth is None else frontier.depth[rows] >= max_depth
+        fine = np.zeros(len(rows), dtype=bool) if min_half_width <= 0 else \
+            np.max(frontier.half_widths[rows], axis=1) < min_half_width
+        splittable = frontier.split[rows] & frontier.evaluated[rows] & ~deep & ~fine
+        if selection == "best":
+            # The lowest box holds the group's bound: once it cannot be split
+            # the bound cannot rise, and splitting the others would only
+            # refine boxes that certification does not need.
+            lowest = _group_argmin(lows, groups, G)
+            blocked = lowest[~splittable[lowest]]
+            stop_groups(np.isin(np.arange(G), groups[blocked[deep[blocked]]]), "max depth")
+            stop_groups(np.isin(np.arange(G), groups[blocked]), "resolution")
+            if done.all():
+                break
+            splittable &= ~done[groups]
         candidates = np.flatnonzero(splittable)
         if selection == "best" and len(candidates) > batch:
-            order = np.lexsort((candidates, all_lower[candidates]))
+            order = np.lexsort((candidates, lows[candidates]))
             candidates = np.sort(candidates[order[:batch]])
         if not len(candidates):
             # Nothing can be refined: the remaining gap is what the depth
             # limit or the resolution allows.
-            reason = "max depth" if max_depth is not None and np.any(alive & (all_boxes.depth >= max_depth)) \
-                else "resolution"
-            for g in np.flatnonzero(~done):
-                reasons[g] = reason
-            done[:] = True
+            stop_groups(np.isin(np.arange(G), groups[deep]), "max depth")
+            stop_groups(np.ones(G, dtype=bool), "resolution")
             break
-        chosen = np.zeros(len(all_lower), dtype=bool)
-        chosen[candidates] = True
-        keep = alive & ~chosen
-        selected = all_boxes.take(candidates)
-        children = split_boxes(selected, split)
+        selected = rows[candidates]
+        children = split_boxes(frontier.boxes(selected), split)
         if admissible is not None and len(children):
             children = children.take(np.asarray(admissible(children), dtype=bool))
-        if max_boxes is not None and int(np.count_nonzero(keep)) + len(children) > max_boxes:
+        if max_boxes is not None and len(rows) - len(selected) + len(children) > max_boxes:
             budget_reason = "box limit"
             break
-        parent_state = _take_state(all_state, candidates) if all_state else {}
-        pending_parent_lower = all_lower[candidates][children.parent]
-        live = all_boxes.take(keep)
-        live_lower = all_lower[keep]
-        live_split = all_split[keep]
-        live_state = _take_state(all_state, keep) if all_state else {}
+        parent_state = frontier.take_state(selected)
+        pending_parent_lower = frontier.lower[selected][children.parent]
+        frontier.remove(selected)
         pending = children
 
     for g in range(G):
         if not done[g]:
             reasons[g] = budget_reason or "resolution"
     certified = np.array([r == "certified" for r in reasons])
-    remaining = all_lower <= upper[all_boxes.group]
+    rows = frontier.live()
+    rows = rows[frontier.lower[rows] <= upper[frontier.group[rows]]]
     assert all(r in STOP_REASONS or r == DECIDED for r in reasons)
     return SearchResult(upper=upper, lower=lower, certified=certified, stop_reason=reasons,
                         best_state=best_state, best_centre=best_centre, best_component=best_component,
                         evaluations=evaluations, screened=screened, evaluations_per_round=per_round,
-                        history=history, rounds=len(per_round), live_boxes=int(np.count_nonzero(remaining)),
-                        frontier=all_boxes.take(remaining), frontier_lower=all_lower[remaining],
-                        frontier_state=_take_state(all_state, remaining) if all_state else {})
+                        history=history, rounds=len(per_round), live_boxes=len(rows),
+                        frontier=frontier.boxes(rows), frontier_lower=frontier.lower[rows],
+                        frontier_state=frontier.take_state(rows))
 
 
 def _stack_states(chunks: list[dict[str, np.ndarray]], missing: int) -> dict[str, np.ndarray]:
@@ -547,9 +626,3 @@ def _group_argmin(values: np.ndarray, group: np.ndarray, groups: int) -> np.ndar
     first = np.ones(len(order), dtype=bool)
     first[1:] = group[order[1:]] != group[order[:-1]]
     return order[first]
-
-
-def _concat_boxes(a: Boxes, b: Boxes) -> Boxes:
-    return Boxes(np.concatenate([a.centres, b.centres]), np.concatenate([a.half_widths, b.half_widths]),
-                 np.concatenate([a.group, b.group]), np.concatenate([a.component, b.component]),
-                 np.concatenate([a.depth, b.depth]), np.concatenate([a.parent, b.parent]))
