@@ -167,3 +167,14 @@ def test_frontier_keeps_rows_and_state_through_compaction():
     np.testing.assert_array_equal(frontier.lower[rows], expected)
     np.testing.assert_array_equal(frontier.take_state(rows)["tag"], expected)
     np.testing.assert_array_equal(frontier.boxes(rows).centres[:, 0], np.array(expected) // 100)
+
+
+def test_a_budget_at_the_start_of_a_round_keeps_the_bound():
+    # The first round is evaluated, the second is stopped before any box:
+    # its boxes keep their parents' bounds (and no state).
+    truth, _ = grid_minimum(SHIFTS[0], 2)
+    result = search(WavyProblem(SHIFTS[0], 2), rtol=0.0, atol=1e-9, max_evaluations=1, chunk=1)
+    assert result.stop_reason == ["evaluation budget"] and result.evaluations == 1
+    assert result.lower[0] <= truth
+    assert len(result.frontier) == result.live_boxes == 4
+    assert result.frontier_state["centre"].shape == (4, 2)

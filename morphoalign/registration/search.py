@@ -312,7 +312,8 @@ class Frontier:
         self.evaluated[rows] = evaluated
         self.alive[rows] = True
         for key, value in self.state.items():
-            value[rows] = state[key]
+            # Boxes a budget stopped before evaluation carry no state: zeros.
+            value[rows] = state[key] if key in state else 0
         self.size += m
 
     def remove(self, rows) -> None:
