@@ -1,0 +1,110 @@
+"""Closest points: the k-d tree against scipy's cKDTree, and the distance grid's bracket by sampling."""
+
+import numpy as np
+import pytest
+
+from morphoalign.closest import (
+    build_distance_grid,
+    build_kdtree,
+    build_model_index,
+    exact_distances,
+    grid_brackets,
+    reference_distances,
+)
+
+
+def _model(rng, m=400):
+    # A curved sheet with a few duplicated points (ties) and an outlier.
+    u, v = rng.uniform(-1, 1, (2, m))
+    X = np.c_[u, v, 0.3 * np.sin(2 * u) * v]
+    return np.r_[X, X[:5], [[2.0, -1.5, 0.7]]]
+
+
+def _queries(rng, k=2000):
+    near = rng.uniform(-1.1, 1.1, (k, 3)) * [1, 1, 0.3]
+    far = rng.normal(size=(k // 4, 3)) * 4.0
+    return np.r_[near, far]
+
+
+def test_kdtree_matches_ckdtree():
+    rng = np.random.default_rng(0)
+    M = _model(rng)
+    Y = _queries(rng)
+    index = build_model_index(M, grid_size=None)
+    d2, which = exact_distances(index, Y)
+    assert np.allclose(d2, reference_distances(M, Y), rtol=0, atol=1e-12)
+    # the index returned realises the distance
+    assert np.allclose(np.sum((M[which] - Y) ** 2, axis=1), d2, rtol=0, atol=1e-12)
+
+
+def test_seeds_do_not_change_exact_distances():
+    rng = np.random.default_rng(1)
+    M = _model(rng)
+    Y = _queries(rng, 500)
+    index = build_model_index(M, grid_size=None)
+    plain, _ = exact_distances(index, Y)
+    seeded, _ = exact_distances(index, Y, rng.integers(0, len(M), len(Y)))
+    assert np.array_equal(plain, seeded)
+
+
+@pytest.mark.parametrize("leaf_size", [1, 3, 8, 64])
+def test_tree_structure(leaf_size):
+    rng = np.random.default_rng(2)
+    M = _model(rng, 100)
+    tree = build_kdtree(M, leaf_size)
+    assert sorted(tree.index.tolist()) == list(range(len(M)))
+    assert np.array_equal(tree.points, M[tree.index])
+    leaves = tree.left < 0
+    assert np.all(tree.end[leaves] - tree.start[leaves] <= leaf_size)
+    for node in np.flatnonzero(~leaves):
+        block = tree.points[tree.start[node]:tree.end[node]]
+        assert np.allclose(tree.box[node], np.r_[block.min(0), block.max(0)])
+
+
+@pytest.mark.parametrize("size", [2, 9, 32])
+def test_grid_bracket_holds_everywhere(size):
+    rng = np.random.default_rng(3)
+    M = _model(rng)
+    index = build_model_index(M, grid_size=size)
+    Y = _queries(rng)
+    exact = np.sqrt(reference_distances(M, Y))
+    lower, upper, candidate = grid_brackets(index, Y)
+    assert np.all(lower <= exact)
+    assert np.all(exact <= upper + 1e-15)
+    assert np.allclose(upper, np.linalg.norm(Y - M[candidate], axis=1), rtol=0, atol=1e-15)
+    if size >= 9:
+        # the grid really is used: many brackets are far from trivial
+        assert np.mean(lower > 0) > 0.3
+
+
+def test_grid_nodes_round_down_and_error_bound():
+    rng = np.random.default_rng(4)
+    M = _model(rng)
+    index = build_model_index(M, grid_size=24)
+    grid = index.grid
+    a = np.arange(grid.size)
+    nodes = grid.origin + grid.spacing * np.stack(np.meshgrid(a, a, a, indexing="ij"), -1).reshape(-1, 3)
+    exact_nodes = np.sqrt(reference_distances(M, nodes))
+    assert np.all(grid.distance.reshape(-1).astype(np.float64) <= exact_nodes)
+    assert np.allclose(grid.distance.reshape(-1), exact_nodes, rtol=1e-6, atol=1e-12)
+    # inside the grid the bracket is within s sqrt(3) of the exact distance on both sides
+    inside = grid.origin + rng.uniform(0, grid.spacing * (grid.size - 1), (3000, 3))
+    exact = np.sqrt(reference_distances(M, inside))
+    lower, upper, _ = grid_brackets(index, inside)
+    reach = grid.spacing * np.sqrt(3.0) * (1 + 1e-9)
+    assert np.all(exact - lower <= reach)
+    assert np.all(upper - exact <= reach)
+
+
+def test_bad_grid_options():
+    rng = np.random.default_rng(5)
+    M = _model(rng, 20)
+    tree = build_kdtree(M)
+    with pytest.raises(ValueError, match="size"):
+        build_distance_grid(M, tree, size=1)
+    with pytest.raises(ValueError, match="margin"):
+        build_distance_grid(M, tree, margin=-1.0)
+    with pytest.raises(ValueError, match="model"):
+        build_model_index(np.zeros((0, 3)))
+    with pytest.raises(ValueError, match="grid"):
+        grid_brackets(build_model_index(M, grid_size=None), M)
