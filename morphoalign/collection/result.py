@@ -1,4 +1,10 @@
-"""Typed results of aligning a collection, as read back from a results store."""
+"""Typed results of aligning a collection, as read back from a results store, and the frame convention.
+
+The common frame: a specimen's original mesh coordinates ``x`` map into the
+reference's frame at unit centroid size by ``x_common = R (x - centroid) /
+scale`` (:func:`to_common_frame`), with ``R`` its synchronised orthogonal
+transform and ``centroid``, ``scale`` those of its sample.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +14,27 @@ from typing import Any
 import numpy as np
 
 from morphoalign.registration.result import PairAlignment
+
+
+def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarray:
+    """``R (x - centroid) / scale`` for each row ``x`` of ``points``, shape (m, 3).
+
+    Parameters
+    ----------
+    points : array_like, shape (m, 3)
+        Original coordinates (mesh units).
+    rotation : array_like, shape (3, 3)
+        The specimen's synchronised orthogonal transform ``R``.
+    centroid : array_like, shape (3,)
+        Centroid of its sample.
+    scale : float
+        Its centroid size; 1 keeps the original size (the aligned meshes and
+        landmark files).
+
+    Cost ``O(m)``.
+    """
+    centred = np.asarray(points, dtype=float) - np.asarray(centroid, dtype=float)
+    return centred @ np.asarray(rotation, dtype=float).T / float(scale)
 
 
 @dataclass
@@ -26,10 +53,21 @@ class SyncResult:
     mirrored : dict of str -> bool
         True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
     residuals : dict of str -> float
-        Mean over edges ``(i, j)`` of ``||R_i - R_j R_ij||_F`` with the
-        pairwise ``R_ij`` (taking ``i`` onto ``j``) and synchronised ``R_i``.
+        Degrees: the median over specimen ``i``'s certified edges (all its
+        edges when none is) of the edge residuals.
     outliers : list of str
-        Specimens whose residual is unusually large.
+        Specimens whose residual exceeds ``threshold``.
+    edge_residuals : dict of (str, str) -> float
+        Degrees, per pair ``(a, b)``, ``a < b``: the geodesic angle of
+        ``T_a^T T_b R_ab`` (the pairwise ``R_ab`` takes ``a`` onto ``b``),
+        180 when the pair and the frames disagree on mirroring.
+    threshold : float
+        Degrees: residuals above it make an outlier.
+    connectivity : float
+        Algebraic connectivity of the weighted graph of the spectral method
+        (NaN for ``"mst"``).
+    warnings : list of str
+        One line per problem found (weak connectivity, outliers).
     """
 
     method: str
@@ -38,6 +76,10 @@ class SyncResult:
     mirrored: dict[str, bool]
     residuals: dict[str, float]
     outliers: list[str] = field(default_factory=list)
+    edge_residuals: dict[tuple[str, str], float] = field(default_factory=dict)
+    threshold: float = float("nan")
+    connectivity: float = float("nan")
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -85,3 +127,9 @@ class CollectionResult:
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def common_frame(self, specimen: str, points, *, original_size: bool = False) -> np.ndarray:
+        """:func:`to_common_frame` of ``points`` (original coordinates of ``specimen``), at unit centroid
+        size, or at the specimen's own size with ``original_size``."""
+        scale = 1.0 if original_size else self.scales[specimen]
+        return to_common_frame(points, self.sync.transforms[specimen], self.centroids[specimen], scale)
