@@ -7,7 +7,9 @@ The stable library API is :data:`__all__`:
 * :func:`load_mesh` and :func:`sample_specimen`: a specimen's mesh and its
   farthest-point sample;
 * :func:`align_collection` and :func:`read_results`: the whole pipeline on a
-  folder of meshes, and a finished run read back.
+  folder of meshes, and a finished run read back;
+* :func:`fit_fragment` and its result :class:`FragmentFit`: the certified
+  rigid closest-point fit of a fragment or partial scan to a complete model.
 
 Names are imported on first use, so ``import morphoalign`` stays light (the
 numerical kernels compile only when a solver is first called).
@@ -28,12 +30,16 @@ _EXPORTS = {
     "sample_specimen": "morphoalign.sampling",
     "align_collection": "morphoalign.collection.run",
     "read_results": "morphoalign.collection.run",
+    "fit_fragment": "morphoalign.registration.fragment",
+    "FragmentFit": "morphoalign.registration.fragment",
 }
 
 __all__ = [
+    "FragmentFit",
     "PairAlignment",
     "align_collection",
     "align_pair",
+    "fit_fragment",
     "load_mesh",
     "read_results",
     "sample_specimen",
@@ -43,6 +49,7 @@ __all__ = [
 if TYPE_CHECKING:  # what static analysers and IDEs see
     from morphoalign.collection.run import align_collection, read_results
     from morphoalign.io import load_mesh
+    from morphoalign.registration.fragment import FragmentFit, fit_fragment
     from morphoalign.registration.pair import align_pair
     from morphoalign.registration.result import PairAlignment
     from morphoalign.sampling import sample_specimen

@@ -1,0 +1,695 @@
+r"""Certified rigid closest-point fitting of a fragment to a complete model (nested qBnB).
+
+Problem.  For a fragment ``P`` (``n`` points) and a model cloud ``Q`` (``m``
+points, usually ``m >> n``) minimise over orthogonal ``R`` (``det R = +1``, or
+either sign with ``reflection``) and translations ``t``
+
+.. math:: F(R, t) = \min_{|S| = k} \sum_{i \in S} \min_j \| R p_i + t - q_j \|^2 ,
+
+with ``k = n - floor(trim n)`` inliers (Go-ICP's trimming; ``k = n`` without
+it).  The fragment is centred first; the returned transform maps the
+original fragment coordinates into the model's frame.
+
+Search (Dym & Kovalsky 2019, Section 3.4, nested as in Go-ICP).  An outer
+qBnB over rotations in exponential coordinates (the cube ``[-pi, pi]^3``,
+cubes outside the ball of radius ``pi`` dropped, one copy per component of
+``O(3)``: ``R = -exp([r])`` for the reflected one) evaluates each rotation
+cube by an inner qBnB over translations under the cube's centre rotation.
+The inner searches of a chunk of rotation cubes run together as the groups
+of one :func:`morphoalign.registration.search.search` call, and the outer
+search is another call of the same engine.  The bounds are those of
+:mod:`morphoalign.registration.fragment_bounds`: an inner box gets
+``max(F(R_c, x) - k rho^2 - cross, Lipschitz bound)``, an outer cube the
+inner search's lower bound minus ``Delta_R(h)``.  An inner search stops once
+its bracket is within ``max(tol / 2, Delta_R / 4)``, or once its lower bound
+shows the rotation cube discarded or settled; its incumbent starts at
+``ub + Delta_R(h)`` (no box above it can matter to the outer test).  The
+incumbent is seeded with ICP from principal-axis starts and refined by ICP
+from each round's best cube.
+
+Closest points (:mod:`morphoalign.closest`).  With a distance grid every
+point's distance is first bracketed ``l_i <= d_i <= u_i`` from the grid
+(``O(1)``); the box's bounds use the ``l_i`` and its value the ``u_i``, so both
+hold for exact distances.  When the bracket is too wide to decide the box and
+wider than ``max(tol / 4, (k rho^2 + cross) / 4)``, the box is evaluated exactly
+(k-d tree seeded with the grid's candidate).  Without a grid every evaluation
+is exact.  The final incumbent is re-evaluated exactly, so ``energy`` and the
+certificate refer to exact closest-point distances.
+
+Complexity.  ``O(n)`` grid look-ups per inner box (``O(n log m)`` when exact);
+the number of boxes per depth stays bounded near isolated minimisers
+(quadratic bounds), so the depths needed grow like ``log(1 / tol)``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from morphoalign.closest import (
+    GRID_SIZE,
+    ModelIndex,
+    build_model_index,
+    exact_distances,
+    nearest_nb,
+)
+from morphoalign.registration.bounds import cube_angle
+from morphoalign.registration.fragment_bounds import (
+    outlier_norm_sum,
+    rotation_constant,
+    rotation_delta,
+    translation_box,
+    translation_delta,
+)
+from morphoalign.registration.local import principal_axis_starts
+from morphoalign.registration.procrustes import procrustes_rotation
+from morphoalign.registration.qbnb import rotations_from_exponential
+from morphoalign.registration.search import Boxes, Evaluation, search
+
+#: Rotation cubes whose inner searches run together (one engine call).
+OUTER_CHUNK = 256
+#: Inner boxes per evaluation call.
+INNER_CHUNK = 4096
+#: Smallest certifiable gap, relative to ``n`` times the squared extent of the clouds.
+RESOLUTION = 1e-12
+#: ICP stops when an iteration lowers the energy by less than this fraction.
+ICP_RTOL = 1e-10
+#: Largest number of ICP iterations per start.
+ICP_ITERATIONS = 100
+_STACK = 128
+
+
+# ---------------------------------------------------------------------------
+# closest-point energies of translation boxes
+# ---------------------------------------------------------------------------
+
+@njit(cache=True, nogil=True, inline="always")
+def _smallest_sum(values, k):
+    """Sum of the ``k`` smallest entries (``values`` is reordered)."""
+    n = values.shape[0]
+    if k >= n:
+        return values.sum()
+    part = np.partition(values, k - 1)
+    return part[:k].sum()
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _box_bound(lo, norms, reach, spread, delta, rotation_delta_g, inliers, work):
+    """``(bound, low)`` of one translation box from per-point lower bounds ``lo <= d_i``."""
+    n = lo.shape[0]
+    for i in range(n):
+        work[i] = lo[i] * lo[i]
+    low = _smallest_sum(work, inliers)
+    # True lower bound over the translation box (rotation fixed) ...
+    for i in range(n):
+        r = lo[i] - reach
+        work[i] = r * r if r > 0.0 else 0.0
+    lipschitz = _smallest_sum(work, inliers)
+    # ... and over the rotation cube times the box (rotation uncertainty
+    # 2 sin(theta / 2) ||p_i||), which bounds F* itself: add Delta_R.
+    for i in range(n):
+        r = lo[i] - reach - spread * norms[i]
+        work[i] = r * r if r > 0.0 else 0.0
+    joint = _smallest_sum(work, inliers) + rotation_delta_g
+    return max(low - delta, lipschitz, joint), low
+
+
+@njit(cache=True, nogil=True)
+def _translation_kernel(X, norms, group, centres, reach, delta, spread, rotation_delta, threshold, target,
+                        precision, inliers, use_grid, model, origin, spacing, distance, nearest,
+                        tree_points, tree_index, start, end, left, right, box,
+                        lower_out, value_out, exact_out):
+    n = X.shape[1]
+    lo = np.empty(n)
+    up = np.empty(n)
+    cand = np.empty(n, dtype=np.int64)
+    work = np.empty(n)
+    stack_node = np.empty(_STACK, dtype=np.int64)
+    stack_bound = np.empty(_STACK)
+    size = distance.shape[0]
+    inv = 1.0 / spacing
+    queries = 0
+    for b in range(centres.shape[0]):
+        g = group[b]
+        c0, c1, c2 = centres[b, 0], centres[b, 1], centres[b, 2]
+        exact = not use_grid
+        if use_grid:
+            # Lower bounds first (one grid look-up per point): most boxes are
+            # decided by them and never need a feasible value.
+            for i in range(n):
+                y0 = X[g, i, 0] + c0
+                y1 = X[g, i, 1] + c1
+                y2 = X[g, i, 2] + c2
+                a = min(max(int(np.floor((y0 - origin[0]) * inv + 0.5)), 0), size - 1)
+                bb = min(max(int(np.floor((y1 - origin[1]) * inv + 0.5)), 0), size - 1)
+                cc = min(max(int(np.floor((y2 - origin[2]) * inv + 0.5)), 0), size - 1)
+                e0 = y0 - (origin[0] + spacing * a)
+                e1 = y1 - (origin[1] + spacing * bb)
+                e2 = y2 - (origin[2] + spacing * cc)
+                r = distance[a, bb, cc] - np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * (1.0 + 1e-12)
+                lo[i] = r if r > 0.0 else 0.0
+                cand[i] = (a * size + bb) * size + cc
+            bound, low = _box_bound(lo, norms, reach[b], spread[g], delta[b], rotation_delta[g], inliers, work)
+            if bound > threshold[b]:
+                lower_out[b] = bound
+                value_out[b] = np.inf
+                exact_out[b] = False
+                continue
+            flat = nearest.reshape(-1)
+            for i in range(n):
+                j = flat[cand[i]]
+                cand[i] = j
+                f0 = X[g, i, 0] + c0 - model[j, 0]
+                f1 = X[g, i, 1] + c1 - model[j, 1]
+                f2 = X[g, i, 2] + c2 - model[j, 2]
+                up[i] = np.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+                work[i] = up[i] * up[i]
+            high = _smallest_sum(work, inliers)
+        else:
+            for i in range(n):
+                lo[i] = 0.0
+                up[i] = np.inf
+                cand[i] = -1
+            low = 0.0
+            high = np.inf
+        # Exact distances pay only when they can discard the box (its bound
+        # can reach high - delta) or when the box is small enough for its
+        # bracket to matter to the group's certificate.
+        if not use_grid or (high - low > target[b] and (high - delta[b] > threshold[b] or delta[b] <= precision[b])):
+            # Refine the widest brackets first, until the box is decided or
+            # its bracket is narrow enough (all points when trimming, whose
+            # sums are not additive).
+            for i in range(n):
+                work[i] = up[i] * up[i] - lo[i] * lo[i] if use_grid else 0.0
+            order = np.argsort(-work)
+            for j in range(n):
+                i = order[j]
+                d2, _ = nearest_nb(tree_points, tree_index, start, end, left, right, box,
+                                   X[g, i, 0] + c0, X[g, i, 1] + c1, X[g, i, 2] + c2,
+                                   up[i] * up[i], cand[i], stack_node, stack_bound)
+                queries += 1
+                lo[i] = np.sqrt(d2)
+                up[i] = lo[i]
+                if use_grid and inliers == n and (j + 1) % 16 == 0:
+                    low = 0.0
+                    high = 0.0
+                    for q in range(n):
+                        low += lo[q] * lo[q]
+                        high += up[q] * up[q]
+                    if high - low <= target[b] or low - delta[b] > threshold[b]:
+                        break
+            for i in range(n):
+                work[i] = up[i] * up[i]
+            high = _smallest_sum(work, inliers)
+            bound, low = _box_bound(lo, norms, reach[b], spread[g], delta[b], rotation_delta[g], inliers, work)
+            exact = high - low <= 0.0
+        lower_out[b] = max(bound, 0.0)
+        value_out[b] = high
+        exact_out[b] = exact
+    return queries
+
+
+# ---------------------------------------------------------------------------
+# exact energies and ICP
+# ---------------------------------------------------------------------------
+
+def trimmed_energy(index: ModelIndex, points: np.ndarray, inliers: int):
+    """``(energy, inlier rows, closest model rows)`` of already transformed ``points``, exactly."""
+    d2, which = exact_distances(index, points)
+    order = np.argsort(d2, kind="stable")[:inliers]
+    return float(np.sum(d2[order])), np.sort(order), which
+
+
+def icp(P: np.ndarray, index: ModelIndex, rotation: np.ndarray, translation: np.ndarray, inliers: int,
+        *, max_iterations: int = ICP_ITERATIONS) -> tuple[np.ndarray, np.ndarray, float, int]:
+    """Trimmed ICP from ``(rotation, translation)`` with exact closest points.
+
+    Alternates the closest points of the ``k`` best-fitting fragment points and
+    the Procrustes fit (keeping ``det(rotation)``) of those pairs; neither step
+    raises the trimmed energy.  Returns ``(R, t, energy, iterations)``.
+    """
+    determinant = 1 if np.linalg.det(rotation) > 0 else -1
+    R = np.asarray(rotation, dtype=np.float64)
+    t = np.asarray(translation, dtype=np.float64)
+    energy, rows, which = trimmed_energy(index, P @ R.T + t, inliers)
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        A = P[rows]
+        B = index.points[which[rows]]
+        ca, cb = A.mean(axis=0), B.mean(axis=0)
+        R_new = procrustes_rotation(A - ca, B - cb, determinant)
+        t_new = cb - R_new @ ca
+        e_new, rows_new, which_new = trimmed_energy(index, P @ R_new.T + t_new, inliers)
+        if e_new > energy or energy - e_new <= ICP_RTOL * max(energy, 1e-300):
+            if e_new < energy:
+                R, t, energy = R_new, t_new, e_new
+            break
+        R, t, energy, rows, which = R_new, t_new, e_new, rows_new, which_new
+    return R, t, float(energy), iterations
+
+
+# ---------------------------------------------------------------------------
+# the two problems of the engine
+# ---------------------------------------------------------------------------
+
+@dataclass
+class _Context:
+    """Data shared by the outer and inner problems of one fit."""
+
+    P: np.ndarray
+    index: ModelIndex
+    inliers: int
+    rotation_constant: float
+    outlier_sum: float
+    box_centre: np.ndarray
+    box_half: np.ndarray
+    use_grid: bool
+    norms: np.ndarray
+    inner_evaluations: int = 0
+    exact_evaluations: int = 0
+    exact_queries: int = 0
+
+    def grid_arrays(self) -> tuple:
+        grid = self.index.grid
+        if grid is None:
+            return (np.zeros(3), 1.0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1), np.int32))
+        return grid.arrays
+
+
+class TranslationSearches:
+    """Inner problem: one translation search per rotation (the engine's groups).
+
+    ``X[g]`` is the fragment rotated by group ``g``'s rotation; ``cross`` and
+    the rotation cube's half-edge enter the trimmed bound.
+    """
+
+    dimension = 3
+
+    def __init__(self, context: _Context, X: np.ndarray, rotation_half_edge: np.ndarray, rotation_delta: np.ndarray,
+                 threshold: np.ndarray):
+        self.context = context
+        #: Per group: boxes whose bound exceeds this cannot matter to the outer test.
+        self.threshold = np.asarray(threshold, dtype=np.float64)
+        self.X = np.ascontiguousarray(X, dtype=np.float64)
+        self.groups = len(X)
+        #: ``||S - I||_op = 2 sin(theta / 2)`` of each group's rotation cube.
+        self.spread = 2.0 * np.sin(0.5 * cube_angle(rotation_half_edge))
+        self.cross_scale = 2.0 * self.spread * context.outlier_sum
+        self.rotation_delta = np.ascontiguousarray(rotation_delta, dtype=np.float64)
+
+    def roots(self) -> Boxes:
+        c = self.context
+        return Boxes.roots(np.repeat(c.box_centre[None], self.groups, axis=0), c.box_half,
+                           group=np.arange(self.groups))
+
+    def values(self, translations: np.ndarray) -> np.ndarray:
+        """Certified upper bounds of ``F(R_g, translations[g])`` (one point per group)."""
+        G = self.groups
+        boxes = Boxes.roots(translations, np.zeros(3), group=np.arange(G))
+        return self.evaluate(boxes, {}, np.full(G, np.inf), np.full(G, np.inf), bounds=False).value
+
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance, bounds: bool = True) -> Evaluation:
+        c = self.context
+        m = len(boxes)
+        reach = np.linalg.norm(boxes.half_widths, axis=1)
+        delta = translation_delta(reach, c.inliers) + self.cross_scale[boxes.group] * reach
+        threshold = np.minimum(incumbent, self.threshold)[boxes.group] if bounds else np.full(m, np.inf)
+        target = np.maximum(0.25 * tolerance[boxes.group], 0.25 * delta)
+        lower = np.empty(m)
+        value = np.empty(m)
+        exact = np.zeros(m, dtype=np.bool_)
+        queries = _translation_kernel(self.X, c.norms, boxes.group, np.ascontiguousarray(boxes.centres), reach,
+                                      delta, self.spread, self.rotation_delta, threshold, target,
+                                      np.broadcast_to(tolerance, (self.groups,))[boxes.group].copy(), c.inliers,
+                                      c.use_grid, c.index.points, *c.grid_arrays(), *c.index.tree.arrays,
+                                      lower, value, exact)
+        if bounds:
+            c.inner_evaluations += m
+        c.exact_evaluations += int(np.count_nonzero(exact))
+        c.exact_queries += int(queries)
+        # A box above its group's threshold is decided: keep its bound, never split it.
+        return Evaluation(lower=lower, value=value, state={"translation": boxes.centres.copy()}, evaluations=m,
+                          split=lower <= threshold)
+
+
+class RotationSearch:
+    """Outer problem: rotation cubes (component 1 is the reflected copy ``R = -exp([r])``)."""
+
+    dimension = 3
+    groups = 1
+
+    def __init__(self, context: _Context, *, reflection: bool, max_evaluations: int | None, deadline: float | None):
+        self.context = context
+        self.reflection = reflection
+        self.max_evaluations = max_evaluations
+        self.deadline = deadline
+        #: Set when a budget ran out: the remaining boxes keep their parents' bounds, unsplit.
+        self.budget_reason = ""
+        self.outer_evaluations = 0
+
+    def _out_of_budget(self) -> bool:
+        if not self.budget_reason:
+            if self.max_evaluations is not None and self.context.inner_evaluations >= self.max_evaluations:
+                self.budget_reason = "evaluation budget"
+            elif self.deadline is not None and time.perf_counter() > self.deadline:
+                self.budget_reason = "time limit"
+        return bool(self.budget_reason)
+
+    def roots(self) -> Boxes:
+        copies = 2 if self.reflection else 1
+        return Boxes.roots(np.zeros((copies, 3)), np.pi, component=np.arange(copies))
+
+    def admissible(self, boxes: Boxes) -> np.ndarray:
+        gap = np.maximum(np.abs(boxes.centres) - boxes.half_widths, 0.0)
+        return np.sum(gap * gap, axis=1) <= np.pi * np.pi
+
+    def rotations(self, boxes: Boxes) -> np.ndarray:
+        signs = np.where(boxes.component == 1, -1.0, 1.0)
+        return signs[:, None, None] * rotations_from_exponential(boxes.centres)
+
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
+        c = self.context
+        m = len(boxes)
+        rotations = self.rotations(boxes)
+        if self._out_of_budget():
+            # Budgets are kept here rather than by the engine so that every box
+            # keeps a valid bound: its parent's, and it is not split further.
+            parent = np.maximum(boxes.parent, 0)
+            bound = parent_state["bound"][parent] if "bound" in parent_state else np.full(m, -np.inf)
+            bound = np.where(boxes.parent >= 0, bound, -np.inf)
+            return Evaluation(lower=bound, value=np.full(m, np.inf), split=np.zeros(m, dtype=bool),
+                              state={"rotation": rotations, "translation": np.zeros((m, 3)), "bound": bound})
+        ub = float(incumbent[0])
+        tol = float(tolerance[0])
+        h = boxes.half_widths[:, 0]
+        delta = rotation_delta(h, c.rotation_constant, ub)
+        # An inner lower bound above ub + Delta_R discards the rotation cube,
+        # one above ub + Delta_R - tol settles it: boxes beyond that never matter.
+        decided = ub + delta - tol
+        X = np.einsum("gab,nb->gna", rotations, c.P)
+        lower = np.full(m, -np.inf)
+        value = np.full(m, np.inf)
+        translations = np.repeat(c.box_centre[None], m, axis=0)
+        run = np.ones(m, dtype=bool)
+        if "translation" in parent_state:
+            # The parent's best translation gives every child a feasible value.
+            # A child whose value is already at most ub + Delta_R - tol will be
+            # split whatever its inner search finds, so that search is skipped:
+            # the parent's bound, valid on the child, stands in for its bound.
+            has_parent = boxes.parent >= 0
+            rows = np.flatnonzero(has_parent)
+            translations[rows] = parent_state["translation"][boxes.parent[rows]]
+            probe = TranslationSearches(c, X[rows], h[rows], delta[rows], decided[rows])
+            value[rows] = probe.values(translations[rows])
+            skip = np.zeros(m, dtype=bool)
+            skip[rows] = value[rows] <= decided[rows]
+            lower[skip] = parent_state["bound"][boxes.parent[skip]]
+            run = ~skip
+        evaluations = 0
+        todo = np.flatnonzero(run)
+        for s in range(0, len(todo), OUTER_CHUNK):
+            rows = todo[s:s + OUTER_CHUNK]
+            if self._out_of_budget():
+                lower[rows] = np.where(boxes.parent[rows] >= 0,
+                                       parent_state["bound"][np.maximum(boxes.parent[rows], 0)]
+                                       if "bound" in parent_state else -np.inf, -np.inf)
+                continue
+            inner = TranslationSearches(c, X[rows], h[rows], delta[rows], decided[rows])
+            seed = {}
+            if np.isfinite(value[rows]).all():
+                seed = {"incumbent": value[rows], "incumbent_state": {"translation": translations[rows]}}
+            result = search(inner, rtol=0.0, atol=np.maximum(0.5 * tol, 0.25 * delta[rows]),
+                            stop_above=decided[rows], chunk=INNER_CHUNK, **seed)
+            evaluations += result.evaluations
+            lower[rows] = result.lower - delta[rows]
+            better = result.upper < value[rows]
+            value[rows] = np.minimum(value[rows], result.upper)
+            if "translation" in result.best_state:
+                translations[rows[better]] = result.best_state["translation"][better]
+        self.outer_evaluations += int(len(todo))
+        return Evaluation(lower=lower, value=value, evaluations=evaluations + m - len(todo),
+                          state={"rotation": rotations, "translation": translations, "bound": lower.copy()})
+
+    def polish(self, values, state, group):
+        """ICP (exact closest points) from the round's best rotation cube: an early, exact incumbent."""
+        c = self.context
+        R, t, energy, iterations = icp(c.P, c.index, state["rotation"][0], state["translation"][0], c.inliers)
+        return (np.array([energy]), {"rotation": R[None], "translation": t[None], "bound": state["bound"][:1]}, 0)
+
+
+# ---------------------------------------------------------------------------
+# result
+# ---------------------------------------------------------------------------
+
+@dataclass
+class FragmentFit:
+    """Certified rigid closest-point fit of a fragment to a model.
+
+    The transform maps fragment coordinates into the model's frame:
+    ``y = rotation @ p + translation``.
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (3, 3)
+        Orthogonal; ``det = -1`` when ``reflection``.
+    translation : ndarray, shape (3,)
+    energy : float
+        ``F`` at the returned transform with exact closest points: the sum of
+        the ``k`` smallest squared distances (squared model units).
+    rmse : float
+        ``sqrt(energy / k)`` (model units).
+    inliers : ndarray of int64, shape (k,)
+        Rows of the fragment counted in ``energy`` (all rows without trimming).
+    lower_bound : float
+        Certified lower bound on the global minimum of ``F`` (exact distances).
+    gap : float
+        ``energy - lower_bound`` (non-negative).
+    certified : bool
+        True when ``gap <= max(atol, rtol * energy)``.
+    reflection : bool
+        True when ``det(rotation) < 0``.
+    outer_evaluations : int
+        Rotation cubes evaluated.
+    inner_evaluations : int
+        Translation boxes evaluated (each ``n`` closest-point queries).
+    exact_evaluations : int
+        Translation boxes evaluated with exact closest points.
+    evaluations_per_depth : list of int
+        Translation boxes evaluated at each outer depth.
+    seconds : float
+        Wall-clock time of the fit, the model index build included.
+    index_seconds : float
+        Time spent building the closest-point structures (0 when given).
+    stop_reason : str
+        ``"certified"`` or the budget that stopped the search.
+    trim : float
+        Fraction of fragment points allowed to be outliers.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    energy: float
+    rmse: float
+    inliers: np.ndarray
+    lower_bound: float
+    gap: float
+    certified: bool
+    reflection: bool
+    outer_evaluations: int
+    inner_evaluations: int
+    exact_evaluations: int
+    evaluations_per_depth: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+    index_seconds: float = 0.0
+    stop_reason: str = "certified"
+    trim: float = 0.0
+
+    def apply(self, points) -> np.ndarray:
+        """``points @ rotation.T + translation``: fragment points (``n x 3``) in the model's frame."""
+        return np.asarray(points, dtype=np.float64) @ np.asarray(self.rotation).T + np.asarray(self.translation)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["rotation"] = np.asarray(self.rotation, dtype=float).tolist()
+        d["translation"] = np.asarray(self.translation, dtype=float).tolist()
+        d["inliers"] = np.asarray(self.inliers, dtype=np.int64).tolist()
+        d["evaluations_per_depth"] = [int(x) for x in self.evaluations_per_depth]
+        for key in ("energy", "rmse", "lower_bound", "gap", "seconds", "index_seconds", "trim"):
+            d[key] = float(d[key])
+        for key in ("outer_evaluations", "inner_evaluations", "exact_evaluations"):
+            d[key] = int(d[key])
+        d["certified"] = bool(self.certified)
+        d["reflection"] = bool(self.reflection)
+        return d
+
+    def to_json(self, **kwargs: Any) -> str:
+        """Serialise to a JSON string (arrays as nested lists)."""
+        return json.dumps(self.to_dict(), **kwargs)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FragmentFit":
+        values = dict(d)
+        values["rotation"] = np.asarray(d["rotation"], dtype=float).reshape(3, 3)
+        values["translation"] = np.asarray(d["translation"], dtype=float).reshape(3)
+        values["inliers"] = np.asarray(d["inliers"], dtype=np.int64)
+        values["evaluations_per_depth"] = [int(x) for x in d["evaluations_per_depth"]]
+        return cls(**{key: values[key] for key in cls.__dataclass_fields__})
+
+    @classmethod
+    def from_json(cls, text: str) -> "FragmentFit":
+        """Inverse of :meth:`to_json`."""
+        return cls.from_dict(json.loads(text))
+
+
+# ---------------------------------------------------------------------------
+# driver
+# ---------------------------------------------------------------------------
+
+def _check_points(name: str, X) -> np.ndarray:
+    X = np.asarray(X, dtype=np.float64)
+    if X.ndim != 2 or X.shape[1] != 3:
+        raise ValueError(f"{name} must have shape (n, 3), got {X.shape}")
+    if len(X) < 1:
+        raise ValueError(f"{name} is empty")
+    if not np.all(np.isfinite(X)):
+        raise ValueError(f"{name} contains NaN or infinite coordinates")
+    return np.ascontiguousarray(X)
+
+
+def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """Rows of ``points`` in Morton (Z-curve) order: neighbours in the order are neighbours in space.
+
+    Rigid motions keep neighbours together, so the grid cells that one box's
+    points visit in turn stay close in memory (fewer cache misses).
+    """
+    lo = points.min(axis=0)
+    scale = (2**bits - 1) / max(float(np.max(points.max(axis=0) - lo)), 1e-300)
+    q = ((points - lo) * scale).astype(np.int64)
+    code = np.zeros(len(points), dtype=np.int64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
+    return np.argsort(code, kind="stable")
+
+
+def inlier_count(n: int, trim: float) -> int:
+    """``k = n - floor(trim n)``, at least 1."""
+    return max(1, n - int(np.floor(trim * n + 1e-12)))
+
+
+def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim: float = 0.0,
+                 reflection: bool = False, max_evaluations: int | None = None, time_limit: float | None = None,
+                 grid_size: int | None = GRID_SIZE, index: ModelIndex | None = None) -> FragmentFit:
+    """Globally optimal rigid closest-point fit of ``fragment`` to ``model``, with a certificate.
+
+    Parameters
+    ----------
+    fragment : array_like, shape (n, 3)
+        Points of the partial specimen.
+    model : array_like, shape (m, 3)
+        Points of the complete model (all its vertices, or a dense sample).
+    rtol, atol : float
+        Stop when ``energy - lower_bound <= max(atol, rtol * energy)``
+        (``atol`` in squared model units; Go-ICP's MSE threshold ``e`` is
+        ``atol = e * k``).  ``atol`` is raised to at least
+        ``RESOLUTION * n * extent^2``, the rounding floor of the energies.
+    trim : float
+        Fraction in ``[0, 1)`` of fragment points allowed to be outliers: the
+        energy sums the best ``k = n - floor(trim n)`` points.
+    reflection : bool
+        Also search ``det R = -1`` (a mirrored fragment).
+    max_evaluations : int, optional
+        Budget in translation-box evaluations; exceeded -> ``certified=False``.
+    time_limit : float, optional
+        Budget in seconds; exceeded -> ``certified=False``.
+    grid_size : int or None
+        Nodes per axis of the certified distance grid
+        (:func:`morphoalign.closest.build_distance_grid`); ``None`` evaluates
+        every box with exact closest points.
+    index : ModelIndex, optional
+        A prebuilt :func:`morphoalign.closest.build_model_index` of ``model``
+        (reused across fragments); ``grid_size`` is then ignored.
+
+    Returns
+    -------
+    FragmentFit
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, non-finite coordinates or bad options.
+    """
+    start = time.perf_counter()
+    P0 = _check_points("fragment", fragment)
+    Q = _check_points("model", model)
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
+    if not 0 <= trim < 1:
+        raise ValueError(f"trim must be in [0, 1), got {trim}")
+    if max_evaluations is not None and max_evaluations < 1:
+        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
+    if time_limit is not None and not time_limit > 0:
+        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    if grid_size is not None and grid_size < 2:
+        raise ValueError(f"grid_size must be at least 2 or None, got {grid_size}")
+    if index is None:
+        index = build_model_index(Q, grid_size=grid_size)
+    elif len(index.points) != len(Q) or not np.array_equal(index.points, Q):
+        raise ValueError("index was not built from model")
+    index_seconds = time.perf_counter() - start
+
+    # Squared distances are computed to about 1e-16 of the squared extent each;
+    # gaps below this floor cannot be certified (a fragment lying exactly on the
+    # model has F* = 0, which no relative tolerance alone can certify).
+    extent = float(max(np.max(np.ptp(Q, axis=0)), np.max(np.ptp(P0, axis=0)), 1e-300))
+    atol = max(atol, RESOLUTION * len(P0) * extent * extent)
+    centroid = P0.mean(axis=0)
+    order = locality_order(P0)
+    P = P0[order] - centroid
+    n = len(P)
+    k = inlier_count(n, trim)
+    box_centre, box_half = translation_box(Q, P, k)
+    context = _Context(P=P, index=index, inliers=k, rotation_constant=rotation_constant(P),
+                       outlier_sum=outlier_norm_sum(P, k), box_centre=box_centre, box_half=box_half,
+                       use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1))
+
+    # Seed: ICP from the principal-axis starts, each placed on the model's centroid.
+    best = None
+    for R0 in principal_axis_starts(P, Q - Q.mean(axis=0), reflection=reflection):
+        R, t, energy, _ = icp(P, index, R0, Q.mean(axis=0), k)
+        if best is None or energy < best[2]:
+            best = (R, t, energy)
+    R_seed, t_seed, e_seed = best
+
+    deadline = None if time_limit is None else start + time_limit
+    outer = RotationSearch(context, reflection=reflection, max_evaluations=max_evaluations, deadline=deadline)
+    result = search(outer, rtol=rtol, atol=atol, chunk=OUTER_CHUNK * 4, incumbent=e_seed,
+                    incumbent_state={"rotation": R_seed[None], "translation": t_seed[None],
+                                     "bound": np.full(1, -np.inf)})
+
+    R = np.asarray(result.best_state["rotation"][0], dtype=np.float64)
+    t = np.asarray(result.best_state["translation"][0], dtype=np.float64)
+    # The incumbent's value may come from grid upper bounds: polish and re-evaluate exactly.
+    R, t, energy, _ = icp(P, index, R, t, k)
+    _, rows, _ = trimmed_energy(index, P @ R.T + t, k)
+    lower = float(min(max(result.lower[0], 0.0), energy))
+    gap = max(energy - lower, 0.0)
+    certified = bool(gap <= max(atol, rtol * energy))
+    # The engine certified against its incumbent, which may be a grid upper bound
+    # above the exact energy; the claim made here is about the exact energy.
+    engine_reason = "resolution" if result.stop_reason[0] == "certified" else result.stop_reason[0]
+    stop = "certified" if certified else (outer.budget_reason or engine_reason)
+    translation = t - R @ centroid
+    return FragmentFit(rotation=R, translation=translation, energy=float(energy),
+                       rmse=float(np.sqrt(max(energy, 0.0) / k)), inliers=np.sort(order[rows]).astype(np.int64),
+                       lower_bound=lower, gap=float(gap), certified=certified,
+                       reflection=bool(np.linalg.det(R) < 0), outer_evaluations=outer.outer_evaluations,
+                       inner_evaluations=context.inner_evaluations, exact_evaluations=context.exact_evaluations,
+                       evaluations_per_depth=[int(x) for x in result.evaluations_per_round],
+                       seconds=time.perf_counter() - start, index_seconds=index_seconds,
+                       stop_reason=stop, trim=float(trim))

@@ -1,0 +1,187 @@
+"""fit_fragment: certified rigid closest-point fits against an independent oracle and known transforms."""
+
+import numpy as np
+import pytest
+from registration_oracles import random_rotation
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from morphoalign import FragmentFit, fit_fragment
+from morphoalign.io import load_mesh
+from morphoalign.sampling import farthest_point_sampling
+
+
+def _energy(P, tree, R, t, k):
+    d, _ = tree.query(P @ R.T + t)
+    return float(np.sum(np.sort(d * d)[:k]))
+
+
+def _icp(P, Q, tree, R, t, k, iterations=60):
+    """Trimmed ICP with scipy's k-d tree and Kabsch (independent of the package)."""
+    det = np.sign(np.linalg.det(R))
+    best = (_energy(P, tree, R, t, k), R, t)
+    for _ in range(iterations):
+        d, j = tree.query(P @ R.T + t)
+        rows = np.argsort(d)[:k]
+        A, B = P[rows], Q[j[rows]]
+        ca, cb = A.mean(0), B.mean(0)
+        U, _, Vt = np.linalg.svd((B - cb).T @ (A - ca))
+        D = np.diag([1.0, 1.0, det * np.sign(np.linalg.det(U @ Vt))])
+        R = U @ D @ Vt
+        t = cb - R @ ca
+        e = _energy(P, tree, R, t, k)
+        if e >= best[0] - 1e-15:
+            break
+        best = (e, R, t)
+    return best
+
+
+def _inner_translation(P, tree, R, lo, hi, k, per_axis=7):
+    """Best translation for a fixed rotation: a translation grid over the box, refined by translation-only ICP."""
+    axes = [np.linspace(lo[a], hi[a], per_axis) for a in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    X = P @ R.T
+    d, _ = tree.query((X[None] + grid[:, None]).reshape(-1, 3))
+    e = np.sort((d * d).reshape(len(grid), -1), axis=1)[:, :k].sum(1)
+    t = grid[np.argmin(e)]
+    for _ in range(50):
+        d, j = tree.query(X + t)
+        rows = np.argsort(d)[:k]
+        t_new = (tree.data[j[rows]] - X[rows]).mean(0)
+        if np.allclose(t_new, t, atol=1e-14):
+            break
+        t = t_new
+    return t
+
+
+def oracle_minimum(P, Q, k, *, reflection, per_axis=9):
+    """Dense grid of rotations (both components if asked), best translation for each, ICP from every one."""
+    tree = cKDTree(Q)
+    lo, hi = Q.min(0), Q.max(0)
+    a = np.linspace(-np.pi, np.pi, per_axis)
+    r = np.stack(np.meshgrid(a, a, a, indexing="ij"), -1).reshape(-1, 3)
+    r = r[np.linalg.norm(r, axis=1) <= np.pi]
+    best = np.inf
+    for sign in (1.0, -1.0) if reflection else (1.0,):
+        for R in sign * Rotation.from_rotvec(r).as_matrix():
+            t = _inner_translation(P, tree, R, lo, hi, k)
+            best = min(best, _icp(P, Q, tree, R, t, k)[0])
+    return best
+
+
+def _surface(rng, m):
+    u, v = rng.uniform(-1, 1, (2, m))
+    return np.c_[u, v, 0.4 * np.sin(2.5 * u) * np.cos(1.5 * v) + 0.2 * u * v]
+
+
+@pytest.mark.parametrize("case", [0, 2, 3])
+def test_oracle_never_beats_the_certificate(case):
+    rng = np.random.default_rng(10 + case)
+    Q = _surface(rng, 150)
+    n = 8 if case < 3 else 10
+    if case == 2:
+        P = rng.normal(size=(n, 3)) * 0.5  # a fragment that does not lie on the model
+    else:
+        P = Q[rng.permutation(len(Q))[:n]] + rng.normal(size=(n, 3)) * 0.03
+    P = P @ random_rotation(rng).T + rng.normal(size=3)
+    trim = 0.0
+    fit = fit_fragment(P, Q, rtol=1e-3, trim=trim, reflection=case == 2)
+    k = n - int(trim * n)
+    assert fit.certified
+    oracle = oracle_minimum(P, Q, k, reflection=case == 2, per_axis=7)
+    assert fit.lower_bound <= oracle + 1e-12
+    assert fit.energy <= oracle + 1e-3 * fit.energy + 1e-12
+    # the reported energy is the exact energy of the reported transform
+    assert fit.energy == pytest.approx(_energy(P, cKDTree(Q), fit.rotation, fit.translation, k), rel=1e-9, abs=1e-15)
+
+
+@pytest.fixture
+def molar(shared_data):
+    return load_mesh(shared_data / "teeth15" / "meshes" / "003.off").vertices
+
+
+def _cut(V, fraction, rng):
+    """Vertices on one side of a random plane: about ``fraction`` of the (evenly meshed) surface."""
+    u = rng.normal(size=3)
+    u /= np.linalg.norm(u)
+    side = (V - V.mean(0)) @ u
+    return V[side <= np.quantile(side, fraction)]
+
+
+@pytest.mark.parametrize("fraction", [0.3, 0.5, 0.7])
+def test_known_transform_is_recovered(molar, fraction):
+    rng = np.random.default_rng(int(fraction * 10))
+    size = float(np.linalg.norm(np.ptp(molar, axis=0)))
+    part = _cut(molar, fraction, rng)
+    fragment = part[farthest_point_sampling(part, 30)] + rng.normal(size=(30, 3)) * 1e-3 * size
+    R, t = random_rotation(rng), rng.normal(size=3) * size
+    moved = fragment @ R.T + t
+    fit = fit_fragment(moved, molar, rtol=0.05)
+    assert fit.certified and not fit.reflection
+    placed = fit.apply(moved)
+    assert np.max(np.linalg.norm(placed - fragment, axis=1)) < 0.01 * size
+    assert np.degrees(Rotation.from_matrix(fit.rotation @ R).magnitude()) < 1.0
+
+
+def test_mirrored_fragment_is_found_and_flagged(molar):
+    rng = np.random.default_rng(7)
+    size = float(np.linalg.norm(np.ptp(molar, axis=0)))
+    part = _cut(molar, 0.6, rng)
+    fragment = part[farthest_point_sampling(part, 30)] + rng.normal(size=(30, 3)) * 1e-3 * size
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    moved = fragment @ (random_rotation(rng) @ mirror).T + rng.normal(size=3) * size
+    fit = fit_fragment(moved, molar, rtol=0.05, reflection=True)
+    assert fit.certified and fit.reflection
+    assert np.linalg.det(fit.rotation) < 0
+    assert np.max(np.linalg.norm(fit.apply(moved) - fragment, axis=1)) < 0.01 * size
+    # without reflections nothing fits: even the best rotation found is far worse
+    rigid = fit_fragment(moved, molar, rtol=0.05, reflection=False, max_evaluations=20000)
+    assert not rigid.reflection and rigid.energy > 10 * fit.energy
+
+
+def test_result_round_trips_and_applies():
+    rng = np.random.default_rng(3)
+    Q = _surface(rng, 100)
+    P = Q[:6] @ random_rotation(rng).T + 0.5
+    fit = fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000)
+    again = FragmentFit.from_json(fit.to_json())
+    assert np.array_equal(again.rotation, fit.rotation) and again.energy == fit.energy
+    assert np.array_equal(again.inliers, fit.inliers)
+    assert np.allclose(fit.apply(P), P @ fit.rotation.T + fit.translation)
+    assert fit.rmse == pytest.approx(np.sqrt(fit.energy / 6))
+    assert fit.gap == pytest.approx(fit.energy - fit.lower_bound)
+    assert 0 <= fit.lower_bound <= fit.energy
+
+
+def test_deterministic():
+    rng = np.random.default_rng(4)
+    Q = _surface(rng, 120)
+    P = Q[rng.permutation(120)[:10]] @ random_rotation(rng).T
+    a, b = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000) for _ in range(2))
+    assert np.array_equal(a.rotation, b.rotation) and np.array_equal(a.translation, b.translation)
+    assert a.lower_bound == b.lower_bound and a.inner_evaluations == b.inner_evaluations
+
+
+def test_budget_stops_uncertified():
+    rng = np.random.default_rng(5)
+    Q = _surface(rng, 200)
+    P = rng.normal(size=(10, 3))
+    fit = fit_fragment(P, Q, rtol=1e-6, max_evaluations=50)
+    assert not fit.certified and fit.stop_reason == "evaluation budget"
+    assert fit.lower_bound <= fit.energy
+
+
+@pytest.mark.parametrize("kwargs, word", [
+    ({"trim": 1.0}, "trim"), ({"rtol": -1.0}, "rtol"), ({"max_evaluations": 0}, "max_evaluations"),
+    ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"),
+])
+def test_bad_options(kwargs, word):
+    with pytest.raises(ValueError, match=word):
+        fit_fragment(np.zeros((3, 3)) + np.arange(3)[:, None], np.eye(3), **kwargs)
+
+
+@pytest.mark.parametrize("bad, word", [(np.zeros((0, 3)), "fragment"), (np.zeros((4, 2)), "fragment"),
+                                       (np.full((4, 3), np.nan), "fragment")])
+def test_bad_points(bad, word):
+    with pytest.raises(ValueError, match=word):
+        fit_fragment(bad, np.eye(3))
