@@ -8,9 +8,9 @@ Protocols (issue 10; the paper is Dym & Kovalsky 2019, Section 4):
   300^3 distance transform.
 * ``noise`` (Figure 3(b) on this data): 100 view points with Gaussian noise of
   standard deviation sigma (the data's normalised units), MSE threshold 1e-3.
-* ``tolerance`` (Figure 3(a)): 50 view points, sigma = 0.05, tolerance from
-  1e-1 to 1e-6 (MSE), qBnB with exact closest points (no grid).
-* ``teeth``: fragments (30/50/70 % of the surface) of teeth15 molars, 100
+* ``tolerance`` (Figure 3(a)): 50 view points, sigma = 0.05, MSE tolerance
+  1e-1 to 1e-3, qBnB with exact closest points (no grid).
+* ``teeth``: fragments (30 and 70 % of the surface) of teeth15 molars, 100
   farthest points each, light noise, moved by a random rigid motion, to their
   full meshes; both clouds scaled jointly into [-1, 1]^3 for Go-ICP.
 
@@ -132,14 +132,19 @@ def verdict(energy, tol, lower, best):
     return "undecided"
 
 
-def compare(name, model, data, *, mse, trim=0.0, goicp_python, cap, grid_size=128, index=None, rows, rtol=0.0):
-    """One problem, both methods; appends a row and returns it."""
+def compare(name, model, data, *, mse, trim=0.0, goicp_python, cap, grid_size=128, index=None, index_seconds=0.0,
+            rows, rtol=0.0, limit=600.0):
+    """One problem, both methods; appends a row and returns it.
+
+    ``index_seconds`` (the build time of a prebuilt ``index``) is charged to
+    qBnB's total, as Go-ICP builds its transform on every run.
+    """
     n = len(data)
     k = n - int(np.floor(trim * n + 1e-12))
     atol = mse * k
     tree = cKDTree(model)
     fit = fit_fragment(data, model, rtol=rtol, atol=atol, trim=trim, index=index,
-                       grid_size=grid_size, time_limit=600.0)
+                       grid_size=grid_size, time_limit=limit)
     ours = exact_energy(tree, data, fit.rotation, fit.translation, k)
     assert abs(ours - fit.energy) <= 1e-9 * max(ours, 1e-12)
     centred = data - data.mean(axis=0)
@@ -150,11 +155,12 @@ def compare(name, model, data, *, mse, trim=0.0, goicp_python, cap, grid_size=12
     go = run_goicp(goicp_python, model, data, mse=mse, trim=trim, box=(box[0], box[1] + shift), cap=cap)
     tol = max(atol, rtol * ours)
     row = {"problem": name, "n": n, "m": len(model), "mse_tol": mse, "trim": trim,
-           "qbnb_seconds": fit.seconds, "qbnb_index_seconds": fit.index_seconds,
+           "qbnb_seconds": fit.seconds + index_seconds, "qbnb_index_seconds": fit.index_seconds + index_seconds,
            "qbnb_search_seconds": fit.seconds - fit.index_seconds,
            "qbnb_evaluations": fit.inner_evaluations, "qbnb_outer": fit.outer_evaluations,
            "qbnb_exact_evaluations": fit.exact_evaluations, "qbnb_energy": ours, "qbnb_lower": fit.lower_bound,
-           "qbnb_certified": fit.certified, "qbnb_verdict": verdict(ours, tol, fit.lower_bound, ours)}
+           "qbnb_certified": fit.certified, "qbnb_stop": fit.stop_reason,
+           "qbnb_verdict": verdict(ours, tol, fit.lower_bound, ours)}
     if go is None:
         row["goicp"] = "absent"
     elif go.get("capped"):
@@ -179,8 +185,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer sizes, levels and instances")
     parser.add_argument("--goicp-python", default=str(ROOT.parent / "fragment-venv" / "bin" / "python"))
-    parser.add_argument("--goicp-cap", type=float, default=300.0, help="seconds per Go-ICP run")
-    parser.add_argument("--instances", type=int, default=3, help="instances per noise level")
+    parser.add_argument("--goicp-cap", type=float, default=90.0, help="seconds per Go-ICP run")
+    parser.add_argument("--qbnb-limit", type=float, default=90.0, help="time limit of each qBnB fit (s)")
+    parser.add_argument("--instances", type=int, default=1, help="instances per noise level")
     args = parser.parse_args()
     goicp_python = args.goicp_python if Path(args.goicp_python).exists() else None
     if goicp_python is not None:
@@ -196,25 +203,28 @@ def main() -> None:
     t_index = time.perf_counter()
     index = build_model_index(model)
     index_seconds = time.perf_counter() - t_index
+    t_exact = time.perf_counter()
     exact_index = build_model_index(model, grid_size=None)
+    exact_seconds = time.perf_counter() - t_exact
     cap = args.goicp_cap
 
-    for n in ((100, 500) if args.quick else (100, 250, 500, 1000)):
-        compare(f"demo n={n}", model, view[:n], mse=1e-3, goicp_python=goicp_python, cap=cap, index=index, rows=rows)
-    levels = (0.0, 0.05) if args.quick else (0.0, 0.01, 0.02, 0.05, 0.1, 0.2)
+    limit = args.qbnb_limit
+    common = {"goicp_python": goicp_python, "cap": cap, "rows": rows, "limit": limit}
+    for n in ((100, 500) if args.quick else (100, 500, 1000)):
+        compare(f"demo n={n}", model, view[:n], mse=1e-3, index=index, index_seconds=index_seconds, **common)
+    levels = (0.0, 0.05) if args.quick else (0.0, 0.05, 0.1)
     for sigma in levels:
-        for i in range(1 if args.quick else args.instances):
+        for i in range(args.instances):
             rng = np.random.default_rng(100 + i)
             data = _noisy(view[rng.permutation(len(view))[:100]], sigma, rng)
-            compare(f"noise sigma={sigma} #{i}", model, data, mse=1e-3, goicp_python=goicp_python, cap=cap,
-                    index=index, rows=rows)
+            compare(f"noise sigma={sigma} #{i}", model, data, mse=1e-3, index=index, index_seconds=index_seconds,
+                    **common)
     rng = np.random.default_rng(200)
     data = _noisy(view[rng.permutation(len(view))[:50]], 0.05, rng)
-    for tol in ((1e-1, 1e-3) if args.quick else (1e-1, 1e-2, 1e-3, 1e-4, 1e-5, 1e-6)):
-        compare(f"tolerance {tol:g}", model, data, mse=tol, goicp_python=goicp_python, cap=cap, index=exact_index,
-                rows=rows)
+    for tol in ((1e-1, 1e-3) if args.quick else (1e-1, 1e-2, 1e-3)):
+        compare(f"tolerance {tol:g}", model, data, mse=tol, index=exact_index, index_seconds=exact_seconds, **common)
     teeth = DATA / "teeth15" / "meshes"
-    for tooth, fraction in (("001", 0.3), ("002", 0.5), ("003", 0.7)):
+    for tooth, fraction in ((("001", 0.3),) if args.quick else (("001", 0.3), ("003", 0.7))):
         V = load_mesh(teeth / f"{tooth}.off").vertices
         centre, scale = 0.5 * (V.min(0) + V.max(0)), 0.5 * float(np.max(np.ptp(V, axis=0)))
         V = (V - centre) / scale / 1.5  # the fragment's motions stay inside [-1, 1]^3
@@ -226,12 +236,11 @@ def main() -> None:
         from scipy.spatial.transform import Rotation
         R = Rotation.random(random_state=rng).as_matrix()
         moved = (fragment - fragment.mean(0)) @ R.T + rng.uniform(-0.1, 0.1, 3)
-        compare(f"tooth {tooth} {int(fraction * 100)}%", V, moved, mse=1e-4, goicp_python=goicp_python, cap=cap,
-                rows=rows)
-    write_results(rows, index_seconds, index, goicp_python is not None, cap)
+        compare(f"tooth {tooth} {int(fraction * 100)}%", V, moved, mse=1e-4, **common)
+    write_results(rows, index_seconds, index, goicp_python is not None, cap, limit)
 
 
-def write_results(rows, index_seconds, index, have_goicp, cap) -> None:
+def write_results(rows, index_seconds, index, have_goicp, cap, limit) -> None:
     RESULTS.mkdir(parents=True, exist_ok=True)
     lines = ["Rigid closest-point fits: morphoalign qBnB (nested, certified on exact distances) vs Go-ICP", ""]
     lines += [describe(), ""]
@@ -241,6 +250,8 @@ def write_results(rows, index_seconds, index, have_goicp, cap) -> None:
                  f"(grid alone {grid.build_seconds:.2f} s)")
     lines.append("Go-ICP: " + (f"py-goicp 0.0.4 (with one evaluation counter added), 300^3 transform, each run capped "
                                f"at {cap:.0f} s in a subprocess" if have_goicp else "absent (skipped)"))
+    lines.append(f"qBnB: default options (grid {grid.size}^3; exact closest points for the tolerance protocol), "
+                 f"each fit limited to {limit:.0f} s (a fit stopped by it is uncertified: verdict 'undecided').")
     lines.append("Times in seconds (qBnB: index build + search; Go-ICP: transform build + search); "
                  "evaluations: translation boxes evaluated (n closest points each).")
     lines.append("verdict: whether the method's claim 'energy - optimum <= tolerance' is proven with exact distances.")

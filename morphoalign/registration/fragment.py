@@ -18,14 +18,26 @@ cube by an inner qBnB over translations under the cube's centre rotation.
 The inner searches of a chunk of rotation cubes run together as the groups
 of one :func:`morphoalign.registration.search.search` call, and the outer
 search is another call of the same engine.  The bounds are those of
-:mod:`morphoalign.registration.fragment_bounds`: an inner box gets
-``max(F(R_c, x) - k rho^2 - cross, Lipschitz bound)``, an outer cube the
-inner search's lower bound minus ``Delta_R(h)``.  An inner search stops once
-its bracket is within ``max(tol / 2, Delta_R / 4)``, or once its lower bound
-shows the rotation cube discarded or settled; its incumbent starts at
-``ub + Delta_R(h)`` (no box above it can matter to the outer test).  The
-incumbent is seeded with ICP from principal-axis starts and refined by ICP
-from each round's best cube.
+:mod:`morphoalign.registration.fragment_bounds`: an inner box gets the
+largest of ``F(R_c, x) - k rho^2 - cross``, the Lipschitz bound over the box
+and the joint (Go-ICP) bound over the rotation cube times the box plus
+``Delta_R(h)``; an outer cube gets the inner search's lower bound minus
+``Delta_R(h)``.  With ``ub`` the incumbent and ``tol`` the tolerance:
+
+* an inner search stops once its bracket is within ``max(tol / 2, Delta_R / 4)``
+  or its lower bound exceeds ``ub + Delta_R - tol`` (the rotation cube is then
+  discarded or settled); inner boxes above that level are never split;
+* each inner search starts from the parent cube's best translation (a
+  feasible value, hence an incumbent), and a rotation cube whose value there
+  is already at most ``ub + Delta_R - tol`` is split without an inner search
+  (whatever that search found, the cube would be split): its parent's bound,
+  valid on it, stands in;
+* the incumbent is seeded with ICP from the principal-axis starts and
+  refined by ICP from each round's best cube (the engine's ``polish``).
+
+Budgets (``max_evaluations``, ``time_limit``) are kept by the outer problem:
+once spent, the remaining cubes keep their parents' bounds and are not split,
+so the returned lower bound stays certified.
 
 Closest points (:mod:`morphoalign.closest`).  With a distance grid every
 point's distance is first bracketed ``l_i <= d_i <= u_i`` from the grid

@@ -69,7 +69,12 @@ and ``A <= ||P||_F^2``, so ``Delta_R`` is at most the paper's ``2 psi_2(delta_1)
 A true lower bound on a translation cube is also available from the same
 closest-point evaluation and is combined with the quasi-lower bound (the
 larger is used): ``d`` is 1-Lipschitz, so ``F(R_c, x') >= sum over the k
-smallest of max(d_i(x) - rho, 0)^2`` for every ``x'`` in the cube.
+smallest of max(d_i(x) - rho, 0)^2`` for every ``x'`` in the cube.  With the
+rotation as well (Go-ICP's bound): ``||(R - R_c) p_i|| <= 2 sin(theta(h) / 2)
+||p_i||`` for every ``R`` of the rotation cube, so ``F(R, x') >= sum over the
+k smallest of max(d_i(x) - rho - 2 sin(theta(h) / 2) ||p_i||, 0)^2``, which
+bounds ``F*`` itself when the boxes hold the minimiser (so it is compared with
+the inner bounds after adding ``Delta_R(h)``).
 
 Translation box.  ``t* = qbar - R* pbar`` with ``qbar`` the mean of the matched
 model points (inside the model's bounding box) and ``pbar`` the inliers'
