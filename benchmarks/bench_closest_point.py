@@ -274,6 +274,8 @@ def write_results(rows, index_seconds, index, have_goicp, cap, limit) -> None:
                      f"{r['qbnb_verdict']:>10}" + tail)
     lines.append("")
     lines.append("ratio = Go-ICP total seconds / qBnB total seconds (both including their model structures).")
+    lines.append("A certificate with lower = 0 holds because the energy itself is below the tolerance (Go-ICP's easy "
+                 "regime, E* < tolerance); qBnB fits stopped by their time limit are plotted at their count when stopped.")
     (RESULTS / "closest_point.txt").write_text("\n".join(lines) + "\n")
     (RESULTS / "closest_point.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     plot(rows)
