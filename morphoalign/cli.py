@@ -9,16 +9,24 @@ format appears here without an edit. Library errors name parameters
 
 from __future__ import annotations
 
+import os
 import re
+import time
 import warnings
 from typing import Any
 
 import click
 
 from morphoalign import __version__
-from morphoalign.collection.export import FORMATS
+from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES
 from morphoalign.collection.sync import SYNC_METHODS
-from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError, StoredResultsMismatch
+from morphoalign.errors import (
+    Interrupted,
+    MorphoalignError,
+    MorphoalignWarning,
+    ParameterError,
+    StoredResultsMismatch,
+)
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
 from morphoalign.sampling import SAMPLING_MODES
@@ -88,6 +96,10 @@ class _Group(click.Group):
     def _invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
+        except (Interrupted, KeyboardInterrupt) as exc:
+            # What is finished is stored; say so, and exit as a shell expects after Ctrl-C.
+            click.echo(str(exc) if isinstance(exc, Interrupted) else "interrupted", err=True)
+            ctx.exit(130)
         except MorphoalignError as exc:
             if isinstance(exc, ParameterError) and exc.usage:
                 raise UsageProblem(cli_message(exc)) from None
@@ -154,6 +166,13 @@ def workers_option(default: int | None, help: str):
                         help=help)
 
 
+landmark_frame_option = click.option(
+    "--landmark-frame", "landmark_frame", type=click.Choice(LANDMARK_FRAMES), default=None,
+    help="Frame of the landmark files: common (the reference's frame at each specimen's size; on aligned/ID.ply) "
+         "or original (each mesh file's own coordinates; on the input mesh) [default: the run's choice, else "
+         "common].")
+
+
 def quiet_option(help: str = "Print nothing but errors."):
     return click.option("--quiet", "-q", is_flag=True, help=help)
 
@@ -169,7 +188,8 @@ def _options(*decorators):
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="morphoalign")
-def cli() -> None:
+@click.pass_context
+def cli(ctx: click.Context) -> None:
     """morphoalign: certified global alignment of specimen surface meshes.
 
     Point it at a folder of meshes (OFF, PLY, OBJ, STL). It samples each
@@ -179,6 +199,7 @@ def cli() -> None:
 
     Start with `morphoalign align DIR --out OUT`; every command has --help.
     """
+    ctx.meta.setdefault("started", time.monotonic())
 
 
 def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet: bool = False):
@@ -192,6 +213,37 @@ def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet:
         for problem in report.problems:
             click.echo(f"warning: skipping {problem}", err=True)
     return report
+
+
+def names(items, most: int = 10) -> str:
+    """``a, b, c`` for a short list; the first ``most`` and how many more for a long one."""
+    items = list(items)
+    shown = ", ".join(items[:most])
+    return shown if len(items) <= most else f"{shown} and {len(items) - most} more"
+
+
+#: When this process started (set by :func:`main`); None inside a test runner.
+_PROCESS_STARTED: float | None = None
+
+
+def _process_age() -> float | None:
+    """Seconds since this process started (Linux), so that the summary counts start-up and imports too."""
+    try:
+        with open("/proc/self/stat") as fh:
+            ticks = int(fh.read().rsplit(")", 1)[1].split()[19])
+        with open("/proc/uptime") as fh:
+            uptime = float(fh.read().split()[0])
+        return max(uptime - ticks / os.sysconf("SC_CLK_TCK"), 0.0)
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def elapsed(ctx: click.Context) -> float:
+    """The real wall time of the command: since the process started when run from the console script, else
+    since the command was invoked."""
+    if _PROCESS_STARTED is not None:
+        return time.monotonic() - _PROCESS_STARTED
+    return time.monotonic() - ctx.find_root().meta.setdefault("started", time.monotonic())
 
 
 def echo_skipped(problems) -> None:
@@ -266,13 +318,23 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
                  help="Synchronisation of the pairwise transforms into one frame."),
     time_limit_option("Seconds per pair; a pair that runs out is kept uncertified (its result then depends on "
                       "machine speed)."),
+    landmark_frame_option,
+    click.option("--landmarks", "landmarks", type=click.IntRange(min=4), default=None, metavar="N",
+                 help="Pseudo-landmarks per specimen [default: --points]. More than --points gives dense "
+                      "landmarks: the rotations are certified at --points, and each correspondence along the "
+                      "minimum spanning tree is refined from there on a nested N-point sample (not certified "
+                      "unless --certify-landmarks)."),
+    click.option("--certify-landmarks", "certify_landmarks", is_flag=True,
+                 help="Also certify each dense correspondence by qBnB at --landmarks points (much slower)."),
     click.option("--overwrite", is_flag=True, help="Discard existing results in OUT and start afresh."),
     click.option("--report/--no-report", "with_report", default=True, show_default=True,
                  help="Write the PNG/HTML report to OUT/report (re-render later with `morphoalign report`)."),
     quiet_option("No progress or summary; only errors and warnings."),
 )
-def align_command(directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
-                  recursive, strict, workers, scheduler, sync, time_limit, overwrite, with_report, quiet):
+@click.pass_context
+def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
+                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks, certify_landmarks,
+                  overwrite, with_report, quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -294,30 +356,50 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
         directory, out, points=points, method=method, bound=bound, rtol=rtol, atol=atol,
         reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
         strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
-        time_limit=time_limit,
+        time_limit=time_limit, landmark_frame=landmark_frame, landmarks=landmarks,
+        certify_landmarks=certify_landmarks,
     )
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)
     report = None
     if with_report:
         from morphoalign.collection.run import read_results
-        from morphoalign.report.build import build_report
+        from morphoalign.report.build import build_report, previous_settings
 
-        report = build_report(read_results(out), out)
+        result = read_results(out)
+        # the pair, dpi and size of an earlier `report` stay as the user chose them
+        report = build_report(result, out, **previous_settings(out, result))
         for problem in report.not_rendered:
             click.echo(f"warning: {problem.title} not rendered: {problem.reason}", err=True)
     if quiet:
         return
     click.echo(f"aligned {len(summary.specimens)} specimens, {summary.pairs_total} pairs "
                f"({summary.pairs_computed} computed, {summary.pairs_resumed} already stored) "
-               f"in {summary.seconds:.1f} s -> {summary.out}")
+               f"in {elapsed(ctx):.1f} s -> {summary.out}")
+    if summary.added and summary.pairs_resumed:
+        click.echo(f"added {len(summary.added)} specimen(s): {names(summary.added)}")
+    if summary.removed:
+        click.echo(f"removed {len(summary.removed)} specimen(s) no longer in {directory} and their "
+                   f"{summary.pairs_dropped} pair(s): {names(summary.removed)}")
+    if summary.pairs_resolved:
+        click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
+    certified = summary.pairs_total - len(summary.uncertified)
+    if method == "qbnb":
+        click.echo(f"{certified} of {summary.pairs_total} pairs certified to rtol {rtol:g}")
+    else:
+        click.echo(f"{summary.pairs_total} pairs aligned by the local method (no certificate; --method qbnb certifies)")
+    if method == "qbnb" and summary.uncertified:
+        advice = ("run the same command without --time-limit (or with a longer one) to finish them"
+                  if time_limit is not None else "their stop_reason is in pairs.csv")
+        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
+    out_path = summary.out
+    click.echo(f"distance matrix: {out_path / 'distances.csv'}; landmarks: {out_path / 'landmarks.tps'} "
+               f"(also morphologika, CSV and {out_path / 'landmarks'}/ for 3D Slicer)")
     click.echo(f"reference: {summary.reference}")
     if summary.mirrored:
-        click.echo(f"mirrored relative to the reference: {', '.join(summary.mirrored)}")
+        click.echo(f"mirrored relative to the reference ({len(summary.mirrored)}): {names(summary.mirrored)}")
     if summary.outliers:
-        click.echo(f"placed against their own pairwise alignments (check these): {', '.join(summary.outliers)}")
-    if method == "qbnb" and summary.uncertified:
-        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol (see pairs.csv)")
+        click.echo(f"placed against their own pairwise alignments (check these): {names(summary.outliers)}")
     if report is not None:
         click.echo(f"report: {report.index}")
     echo_skipped(summary.skipped)
@@ -328,26 +410,28 @@ def align_command(directory, out, points, method, bound, rtol, atol, no_reflecti
 @_options(
     click.option("--format", "formats", type=click.Choice(("all",) + FORMATS), multiple=True, default=("all",),
                  show_default=True, help="Which exports to regenerate (repeatable)."),
+    landmark_frame_option,
     quiet_option(),
 )
-def export_command(out, formats, quiet):
+def export_command(out, formats, landmark_frame, quiet):
     """Regenerate the exports in OUT from its results store, without recomputing.
 
     OUT is the output folder of `morphoalign align`. The formats are: csv
     (distances.csv, energies.csv, distances.npy, specimens.txt, pairs.csv),
     transforms (transforms.json), aligned (aligned/ID.ply, read from the
     original meshes) and landmarks (landmarks.morphologika.txt,
-    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer).
+    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer), in
+    the frame of --landmark-frame.
 
     Example:
 
     \b
-        morphoalign export teeth_aligned --format landmarks
+        morphoalign export teeth_aligned --format landmarks --landmark-frame original
     """
     from morphoalign.collection.run import export_results
 
     chosen = FORMATS if "all" in formats else tuple(f for f in FORMATS if f in formats)
-    written = export_results(out, chosen)
+    written = export_results(out, chosen, landmark_frame=landmark_frame)
     if not quiet:
         click.echo(f"wrote {len(written)} file(s) in {out} ({', '.join(chosen)})")
 
@@ -516,4 +600,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
 
 def main() -> None:
     """Console-script entry point."""
+    global _PROCESS_STARTED
+    age = _process_age()
+    if age is not None:
+        _PROCESS_STARTED = time.monotonic() - age
     cli()

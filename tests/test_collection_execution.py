@@ -57,7 +57,8 @@ def test_serial_run_solves_each_pair_like_align_pair():
 
 
 def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatch):
-    """The pool's initializer carries the clouds; each task carries two IDs only."""
+    """The pool's initializer carries the clouds; each task carries two IDs only (and the seed of a pair solved
+    again, none here)."""
     recorded = {"init": [], "tasks": []}
     real = execution.ProcessPoolExecutor
 
@@ -79,8 +80,8 @@ def test_process_pool_sends_clouds_once_per_worker_and_names_per_task(monkeypatc
     assert len(recorded["init"]) == 1
     sent_clouds, _ = recorded["init"][0]
     assert all(np.array_equal(sent_clouds[i], clouds[i]) for i in clouds)
-    assert sorted(recorded["tasks"]) == all_pairs(clouds)
-    assert all(len(t) == 2 and all(isinstance(x, str) for x in t) for t in recorded["tasks"])
+    assert sorted(t[:2] for t in recorded["tasks"]) == all_pairs(clouds)
+    assert all(len(t) == 3 and all(isinstance(x, str) for x in t[:2]) and t[2] is None for t in recorded["tasks"])
     for (a, b), r in got.items():
         assert r.energy == align_pair(clouds[a], clouds[b], method="local").energy
 
@@ -109,30 +110,46 @@ class _Terminal(io.StringIO):
         return True
 
 
-def test_progress_plain_lines_when_not_a_terminal():
-    stream = io.StringIO()
-    progress = Progress(20, 0, stream=stream)
+class _Clock:
+    def __init__(self):
+        self.now = 100.0
+
+    def __call__(self):
+        return self.now
+
+
+def test_progress_plain_lines_every_few_seconds_when_not_a_terminal():
+    stream, clock = io.StringIO(), _Clock()
+    progress = Progress(20, 0, stream=stream, clock=clock, interval=5.0)
     progress.start()
     for _ in range(20):
+        clock.now += 1.0  # a pair a second: a line every five pairs, not every pair
         progress.advance()
     progress.close()
     lines = stream.getvalue().splitlines()
     assert lines[0] == "aligning 20 of 20 pairs"
-    assert lines[-1].startswith("20/20 pairs") and "pairs/s" in lines[-1] and "ETA 00:00" in lines[-1]
+    assert lines[-1] == "20/20 pairs  1.00 pairs/s  ETA 00:00"
+    assert "5/20 pairs  1.00 pairs/s  ETA 00:15" in lines
     assert "\r" not in stream.getvalue()
-    assert 10 <= len(lines) <= 13  # one line per tenth, not one per pair
+    assert len(lines) == 1 + 4  # at 5, 10, 15 and 20 pairs
 
 
-def test_progress_redraws_in_place_on_a_terminal_and_resumes_count():
-    stream = _Terminal()
-    progress = Progress(10, 4, stream=stream)
+def test_progress_bar_with_rate_and_eta_on_a_terminal_resumes_count():
+    stream, clock = _Terminal(), _Clock()
+    progress = Progress(10, 4, stream=stream, clock=clock)
     progress.start()
-    for _ in range(6):
+    for _ in range(3):
+        clock.now += 2.0
+        progress.advance()
+    text = stream.getvalue()
+    assert "7/10" in text and "0.50 pairs/s" in text  # three pairs in six seconds
+    assert "0:00:06" in text  # three left at half a pair a second
+    assert "\x1b[" in text or "\r" in text  # drawn in place
+    for _ in range(3):
+        clock.now += 2.0
         progress.advance()
     progress.close()
-    text = stream.getvalue()
-    assert text.startswith("\r[") and text.endswith("\n")
-    assert "4/10 pairs" in text and "10/10 pairs" in text and "#" * 24 in text
+    assert "10/10" in stream.getvalue()
 
 
 def test_quiet_progress_writes_nothing():
@@ -142,3 +159,22 @@ def test_quiet_progress_writes_nothing():
     progress.advance(3)
     progress.close()
     assert stream.getvalue() == ""
+
+
+def test_a_seeded_pair_starts_from_its_seed(monkeypatch):
+    """Pairs solved again get their stored rotation as the solver's initial rotation, on every back end."""
+    import morphoalign.registration.pair as pair
+
+    seen = {}
+    real = pair.align_pair
+
+    def recording(P, Q, **kwargs):
+        seen[len(seen)] = kwargs.get("initial_rotation")
+        return real(P, Q, **kwargs)
+
+    monkeypatch.setattr(pair, "align_pair", recording)
+    clouds = _clouds()
+    keys = all_pairs(clouds)[:2]
+    seed = np.diag([1.0, -1.0, -1.0])
+    run_pairs(clouds, keys, PairOptions(method="local"), lambda *a: None, workers=1, seeds={keys[1]: seed})
+    assert seen[0] is None and np.array_equal(seen[1], seed)

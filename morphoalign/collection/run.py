@@ -9,6 +9,7 @@ be regenerated without recomputing anything.
 
 from __future__ import annotations
 
+import os
 import shutil
 import time
 import warnings
@@ -17,23 +18,33 @@ from pathlib import Path
 from typing import Any, Iterable, TextIO
 
 from morphoalign.collection.execution import PairOptions, Progress, default_workers, run_pairs
-from morphoalign.collection.export import FORMATS, OUTPUT_FILES, OUTPUT_FOLDERS, write_exports
+from morphoalign.collection.export import (
+    FORMATS,
+    LANDMARK_FRAMES,
+    OUTPUT_FILES,
+    OUTPUT_FOLDERS,
+    remove_specimen_files,
+    write_exports,
+)
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
-from morphoalign.collection.pairs import all_pairs, medoid, pair_matrices, pending_pairs
+from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.result import CollectionResult
 from morphoalign.collection.store import (
+    REQUEST_PARAMETERS,
     STORE_NAME,
     ResultsStore,
     StoredSpecimen,
+    StudyChanges,
     check_compatible,
+    relative_mesh_path,
     store_path,
 )
-from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, synchronise
-from morphoalign.errors import MeshError, MorphoalignError, ParameterError
+from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, minimum_spanning_tree, synchronise
+from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError
 from morphoalign.io import load_specimens
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
-from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_specimens
+from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_points, sample_specimens
 
 
 @dataclass
@@ -47,7 +58,16 @@ class AlignSummary:
     skipped : list of MeshError
         Files in the folder that could not be used, with the reason.
     pairs_total, pairs_computed, pairs_resumed : int
-        All pairs; pairs solved by this run; pairs found already in the store.
+        All pairs; pairs solved by this run (new or solved again); pairs
+        taken from the store as they were.
+    pairs_resolved : int
+        Of ``pairs_computed``, stored pairs solved again for a tighter request
+        (a smaller tolerance, no or a longer time limit).
+    added, removed : list of str
+        Specimens new to the store, and stored specimens no longer in the
+        folder (dropped with their pairs).
+    pairs_dropped : int
+        Stored pairs of the removed specimens.
     reference : str
     mirrored : list of str
         Specimens mirrored relative to the reference.
@@ -66,6 +86,10 @@ class AlignSummary:
     pairs_computed: int
     pairs_resumed: int
     reference: str
+    pairs_resolved: int = 0
+    added: list[str] = field(default_factory=list)
+    removed: list[str] = field(default_factory=list)
+    pairs_dropped: int = 0
     mirrored: list[str] = field(default_factory=list)
     outliers: list[str] = field(default_factory=list)
     uncertified: list[tuple[str, str]] = field(default_factory=list)
@@ -99,10 +123,10 @@ def result_parameters(
 
 
 def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
-              time_limit: float | None) -> None:
+              time_limit: float | None, landmark_frame: str | None = None) -> None:
     """Refuse bad values before anything is read or written (each error names its parameter)."""
     choices = (("sampling", sampling, SAMPLING_MODES), ("method", method, METHODS), ("bound", bound, BOUND_NAMES),
-               ("sync", sync, SYNC_METHODS))
+               ("sync", sync, SYNC_METHODS), ("landmark_frame", landmark_frame or "common", LANDMARK_FRAMES))
     for name, value, allowed in choices:
         if value not in allowed:
             raise ParameterError(name, f"must be one of {', '.join(allowed)}, not {value!r}")
@@ -147,6 +171,9 @@ def align_collection(
     sync: str = "spectral",
     scheduler: str | None = None,
     time_limit: float | None = None,
+    landmark_frame: str | None = None,
+    landmarks: int | None = None,
+    certify_landmarks: bool = False,
     progress_stream: TextIO | None = None,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
@@ -188,6 +215,24 @@ def align_collection(
         Address of a Dask distributed scheduler to run the pairs on.
     time_limit : float, optional
         Seconds per pair.
+    landmark_frame : {"common", "original"}, optional
+        Frame of the landmark files (see
+        :func:`morphoalign.collection.export.landmark_coordinates`); kept in
+        the store for later exports. Default: the stored choice, else
+        ``"common"``.
+    landmarks : int, optional
+        Pseudo-landmarks per specimen (default: ``points``).  More than
+        ``points`` gives dense landmarks: each specimen gets a nested
+        ``landmarks``-point sample (its first ``points`` points are the
+        search cloud), and along each edge of the minimum spanning tree the
+        dense correspondence starts from the pair's certified rotation, takes
+        the exact assignment there and refines it by alternating assignment
+        and Procrustes (:func:`dense_correspondences`).  The rotations and
+        distances stay those certified at ``points``; the dense
+        correspondences are local refinements unless ``certify_landmarks``.
+    certify_landmarks : bool
+        Certify each dense correspondence too (a qBnB search at
+        ``landmarks`` points seeded with the refinement; much slower).
     progress_stream : text stream, optional
         Where progress goes (default: standard error).
 
@@ -197,17 +242,24 @@ def align_collection(
 
     Notes
     -----
-    Resuming: a store whose result-changing parameters, specimen set and
-    file contents match is continued; pairs already stored are not
-    recomputed. Anything else is refused unless ``overwrite``.
-    ``N(N-1)/2`` pair solves, then ``O(N^3)`` synchronisation.
+    Resuming and growing: a store with the same fixed parameters (points,
+    method, bound, reflection, seed, sampling) is continued. Specimens new
+    to the folder are sampled and aligned against all others; specimens no
+    longer there are dropped with their pairs; stored pairs that do not meet
+    a tighter request (a smaller ``rtol`` or ``atol``, no or a longer
+    ``time_limit``) are solved again, from their stored rotation; every other
+    stored pair is kept as it is. Specimens are matched by ID, and a kept specimen whose file content
+    changed is refused, as is a folder that shares no specimen with the
+    store, unless ``overwrite``. ``N(N-1)/2`` pair solves, then ``O(N^3)``
+    synchronisation.
 
     Worker processes are started with ``spawn``; a script calling this with
     ``workers > 1`` must do so under ``if __name__ == "__main__":``.
     """
     started = time.monotonic()
     _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
-              time_limit=time_limit)
+              time_limit=time_limit, landmark_frame=landmark_frame)
+    landmarks = _landmark_count(points, landmarks, sampling)
     directory = Path(directory)
     out = Path(out)
     if directory.is_file():
@@ -225,7 +277,6 @@ def align_collection(
     ids = [s.id for s in specimens]
     if reference is not None and reference not in ids:
         raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
-    hashes = {s.id: s.sha256 for s in specimens}
     parameters = result_parameters(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
         time_limit=time_limit, bound=bound, atol=atol,
@@ -236,50 +287,50 @@ def align_collection(
     if overwrite:
         _clear_outputs(out)
 
+    options = PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
+                          time_limit=time_limit)
+    request = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
     with ResultsStore(store_path(out), create=True) as store:
-        if store.is_initialised():
-            check_compatible(out, store.parameters(), store.specimens(), parameters, hashes)
-            store.update_parameters({"reference": reference, "sync": sync})
-        else:
-            stored = [
-                StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
-                               centroid=cloud.centroid, scale=cloud.scale)
-                for s, cloud in zip(specimens, sample_specimens(specimens, points, mode=sampling, seed=seed))
-            ]
-            store.initialise(
-                {
-                    **parameters,
-                    "reference": reference,
-                    "sync": sync,
-                    "input": str(directory.resolve()),
-                    "sha256": hashes,
-                },
-                stored,
-            )
+        changes, dropped = _prepare_store(
+            store, out, directory, specimens, parameters,
+            {"reference": reference, "sync": sync, "landmark_frame": landmark_frame, "landmarks": landmarks,
+             "certify_landmarks": bool(certify_landmarks)}, points=points,
+            sampling=sampling, seed=seed)
         clouds = {s.id: s.cloud for s in store.specimens()}
-        finished = store.finished_pairs()
-        todo = pending_pairs(ids, finished)
+        stored = store.stored_pairs()
+        again = {k for k, pair in stored.items() if needs_solving(pair, options)}
+        todo = sorted(set(pending_pairs(ids, stored)) | again)
         total = len(all_pairs(ids))
         progress = Progress(total, total - len(todo), quiet=quiet, stream=progress_stream)
+
+        def save(a: str, b: str, alignment) -> None:
+            (store.replace_pair if (a, b) in again else store.add_pair)(a, b, alignment, **request)
+
         if todo:
             progress.start()
         try:
-            run_pairs(
-                clouds,
-                todo,
-                PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
-                            time_limit=time_limit),
-                store.add_pair,
-                workers=workers if workers is not None else default_workers(),
-                scheduler=scheduler,
-                progress=progress,
-            )
+            # A pair solved again continues from its stored rotation.
+            seeds = {k: stored[k].alignment.rotation for k in again}
+            run_pairs(clouds, todo, options, save, workers=workers if workers is not None else default_workers(),
+                      scheduler=scheduler, progress=progress, seeds=seeds)
+        except KeyboardInterrupt:
+            progress.close()
+            todo = []  # the bar is closed
+            raise Interrupted(len(store.finished_pairs()), total, out) from None
         finally:
             if todo:
                 progress.close()
+        try:
+            dense_correspondences(store, specimens, options, workers=workers, scheduler=scheduler,
+                                  quiet=quiet, progress_stream=progress_stream)
+        except KeyboardInterrupt:
+            raise Interrupted(total, total, out) from None
 
-    result = read_results(out)
-    write_exports(out, result, FORMATS)
+    try:
+        result = read_results(out)
+        write_exports(out, result, FORMATS, landmark_frame=stored_landmark_frame(result))
+    except KeyboardInterrupt:
+        raise Interrupted(total, total, out) from None
     return AlignSummary(
         out=out,
         specimens=ids,
@@ -287,12 +338,55 @@ def align_collection(
         pairs_total=total,
         pairs_computed=len(todo),
         pairs_resumed=total - len(todo),
+        pairs_resolved=len(again),
+        added=changes.added if changes.kept else [],
+        removed=changes.removed,
+        pairs_dropped=dropped,
         reference=result.sync.reference,
         mirrored=sorted(i for i, m in result.sync.mirrored.items() if m),
         outliers=list(result.sync.outliers),
         uncertified=sorted(k for k, p in result.pairs.items() if not p.certified),
         seconds=time.monotonic() - started,
     )
+
+
+def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int) -> list[StoredSpecimen]:
+    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
+    return [StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
+                           centroid=cloud.centroid, scale=cloud.scale,
+                           relative_path=relative_mesh_path(s.path, directory))
+            for s, cloud in zip(specimens, clouds)]
+
+
+def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, parameters: dict, choices: dict, *,
+                   points: int, sampling: str, seed: int) -> tuple[StudyChanges, int]:
+    """Initialise the store, or bring it to the folder's specimens: sample the added ones, drop the removed
+    ones with their pairs, record where every mesh is now and the run's request and choices."""
+    hashes = {s.id: s.sha256 for s in specimens}
+    where = {
+        "input": str(directory.resolve()),
+        # The input folder seen from OUT: a study folder moved or copied as a whole still finds its meshes.
+        "input_from_out": Path(os.path.relpath(directory.resolve(), out.resolve())).as_posix(),
+        "sha256": hashes,
+    }
+    if not store.is_initialised():
+        store.initialise({**parameters, **choices, **where},
+                         _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed))
+        return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
+    stored_parameters = store.parameters()
+    changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
+    added = [s for s in specimens if s.id in set(changes.added)]
+    store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed))
+    dropped = store.remove_specimens(changes.removed)
+    remove_specimen_files(out, changes.removed)
+    store.update_locations({s.id: (str(Path(s.path).resolve()), relative_mesh_path(s.path, directory))
+                            for s in specimens})
+    # Without --landmark-frame a later run keeps the earlier choice.
+    choices = {**choices, "landmark_frame": choices["landmark_frame"] or stored_parameters.get("landmark_frame")}
+    if choices["certify_landmarks"] != bool(stored_parameters.get("certify_landmarks", False)):
+        store.clear_landmark_pairs()
+    store.update_parameters({**{k: parameters[k] for k in REQUEST_PARAMETERS}, **choices, **where})
+    return changes, dropped
 
 
 def read_results(out: str | Path, *, reference: str | None = None, sync: str | None = None) -> CollectionResult:
@@ -314,7 +408,9 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     with ResultsStore(store_path(out), read_only=True) as store:
         parameters = store.parameters()
         specimens = store.specimens()
-        pairs = store.pairs()
+        stored = store.stored_pairs()
+    rtol = float(parameters.get("rtol") or 0.0)
+    pairs = {k: restate(pair.alignment, rtol, parameters.get("atol")) for k, pair in stored.items()}
     ids = [s.id for s in specimens]
     missing = len(all_pairs(ids)) - len(pairs)
     if missing:
@@ -326,25 +422,133 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
     sync_result = synchronise(graph, chosen, sync_method)
-    correspondences = tree_correspondences(graph, chosen)
     clouds = {s.id: s.cloud for s in specimens}
+    count = landmark_count(parameters)
+    if count > int(parameters["points"]):
+        with ResultsStore(store_path(out), read_only=True) as store:
+            landmark_clouds = store.landmark_clouds(count)
+            dense = alignment_graph(ids, store.landmark_pairs(count))
+        if sorted(landmark_clouds) != ids:
+            raise MorphoalignError(f"{out}: the {count}-point landmark clouds are not all sampled; "
+                                   "run 'morphoalign align' again")
+        correspondences = tree_correspondences(graph, chosen, dense)
+    else:
+        landmark_clouds = clouds
+        correspondences = tree_correspondences(graph, chosen)
     return CollectionResult(
         specimens=ids,
         parameters=parameters,
         clouds=clouds,
         centroids={s.id: s.centroid for s in specimens},
         scales={s.id: s.scale for s in specimens},
-        mesh_paths={s.id: s.mesh_path for s in specimens},
+        mesh_paths={s.id: str(mesh_location(out, parameters, s)) for s in specimens},
         pairs=pairs,
         energies=matrices.energies,
         distances=matrices.distances,
         sync=sync_result,
-        landmarks=landmarks_in_common_frame(clouds, sync_result.transforms, correspondences.order),
+        landmarks=landmarks_in_common_frame(landmark_clouds, sync_result.transforms, correspondences.order),
         mst_edges=correspondences.tree_edges,
         correspondences=correspondences.order,
+        landmark_clouds=landmark_clouds,
     )
 
 
-def export_results(out: str | Path, formats: Iterable[str] = FORMATS) -> list[Path]:
-    """Regenerate exports in ``out`` from its store, without recomputing any pair."""
-    return write_exports(out, read_results(out), formats)
+def landmark_count(parameters: dict) -> int:
+    """Pseudo-landmarks per specimen of a run: its ``landmarks`` parameter, else its ``points``."""
+    return int(parameters.get("landmarks") or parameters["points"])
+
+
+def _landmark_count(points: int, landmarks: int | None, sampling: str) -> int:
+    if landmarks is None:
+        return int(points)
+    if landmarks < points:
+        raise ParameterError("landmarks", f"must be at least points ({points}), not {landmarks}")
+    check_sample_size(landmarks, sampling)
+    return int(landmarks)
+
+
+def dense_correspondences(store: ResultsStore, specimens, options: PairOptions, *, workers: int | None = None,
+                          scheduler: str | None = None, quiet: bool = True,
+                          progress_stream: TextIO | None = None) -> int:
+    """Compute what dense pseudo-landmarks need and the store lacks; returns the correspondences computed.
+
+    For a run whose ``landmarks`` exceed its ``points``: each specimen's
+    nested ``landmarks``-point sample, expressed in the normalised frame of
+    its search cloud (``(x - centroid) / scale``, so its first ``points``
+    rows are the search cloud bit for bit), and, for each edge ``(a, b)`` of
+    the minimum spanning tree of the certified pairs, the correspondence of
+    the two dense clouds: the exact assignment at the pair's certified
+    rotation, refined by alternating assignment and Procrustes
+    (``align_pair(..., method="local", initial_rotation=R_ab)``), or, with
+    ``certify_landmarks``, certified by qBnB from there.  Only the ``N - 1``
+    tree edges are needed, since landmarks are composed along the tree.
+    Each result is committed as it finishes, so an interrupted run resumes.
+    """
+    parameters = store.parameters()
+    points, count = int(parameters["points"]), landmark_count(parameters)
+    if count <= points:
+        return 0
+    stored = {s.id: s for s in store.specimens()}
+    have = store.landmark_clouds(count)
+    meshes = {s.id: s for s in specimens}
+    missing = [sid for sid in sorted(stored) if sid not in have]
+    if missing:
+        dense = {}
+        for sid in missing:
+            raw = sample_points(meshes[sid], count, mode=parameters["sampling"], seed=int(parameters["seed"]))
+            dense[sid] = (raw - stored[sid].centroid) / stored[sid].scale
+        store.add_landmark_clouds(dense)
+        have.update(dense)
+    ids = sorted(stored)
+    pairs = {k: p.alignment for k, p in store.stored_pairs().items()}
+    tree = minimum_spanning_tree(alignment_graph(ids, pairs))
+    done = store.landmark_pairs(count)
+    todo = sorted(tuple(sorted(e)) for e in tree.edges if tuple(sorted(e)) not in done)
+    if not todo:
+        return 0
+    certify = bool(parameters.get("certify_landmarks"))
+    dense_options = PairOptions(method="qbnb" if certify else "local", bound=options.bound, rtol=options.rtol,
+                                atol=options.atol, reflection=options.reflection,
+                                time_limit=options.time_limit if certify else None)
+    progress = Progress(len(todo), 0, quiet=quiet, stream=progress_stream, label="dense correspondences")
+    progress.start()
+    # A refinement takes a fraction of a second: worker processes would cost
+    # more to start than they save; certified ones are worth spreading.
+    if not certify:
+        workers, scheduler = 1, None
+    try:
+        run_pairs(have, todo, dense_options, store.add_landmark_pair,
+                  workers=workers if workers is not None else default_workers(), scheduler=scheduler,
+                  progress=progress, seeds={k: pairs[k].rotation for k in todo})
+    finally:
+        progress.close()
+    return len(todo)
+
+
+def mesh_location(out: Path, parameters: dict, specimen: StoredSpecimen) -> Path:
+    """Where ``specimen``'s mesh is: in the input folder of the last run, else in the folder at the same
+    place relative to ``out`` (a study folder moved or copied whole), else at the path last seen; the first
+    that exists (the first of them when none does)."""
+    relative = specimen.relative_path or Path(specimen.mesh_path).name
+    candidates = []
+    if parameters.get("input"):
+        candidates.append(Path(parameters["input"]) / relative)
+    if parameters.get("input_from_out") is not None:
+        candidates.append(Path(out) / parameters["input_from_out"] / relative)
+    candidates.append(Path(specimen.mesh_path))
+    return next((c for c in candidates if c.is_file()), candidates[0])
+
+
+def stored_landmark_frame(result: CollectionResult) -> str:
+    """The landmark frame chosen for a run (``"common"`` unless one was asked for)."""
+    return result.parameters.get("landmark_frame") or LANDMARK_FRAMES[0]
+
+
+def export_results(out: str | Path, formats: Iterable[str] = FORMATS, *, landmark_frame: str | None = None) -> list[Path]:
+    """Regenerate exports in ``out`` from its store, without recomputing any pair.
+
+    ``landmark_frame`` (``"common"`` or ``"original"``) overrides the run's
+    choice for this export.
+    """
+    result = read_results(out)
+    return write_exports(out, result, formats, landmark_frame=landmark_frame or stored_landmark_frame(result))
