@@ -460,6 +460,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         # Per group, the best new value replaces the incumbent if lower
         # (first minimiser on ties: deterministic).
         nonlocal best_state
+        if not np.any(values < upper[boxes.group]):
+            return  # the common case, without the sort below
         for k in _group_argmin(values, boxes.group, G):
             g = boxes.group[k]
             if values[k] < upper[g]:
