@@ -12,3 +12,12 @@ class MeshError(MorphoalignError):
         self.path = str(path)
         self.reason = reason
         super().__init__(f"{self.path}: {reason}")
+
+
+class PointFileError(MorphoalignError):
+    """A point-set file (TPS, CSV, text) that cannot be used; the message names the file and the reason."""
+
+    def __init__(self, path, reason: str):
+        self.path = str(path)
+        self.reason = reason
+        super().__init__(f"{self.path}: {reason}")
