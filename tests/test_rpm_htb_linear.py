@@ -1,0 +1,259 @@
+"""RPM-HTB case one (2D similarity and affine): kernels, the lower bound, brute force and known truth."""
+
+from itertools import combinations, permutations, product
+
+import numpy as np
+import pytest
+from scipy.optimize import linear_sum_assignment, minimize
+
+from morphoalign.registration.rpm_htb_linear import (
+    AFFINE,
+    SIMILARITY,
+    TRANSFORMS,
+    BoxQuadratic,
+    bilinear_underestimator,
+    partial_assignment,
+    rpm_htb_problem,
+    trilinear_underestimator,
+)
+
+# --- independent oracles ------------------------------------------------------------------------------
+
+
+def similarity_fit(X, Y):
+    """Closed-form least squares ``y ~ z x + t`` in complex numbers: ``(energy, theta = (Re z, Im z, t))``."""
+    x = X[:, 0] + 1j * X[:, 1]
+    y = Y[:, 0] + 1j * Y[:, 1]
+    xc, yc = x - x.mean(), y - y.mean()
+    z = np.vdot(xc, yc) / np.vdot(xc, xc).real
+    t = y.mean() - z * x.mean()
+    energy = float(np.sum(np.abs(y - z * x - t) ** 2))
+    return energy, np.array([z.real, z.imag, t.real, t.imag])
+
+
+def affine_fit(X, Y):
+    """Least squares ``y ~ A x + t``: ``(energy, theta = (a11, a12, a21, a22, t1, t2))``."""
+    design = np.column_stack([X, np.ones(len(X))])
+    coef = np.linalg.lstsq(design, Y, rcond=None)[0]                       # (3, 2): rows x1, x2, 1
+    energy = float(np.sum((design @ coef - Y) ** 2))
+    return energy, np.array([coef[0, 0], coef[1, 0], coef[0, 1], coef[1, 1], coef[2, 0], coef[2, 1]])
+
+
+FITS = {"similarity": similarity_fit, "affine": affine_fit}
+
+
+def all_partial_matchings(n_x, n_y, k):
+    for rows in combinations(range(n_x), k):
+        for cols in permutations(range(n_y), k):
+            yield np.array(rows), np.array(cols)
+
+
+def brute_force(X, Y, k, transform):
+    """``(energy, theta, rows, cols)`` of the best ``k``-matching, each fitted in closed form."""
+    best = (np.inf, None, None, None)
+    for rows, cols in all_partial_matchings(len(X), len(Y), k):
+        energy, theta = FITS[transform](X[rows], Y[cols])
+        if energy < best[0]:
+            best = (energy, theta, rows, cols)
+    return best
+
+
+def normalised(Z):
+    Z = Z - Z.mean(axis=0)
+    return Z / np.sqrt(np.mean(np.sum(Z * Z, axis=1)))
+
+
+def tiny_instance(transform, seed, n_x=4, n_y=5):
+    """A model and a scene holding a noisy mapped copy of part of it plus clutter."""
+    rng = np.random.default_rng(seed)
+    X = normalised(rng.normal(size=(n_x, 2)))
+    family = TRANSFORMS[transform]
+    theta = family.identity + 0.3 * rng.normal(size=family.size)
+    inliers = family.apply(theta, X[: n_x - 1]) + 0.05 * rng.normal(size=(n_x - 1, 2))
+    Y = np.vstack([inliers, rng.normal(size=(n_y - n_x + 1, 2))])
+    return X, normalised(Y)
+
+
+# --- the transformation families and the kernels ----------------------------------------------------
+
+
+@pytest.mark.parametrize("family", [SIMILARITY, AFFINE], ids=lambda f: f.name)
+def test_family_splits_jtj_into_constant_and_feature_patterns(family):
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(6, 2))
+    J = family.jacobians(X)
+    theta = rng.normal(size=family.size)
+    np.testing.assert_allclose(np.einsum("nai,i->na", J, theta), family.apply(theta, X), atol=1e-14)
+    JtJ = np.einsum("nai,naj->nij", J, J)
+    rebuilt = family.constant + np.einsum("nk,kij->nij", family.features(X), family.patterns)
+    np.testing.assert_allclose(JtJ, rebuilt, atol=1e-14)
+    np.testing.assert_allclose(family.apply(family.identity, X), X)
+
+
+@pytest.mark.parametrize("shape, k", [((3, 4), 2), ((4, 3), 2), ((4, 4), 3), ((3, 5), 3), ((5, 3), 3), ((4, 4), 4)])
+def test_partial_assignment_against_enumeration(shape, k):
+    rng = np.random.default_rng(sum(shape) + k)
+    C = rng.normal(size=shape)
+    best = min(C[rows, cols].sum() for rows, cols in all_partial_matchings(*shape, k))
+    match = partial_assignment(C, k)
+    assert len(match.rows) == k and len(set(match.rows)) == k and len(set(match.cols)) == k
+    assert match.value == pytest.approx(best, abs=1e-12)
+    assert match.value == pytest.approx(C[match.rows, match.cols].sum(), abs=1e-12)
+    with pytest.raises(ValueError, match="matches must lie in"):
+        partial_assignment(C, min(shape) + 1)
+
+
+def _sample(lo, hi, rng, count):
+    return lo[:, None, :] + rng.random((len(lo), count, lo.shape[1])) * (hi - lo)[:, None, :]
+
+
+def _random_boxes(rng, count, dimension):
+    lo = rng.normal(size=(count, dimension)) * 2
+    hi = lo + rng.exponential(size=(count, dimension))
+    # boxes straddling zero, touching it and wholly negative or positive all occur
+    lo[: count // 4, -1] = 0.0
+    return lo, hi
+
+
+def test_bilinear_and_trilinear_underestimators_are_never_above_the_monomials():
+    rng = np.random.default_rng(1)
+    lo, hi = _random_boxes(rng, 3000, 3)
+    coef = trilinear_underestimator(lo, hi)
+    points = _sample(lo, hi, rng, 64)
+    corners = lo[:, None, :] + np.array(list(product((0, 1), repeat=3)))[None] * (hi - lo)[:, None, :]
+    for pts in (points, corners):
+        minorant = np.einsum("npi,ni->np", pts, coef[:, :3]) + coef[:, 3:]
+        assert np.all(minorant <= np.prod(pts, axis=2) + 1e-12)
+    lo2, hi2 = lo[:, :2], hi[:, :2]
+    coef2 = bilinear_underestimator(lo2, hi2)
+    pts2 = _sample(lo2, hi2, rng, 64)
+    assert np.all(np.einsum("npi,ni->np", pts2, coef2[:, :2]) + coef2[:, 2:] <= np.prod(pts2, axis=2) + 1e-12)
+
+
+def test_trilinear_underestimator_converges_when_two_ranges_shrink():
+    rng = np.random.default_rng(2)
+    gaps = []
+    for h in (1.0, 1e-1, 1e-2, 1e-3):
+        lo = np.array([[0.4, -0.7, -1.5]])
+        hi = lo + np.array([[h, h, 2.5]])                                  # the third range stays wide
+        coef = trilinear_underestimator(lo, hi)
+        pts = _sample(lo, hi, rng, 2000)
+        gaps.append(np.max(np.prod(pts, axis=2) - (np.einsum("npi,ni->np", pts, coef[:, :3]) + coef[:, 3:])))
+    assert all(b < 0.2 * a for a, b in zip(gaps, gaps[1:]))                 # linear in h
+    assert gaps[-1] < 1e-2
+
+
+@pytest.mark.parametrize("coupled", [False, True])
+def test_box_quadratic_matches_a_general_solver(coupled):
+    rng = np.random.default_rng(3 + coupled)
+    A = rng.normal(size=(4, 4))
+    H = A @ A.T if coupled else np.diag(rng.random(4) + 0.1)
+    if coupled:
+        H[:2, 2:] = H[2:, :2] = 0.0                                          # two 2 x 2 blocks
+    solver = BoxQuadratic(H)
+    g = rng.normal(size=(20, 4)) * 3
+    lo = rng.normal(size=(20, 4)) - 1
+    hi = lo + rng.random((20, 4)) * 2
+    result = solver.solve(g, lo, hi)
+    assert np.all((result.theta >= lo - 1e-12) & (result.theta <= hi + 1e-12))
+    for n in range(20):
+        def q(x):
+            return x @ H @ x + g[n] @ x
+
+        reference = min(minimize(q, lo[n] + rng.random(4) * (hi[n] - lo[n]), jac=lambda x: 2 * H @ x + g[n],
+                                 bounds=list(zip(lo[n], hi[n])), method="L-BFGS-B",
+                                 options={"ftol": 1e-15, "gtol": 1e-12}).fun for _ in range(4))
+        assert result.value[n] <= reference + 1e-9
+        assert result.lower[n] <= result.value[n] and result.lower[n] >= reference - 1e-9
+
+
+# --- the lower bound ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("transform, matches", [("similarity", 3), ("similarity", 4), ("affine", 3), ("affine", 4)])
+def test_bound_function_never_exceeds_the_energy(transform, matches):
+    """``E_l(p, theta) <= E(p, theta)`` on the box, also for fractional ``p`` in the matching polytope."""
+    X, Y = tiny_instance(transform, seed=matches)
+    family = TRANSFORMS[transform]
+    m = family.size
+    problem = rpm_htb_problem(X, Y, family, matches, -3 * np.ones(m), 3 * np.ones(m))
+    assert (len(problem.terms) > 0) == (matches < len(X))                   # all row sums are 1 when n_p = n_x
+    rng = np.random.default_rng(10 + matches)
+    worst = -np.inf
+    for _ in range(200):
+        centre, half = rng.uniform(-2.5, 2.5, m), rng.uniform(0.01, 1.0, m)
+        lo, hi = centre - half, centre + half
+        m0, cost, m2 = problem.lower_bound_function(lo[None], hi[None])
+        P = np.zeros((len(X), len(Y)))
+        for weight in rng.dirichlet(np.ones(3)):
+            P[rng.choice(len(X), matches, replace=False), rng.choice(len(Y), matches, replace=False)] += weight
+        theta = lo + rng.random(m) * (hi - lo)
+        residual = Y[None, :, :] - family.apply(theta, X)[:, None, :]
+        energy = np.sum(P * np.sum(residual**2, axis=2))
+        bound = theta @ problem.H @ theta + m0[0] @ theta + np.sum(cost[0] * P) + m2[0]
+        worst = max(worst, bound - energy)
+    assert worst <= 1e-10
+
+
+@pytest.mark.parametrize("transform, matches", [("similarity", 3), ("affine", 4)])
+def test_box_bounds_bracket_every_matching_and_parameter_of_the_box(transform, matches):
+    X, Y = tiny_instance(transform, seed=20 + matches)
+    family = TRANSFORMS[transform]
+    m = family.size
+    problem = rpm_htb_problem(X, Y, family, matches, -3 * np.ones(m), 3 * np.ones(m))
+    rng = np.random.default_rng(30)
+    matchings = list(all_partial_matchings(len(X), len(Y), matches))
+    rows = np.array([r for r, _ in matchings])
+    cols = np.array([c for _, c in matchings])
+    centre = rng.uniform(-2, 2, size=(12, m))
+    half = rng.uniform(0.05, 1.0, size=(12, m))
+    bounds = problem.bound_boxes(centre - half, centre + half)
+    for b in range(12):
+        for theta in centre[b] + (2 * rng.random((8, m)) - 1) * half[b]:
+            energies = problem.energies(rows, cols, np.broadcast_to(theta, (len(rows), m)))
+            assert bounds.lower[b] <= energies.min() + 1e-10
+        # the upper bound is the energy of a feasible matching and parameter of the root box
+        assert np.all((bounds.theta[b] >= -3) & (bounds.theta[b] <= 3))
+        assert bounds.upper[b] == pytest.approx(problem.energies(bounds.rows[b:b + 1], bounds.cols[b:b + 1],
+                                                                 bounds.theta[b:b + 1])[0])
+
+
+@pytest.mark.parametrize("transform, matches", [("similarity", 3), ("similarity", 4), ("affine", 4)])
+def test_partition_of_the_root_box_brackets_the_brute_force_optimum(transform, matches):
+    """Over any partition of the root box: min lower <= optimum <= min upper; the optimum's box is below it."""
+    X, Y = tiny_instance(transform, seed=40 + matches)
+    family = TRANSFORMS[transform]
+    m = family.size
+    optimum, theta_star, _, _ = brute_force(X, Y, matches, transform)
+    assert np.all(np.abs(theta_star) < 3)                                   # inside the root box: constrained = free
+    problem = rpm_htb_problem(X, Y, family, matches, -3 * np.ones(m), 3 * np.ones(m))
+    cells = np.array(list(product(range(2), repeat=m)), dtype=float)
+    lo, hi = -3 + 3 * cells, 3 * cells
+    bounds = problem.bound_boxes(lo, hi)
+    assert bounds.lower.min() <= optimum + 1e-10 <= bounds.upper.min() + 2e-10
+    home = np.flatnonzero(np.all((theta_star >= lo) & (theta_star <= hi), axis=1))
+    assert np.all(bounds.lower[home] <= optimum + 1e-10)
+
+
+def test_lower_bound_tightens_towards_the_optimum_as_the_box_shrinks():
+    X, Y = tiny_instance("similarity", seed=50)
+    optimum, theta_star, _, _ = brute_force(X, Y, 3, "similarity")
+    problem = rpm_htb_problem(X, Y, SIMILARITY, 3, -3 * np.ones(4), 3 * np.ones(4))
+    lows = [problem.bound_boxes((theta_star - h)[None], (theta_star + h)[None]).lower[0]
+            for h in (1.0, 1e-1, 1e-2, 1e-3, 1e-4)]
+    assert all(b > a for a, b in zip(lows, lows[1:]))
+    assert all(low <= optimum + 1e-10 for low in lows)
+    assert optimum - lows[-1] < 1e-2 * (1.0 + optimum)
+    # and the upper bound of the box around the optimum is the optimum
+    assert problem.bound_boxes((theta_star - 1e-4)[None], (theta_star + 1e-4)[None]).upper[0] == \
+        pytest.approx(optimum, rel=1e-9, abs=1e-12)
+
+
+def test_matching_for_fixed_parameters_is_the_nearest_assignment():
+    X, Y = tiny_instance("similarity", seed=60, n_x=5, n_y=7)
+    problem = rpm_htb_problem(X, Y, SIMILARITY, 5, -3 * np.ones(4), 3 * np.ones(4))
+    theta = np.array([0.9, 0.2, 0.1, -0.1])
+    match = problem.match(theta)
+    cost = np.sum((SIMILARITY.apply(theta, X)[:, None, :] - Y[None]) ** 2, axis=2)
+    rows, cols = linear_sum_assignment(cost)
+    assert match.value == pytest.approx(cost[rows, cols].sum(), rel=1e-12)
