@@ -66,6 +66,10 @@ from itertools import combinations, product
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from morphoalign.assignment import RELATIVE_RESOLUTION, linear_assignment
+from morphoalign.registration.result import homogeneous_matrix
+from morphoalign.registration.search import Boxes, Evaluation, search
+
 # --------------------------------------------------------------------------------------------------
 # Transformation families
 # --------------------------------------------------------------------------------------------------
@@ -184,34 +188,51 @@ def trilinear_terms(family: LinearFamily) -> np.ndarray:
 # Kernels: partial assignment, affine underestimators, box QP
 # --------------------------------------------------------------------------------------------------
 
+#: Largest square assignment given to the auction kernel (its resolution is 1e-9 of the cost spread up to ~1100).
+_AUCTION_SIZE = 1000
+
 
 @dataclass
 class PartialMatching:
-    """An optimal ``k``-cardinality matching: ``rows[t]`` matched to ``cols[t]``, total ``value``."""
+    """An optimal ``k``-cardinality matching: ``rows[t]`` matched to ``cols[t]``.
+
+    ``value`` is its cost; ``lower`` a certified lower bound on the minimum
+    (``value`` itself for an exact solver, less a resolution margin otherwise).
+    """
 
     rows: np.ndarray
     cols: np.ndarray
     value: float
+    lower: float
 
 
 def partial_assignment(cost: np.ndarray, matches: int) -> PartialMatching:
     """Minimum-cost matching of exactly ``matches`` pairs in an ``m x n`` cost matrix.
 
     ``min sum_ij c_ij p_ij`` over 0/1 ``p`` with at most one 1 per row and per
-    column and ``sum p = k``.  With ``k = min(m, n)`` this is a rectangular
-    assignment; otherwise (``m <= n`` after transposing) ``m - k`` dummy
-    columns of cost ``min(c) - 1`` are appended: using every dummy is then
-    strictly better than any matching that leaves one unused (moving a row
-    from a real column to a free dummy lowers the cost), so exactly ``k``
-    rows keep real columns.  One rectangular assignment,
-    ``O(m^2 (n + m - k))`` (scipy's shortest augmenting path).
+    column and ``sum p = k``.  A square matrix with ``k = n`` is the ordinary
+    assignment problem, solved by :func:`morphoalign.assignment.linear_assignment`
+    (exact to ``RELATIVE_RESOLUTION`` of the cost spread, which ``lower``
+    subtracts).  Otherwise, with ``k = min(m, n)`` this is a rectangular
+    assignment; for smaller ``k`` (``m <= n`` after transposing) ``m - k``
+    dummy columns of cost ``min(c) - 1`` are appended: using every dummy is
+    then strictly better than any matching that leaves one unused (moving a
+    row from a real column to a free dummy lowers the cost), so exactly ``k``
+    rows keep real columns.  Both by scipy's shortest augmenting path,
+    ``O(m^2 (n + m - k))``.
     """
     cost = np.asarray(cost, dtype=np.float64)
     m, n = cost.shape
     if not 0 <= matches <= min(m, n):
         raise ValueError(f"matches must lie in [0, {min(m, n)}], got {matches}")
     if matches == 0:
-        return PartialMatching(np.zeros(0, np.int64), np.zeros(0, np.int64), 0.0)
+        return PartialMatching(np.zeros(0, np.int64), np.zeros(0, np.int64), 0.0, 0.0)
+    if m == n == matches and m <= _AUCTION_SIZE:
+        solved = linear_assignment(cost)
+        value = float(solved.cost)
+        spread = float(cost.max() - cost.min())
+        return PartialMatching(np.arange(m, dtype=np.int64), solved.permutation.astype(np.int64), value,
+                               value - 2.0 * RELATIVE_RESOLUTION * spread)
     transposed = m > n
     C = cost.T if transposed else cost
     m, n = C.shape
@@ -224,7 +245,8 @@ def partial_assignment(cost: np.ndarray, matches: int) -> PartialMatching:
         rows, cols = cols, rows
         order = np.argsort(rows)
         rows, cols = rows[order], cols[order]
-    return PartialMatching(rows.astype(np.int64), cols.astype(np.int64), float(cost[rows, cols].sum()))
+    value = float(cost[rows, cols].sum())
+    return PartialMatching(rows.astype(np.int64), cols.astype(np.int64), value, value)
 
 
 def bilinear_underestimator(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
@@ -351,8 +373,12 @@ class BoxQuadratic:
 
     def __init__(self, H: np.ndarray):
         self.H = np.asarray(H, dtype=np.float64)
+        blocks = _components(self.H)
+        # 1 x 1 blocks have a closed form (clip the vertex, or the bound the slope points to)
+        self.singles = np.array([b[0] for b in blocks if len(b) == 1], dtype=np.int64)
+        self.curvature = np.diag(self.H)[self.singles]
         self.blocks = []
-        for block in _components(self.H):
+        for block in (b for b in blocks if len(b) > 1):
             s = len(block)
             Hb = self.H[np.ix_(block, block)]
             patterns = np.array(list(product((0, 1, 2), repeat=s)))          # 0 free, 1 at lo, 2 at hi
@@ -370,7 +396,7 @@ class BoxQuadratic:
                     coupling = 2.0 * Hb[np.ix_(free, np.flatnonzero(state != 0))]
                     rhs = -np.eye(3 * s)[free] - coupling @ fixed             # -g_F - 2 H_FX t_X
                     maps[p, free] = inverse @ rhs
-            self.blocks.append((block, Hb, patterns, maps))
+            self.blocks.append((block, Hb, maps))
 
     def solve(self, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> BoxQP:
         """Minimise over the boxes ``[lo, hi]`` (``(N, m)`` each, with ``g``)."""
@@ -378,7 +404,13 @@ class BoxQuadratic:
         lo = np.broadcast_to(np.asarray(lo, dtype=np.float64), g.shape)
         hi = np.broadcast_to(np.asarray(hi, dtype=np.float64), g.shape)
         theta = np.empty_like(g)
-        for block, Hb, patterns, maps in self.blocks:
+        if len(self.singles):
+            c, gs = self.curvature, g[:, self.singles]
+            flat = c <= 0
+            vertex = -gs / (2.0 * np.where(flat, 1.0, c))
+            edge = np.where(gs > 0, lo[:, self.singles], hi[:, self.singles])
+            theta[:, self.singles] = np.clip(np.where(flat, edge, vertex), lo[:, self.singles], hi[:, self.singles])
+        for block, Hb, maps in self.blocks:
             lb, ub = lo[:, block], hi[:, block]
             data = np.concatenate([g[:, block], lb, ub], axis=1)               # (N, 3 s)
             cand = np.einsum("psk,nk->nps", maps, data)                        # (N, P, s)
@@ -596,7 +628,7 @@ class RpmHtbProblem:
         assignment = np.empty(N)
         for t in range(N):
             match = partial_assignment(cost[t], self.matches)
-            rows[t], cols[t], assignment[t] = match.rows, match.cols, match.value
+            rows[t], cols[t], assignment[t] = match.rows, match.cols, match.lower
         theta = self.fit(rows, cols)
         upper = self.energies(rows, cols, theta)
         # a relative margin for the rounding of the sums keeps the bound on the safe side
@@ -714,7 +746,8 @@ class RpmHtbAlignment:
         Boxes bounded (one ``n_p``-assignment each), plus the ``2 m`` range assignments.
     seconds : float
     stop_reason : str
-        ``"certified"``, ``"max depth"``, ``"time limit"`` or ``"evaluation budget"``.
+        One of :data:`morphoalign.registration.result.STOP_REASONS` (``"max depth"`` when the depth
+        limit ended the search, ``"certified"`` when the gap closed).
     history : list of (int, float, float)
         ``(iteration, upper, lower)`` after each round (squared scene units).
     """
@@ -782,15 +815,11 @@ class RpmHtbSearch:
         self.values = np.zeros(0)
         self.thetas = np.zeros((0, problem.family.size))
 
-    def roots(self):
-        from morphoalign.registration.search import Boxes
-
+    def roots(self) -> Boxes:
         p = self.problem
         return Boxes.roots(0.5 * (p.root_lo + p.root_hi), 0.5 * (p.root_hi - p.root_lo))
 
-    def evaluate(self, boxes, parent_state, incumbent, tolerance):
-        from morphoalign.registration.search import Evaluation
-
+    def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
         bounds = self.problem.bound_boxes(boxes.centres - boxes.half_widths, boxes.centres + boxes.half_widths)
         if self.keep:
             # the best few distinct upper bounds seen, as starts for the final refinement
@@ -870,8 +899,6 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     n_y`` costs plus an ``m``-dimensional box QP; at most ``2^(max_depth+1)``
     boxes are evaluated.
     """
-    from morphoalign.registration.search import search
-
     start = time.perf_counter()
     X = _points("X", X)
     Y = _points("Y", Y)
@@ -914,8 +941,7 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     A, t = family.linear_part(theta)
     linear = (ny.scale / nx.scale) * A
     translation = ny.centre + ny.scale * t - linear @ nx.centre
-    matrix = np.eye(3)
-    matrix[:2, :2], matrix[:2, 2] = linear, translation
+    matrix = homogeneous_matrix(linear, translation)
     correspondence = np.full(len(X), -1, dtype=np.int64)
     correspondence[rows] = cols
     diff = Y[cols] - (X[rows] @ linear.T + translation)
