@@ -13,6 +13,7 @@ from morphoalign.registration.rpm_htb_linear import (
     BoxQuadratic,
     bilinear_underestimator,
     partial_assignment,
+    rpm_htb_linear,
     rpm_htb_problem,
     trilinear_underestimator,
 )
@@ -257,3 +258,160 @@ def test_matching_for_fixed_parameters_is_the_nearest_assignment():
     cost = np.sum((SIMILARITY.apply(theta, X)[:, None, :] - Y[None]) ** 2, axis=2)
     rows, cols = linear_sum_assignment(cost)
     assert match.value == pytest.approx(cost[rows, cols].sum(), rel=1e-12)
+
+
+# --- the search (rpm_htb_linear on the shared engine) --------------------------------------------------
+
+
+def _energy_of(result, X, Y):
+    matched = result.correspondence >= 0
+    diff = Y[result.correspondence[matched]] - result.transform_points(X[matched])
+    return float(np.sum(diff * diff))
+
+
+@pytest.mark.parametrize("transform, matches, seed", [
+    ("similarity", 3, 0), ("similarity", 3, 1), ("similarity", 4, 2), ("affine", 4, 0), ("affine", 4, 1),
+])
+def test_search_against_brute_force(transform, matches, seed):
+    """Lower bound never above the optimum, energy never below it; on these tiny sets it reaches it."""
+    X, Y = tiny_instance(transform, seed)
+    # input units: a shifted, scaled copy of the normalised sets (the solver normalises internally)
+    X, Y = 3.0 * X + [10.0, -4.0], 0.5 * Y - [2.0, 1.0]
+    optimum, theta_star, _, _ = brute_force(X, Y, matches, transform)
+    result = rpm_htb_linear(X, Y, transform=transform, matches=matches, max_depth=8)
+    assert result.lower_bound <= optimum + 1e-9
+    assert result.energy >= optimum - 1e-9
+    assert result.energy == pytest.approx(optimum, rel=1e-7, abs=1e-10)
+    assert result.energy == pytest.approx(_energy_of(result, X, Y), rel=1e-9, abs=1e-12)
+    assert result.gap == pytest.approx(result.energy - result.lower_bound)
+    assert np.count_nonzero(result.correspondence >= 0) == matches
+    matched = result.correspondence[result.correspondence >= 0]
+    assert len(set(matched.tolist())) == matches
+    np.testing.assert_allclose(result.matrix[2], [0.0, 0.0, 1.0])
+    assert result.stop_reason == "max depth" and not result.certified
+    if transform == "similarity":
+        A = result.linear
+        assert A[0, 0] == pytest.approx(A[1, 1]) and A[0, 1] == pytest.approx(-A[1, 0])
+
+
+def test_search_history_and_determinism():
+    X, Y = tiny_instance("similarity", 3)
+    a = rpm_htb_linear(X, Y, matches=3, max_depth=7)
+    b = rpm_htb_linear(X, Y, matches=3, max_depth=7)
+    np.testing.assert_array_equal(a.matrix, b.matrix)
+    np.testing.assert_array_equal(a.correspondence, b.correspondence)
+    assert a.energy == b.energy and a.lower_bound == b.lower_bound and a.evaluations == b.evaluations
+    uppers = [u for _, u, _ in a.history]
+    lowers = [low for _, _, low in a.history]
+    assert all(v >= w for v, w in zip(uppers, uppers[1:])) and all(v <= w for v, w in zip(lowers, lowers[1:]))
+    assert [k for k, _, _ in a.history] == list(range(1, a.iterations + 1))
+    assert a.energy <= uppers[-1] and a.lower_bound >= lowers[-1] - 1e-12
+
+
+@pytest.mark.parametrize("transform", ["similarity", "affine"])
+def test_search_recovers_a_map_with_clutter_away_from_the_shape(transform):
+    """Known truth: 30 model points mapped exactly into a scene that adds 15 clutter points beside them."""
+    rng = np.random.default_rng(7)
+    X = rng.normal(size=(30, 2)) * [1.0, 0.5]
+    if transform == "similarity":
+        angle, scale = 2.3, 1.7
+        A = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    else:
+        A = np.array([[1.2, 0.4], [-0.3, 0.8]])
+    t = np.array([5.0, -2.0])
+    clutter = rng.normal(size=(15, 2)) * 0.5 + [12.0, 3.0]
+    Y = np.vstack([X @ A.T + t, clutter])[rng.permutation(45)]
+    result = rpm_htb_linear(X, Y, transform=transform, matches=30)
+    np.testing.assert_allclose(result.linear, A, atol=1e-6)
+    np.testing.assert_allclose(result.translation, t, atol=1e-6)
+    assert result.energy < 1e-12 * np.sum(Y * Y)
+    np.testing.assert_allclose(Y[result.correspondence], X @ A.T + t, atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, fragment", [
+    ({"transform": "rigid"}, "unknown transform 'rigid'"),
+    ({"matches": 0}, "matches must be a whole number in [1, 4]"),
+    ({"matches": 5}, "matches must be a whole number in [1, 4]"),
+    ({"matches": 2.5}, "matches must be a whole number"),
+    ({"max_depth": -1}, "max_depth must be a non-negative whole number"),
+    ({"refine": -1}, "refine must be a non-negative whole number"),
+    ({"bounds": [1.0, 2.0]}, "bounds must be a number, 4 half-widths"),
+    ({"bounds": [[1, 1, 1, 1], [0, 2, 2, 2]]}, "every upper bound above its lower bound"),
+    ({"rtol": -1.0}, "rtol and atol must be non-negative"),
+    ({"time_limit": 0}, "time_limit must be positive"),
+])
+def test_search_refuses_bad_parameters(kwargs, fragment):
+    X, Y = tiny_instance("similarity", 0)
+    with pytest.raises(ValueError) as info:
+        rpm_htb_linear(X, Y, **kwargs)
+    assert fragment in str(info.value)
+
+
+@pytest.mark.parametrize("X, name", [(np.zeros((4, 3)), "X must have shape (n, 2)"),
+                                     (np.zeros((0, 2)), "X is empty"),
+                                     (np.array([[0.0, np.nan], [1, 1]]), "X contains NaN")])
+def test_search_refuses_bad_point_sets(X, name):
+    with pytest.raises(ValueError, match=name.replace("(", r"\(").replace(")", r"\)")):
+        rpm_htb_linear(X, np.zeros((4, 2)) + np.arange(4)[:, None])
+
+
+# --- known truth: the rpm2d_prgls benchmark (instance 1 of every level) ----------------------------------
+
+
+def _rpm2d(shared_data, shape, category, level, instance=1):
+    import scipy.io
+
+    path = shared_data / "rpm2d_prgls" / f"save_{shape}_{category}_{level}_{instance}.mat"
+    if not path.exists():
+        pytest.skip(f"{path} is not available")
+    mat = scipy.io.loadmat(path)
+    return mat["x1"].astype(float), mat["y2a"].astype(float), mat["y2"].astype(float)
+
+
+def _rms_radius(X):
+    return float(np.sqrt(np.mean(np.sum((X - X.mean(axis=0)) ** 2, axis=1))))
+
+
+# depth 8 (the paper's 10 in the benchmark) keeps these runs to a few seconds each
+@pytest.mark.slow
+@pytest.mark.parametrize("level", range(1, 7))
+def test_occlusion_at_the_true_count_recovers_the_map(shared_data, level):
+    """Scene = part of the deformed model: every scene point ends near the mapped model."""
+    model, scene, _ = _rpm2d(shared_data, "chinese", "occlusion", level)
+    result = rpm_htb_linear(model, scene, matches=len(scene), max_depth=8)
+    mapped = result.transform_points(model)
+    nearest = np.min(np.sum((scene[:, None, :] - mapped[None]) ** 2, axis=2), axis=1)
+    assert np.sqrt(np.mean(nearest)) < 0.5 * _rms_radius(model)
+    # the map is a similarity of about the scene's scale (no collapse onto a few points)
+    assert 0.5 < np.sqrt(abs(np.linalg.det(result.linear))) < 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("level", range(1, 6))
+def test_outlier_tests_at_the_true_count_never_lose_to_the_ground_truth(shared_data, level):
+    """At n_p = n_x the result is at least as good as the true matching with its best similarity.
+
+    Where no other matching is better (the outlier-free level), that is the
+    ground-truth map itself.  The scene's outliers are spread over the
+    shape and the inliers deformed, so at higher levels lower energies exist
+    away from the truth (the paper reports RPM-HTB as not robust to such mixed
+    outliers); the benchmark counts the recoveries.
+    """
+    model, scene, inliers = _rpm2d(shared_data, "fish", "outlier", level)
+    truth_energy, truth_theta = similarity_fit(model, inliers[: len(model)])
+    result = rpm_htb_linear(model, scene, matches=len(model), max_depth=8)
+    assert result.energy <= truth_energy * (1 + 1e-9)
+    assert result.lower_bound <= result.energy
+    if level == 1:
+        truth_map = SIMILARITY.apply(truth_theta, model)
+        assert np.max(np.abs(result.transform_points(model) - truth_map)) < 1e-6 * _rms_radius(model)
+
+
+def test_budgets_end_the_search_with_a_feasible_result():
+    X, Y = tiny_instance("similarity", 4)
+    optimum = brute_force(X, Y, 3, "similarity")[0]
+    for kwargs, reason in (({"time_limit": 1e-9}, "time limit"), ({"max_evaluations": 4}, "evaluation budget")):
+        result = rpm_htb_linear(X, Y, matches=3, refine=0, **kwargs)
+        assert result.stop_reason == reason and not result.certified
+        assert result.lower_bound <= optimum + 1e-12 <= result.energy + 2e-12
+        assert result.energy == pytest.approx(_energy_of(result, X, Y))

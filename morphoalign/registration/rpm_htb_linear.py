@@ -52,9 +52,25 @@ Upper bound (Section 4.4).  The assignment's matching ``P``, with ``theta``
 eliminated by least squares (``H_P theta = a(P)``, inside the root box), gives
 a feasible ``(P, theta)`` and its energy.
 
+Search (Algorithm 1, Section 4.5).  The shared engine
+(:mod:`morphoalign.registration.search`) splits the box of lowest lower
+bound by bisecting its longest edge and stops at a maximum depth (the
+paper's rule, 10; :class:`RpmHtbSearch` supplies the evaluation).  The
+averaged McCormick facets leave a slack of about ``h_a width(v_a) / 2``
+per parameter whatever ``P`` is, with ``v``'s range over *all* matchings,
+so at the paper's depth the bound rarely prunes and the gap stays open:
+the result is the best upper bound found, which a final local descent
+from the best few boxes refines (``refine``; ``0`` for the paper's upper
+bound alone).
+
 Both point sets are centred and scaled to unit RMS radius first (the paper
 rescales to unit size), so that a fixed root box (default ``[-3, 3]`` per
 parameter, as in the paper) fits every pair; results are mapped back.
+
+The ``n_p``-cardinality assignment (:func:`partial_assignment`) and the
+monomial minorants (:func:`trilinear_underestimator`,
+:func:`bilinear_underestimator`) are small kernels kept here behind one
+function each.
 """
 
 from __future__ import annotations
@@ -707,6 +723,8 @@ def rpm_htb_problem(model: np.ndarray, scene: np.ndarray, family: LinearFamily, 
 # The search (the shared branch-and-bound engine) and the entry point
 # --------------------------------------------------------------------------------------------------
 
+#: Default number of best distinct upper bounds refined after the search (``refine``).
+REFINED_STARTS = 20
 #: Most alternations of one local refinement (``refine``); they stop earlier once ``E`` stops falling.
 REFINE_STEPS = 50
 #: Half-width of the default root box in every parameter (normalised coordinates), as in the paper.
@@ -743,7 +761,8 @@ class RpmHtbAlignment:
     iterations : int
         Rounds of the search (boxes split one at a time: ``selection="best"``).
     evaluations : int
-        Boxes bounded (one ``n_p``-assignment each), plus the ``2 m`` range assignments.
+        Assignments solved: one per bounded box, ``2 m`` for the ranges of
+        ``v``, those of the final refinement and the final matching.
     seconds : float
     stop_reason : str
         One of :data:`morphoalign.registration.result.STOP_REASONS` (``"max depth"`` when the depth
@@ -844,7 +863,7 @@ def _points(name: str, X) -> np.ndarray:
 
 
 def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None = None, max_depth: int = 10,
-                   bounds=ROOT_HALF_WIDTH, refine: int = 0, rtol: float = 1e-4, atol: float = 0.0,
+                   bounds=ROOT_HALF_WIDTH, refine: int = REFINED_STARTS, rtol: float = 1e-4, atol: float = 0.0,
                    max_evaluations: int | None = None, time_limit: float | None = None) -> RpmHtbAlignment:
     """Align a 2D model onto a partially overlapping scene with ``n_p`` matches (RPM-HTB, Lian & Zuo).
 
@@ -854,8 +873,9 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     edge; the shared engine), with the convex-envelope lower bound and the
     eliminated-``theta`` upper bound of the module docstring.  As in the
     paper the search stops at a maximum depth: the result is then the best
-    matching found, with the remaining gap; it is certified only when the gap
-    closes to the tolerance.
+    matching found (locally refined, see ``refine``), with the remaining
+    gap; it is certified only when the gap closes to the tolerance, which
+    the paper's bound does not reach at depth 10 on real data.
 
     Parameters
     ----------
@@ -870,6 +890,15 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     max_depth : int
         Boxes this many bisections below the root are not split (the paper's
         stopping rule; 10 in its experiments).
+    refine : int
+        After the search, the ``refine`` best distinct upper bounds found
+        (their least-squares ``theta``) start a local descent alternating the
+        best ``n_p``-matching and least squares (each step never increases
+        ``E``), and the best result is returned.  ``0`` returns the paper's
+        upper bound alone.  The bound cannot prune at the paper's depth, so the
+        search's upper bounds are those of boxes some 0.4-0.75 wide in the
+        normalised parameters: the refinement is what reaches the bottom of
+        the basin (see ``benchmarks/results/rpm2d.txt``).
     bounds : float or array_like, shape (m,) or (2, m)
         Root box of ``theta`` in normalised coordinates (both sets centred,
         unit RMS radius): a half-width for every parameter, one per
@@ -895,39 +924,29 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
 
     Notes
     -----
-    Each evaluation is one ``n_p``-cardinality assignment on the ``n_x x
-    n_y`` costs plus an ``m``-dimensional box QP; at most ``2^(max_depth+1)``
-    boxes are evaluated.
+    Each box costs one ``n_p``-cardinality assignment on the ``n_x x n_y``
+    costs plus an ``m``-dimensional box QP.  At most ``2^(max_depth+1) - 1``
+    boxes are evaluated, and as many are whenever the bound prunes nothing
+    (the usual case at depth 10: the bound's slack is about
+    ``h_a width(v_a) / 2`` per parameter, with ``v``'s range taken over all
+    matchings).  The refinement adds up to ``refine * 50`` assignments.
     """
     start = time.perf_counter()
     X = _points("X", X)
     Y = _points("Y", Y)
-    if transform not in TRANSFORMS:
-        raise ValueError(f"unknown transform {transform!r}; choose one of {', '.join(TRANSFORMS)}")
-    family = TRANSFORMS[transform]
-    limit = min(len(X), len(Y))
-    matches = limit if matches is None else matches
-    if isinstance(matches, bool) or not isinstance(matches, (int, np.integer)) or not 1 <= matches <= limit:
-        raise ValueError(f"matches must be a whole number in [1, {limit}] (min of the set sizes), got {matches!r}")
-    if isinstance(max_depth, bool) or not isinstance(max_depth, (int, np.integer)) or max_depth < 0:
-        raise ValueError(f"max_depth must be a non-negative whole number, got {max_depth!r}")
-    if not (rtol >= 0 and atol >= 0):
-        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
-    if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    family, matches = _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_evaluations,
+                                     time_limit)
     root_lo, root_hi = _root_box(bounds, family)
-
     nx, ny = normalisation(X), normalisation(Y)
-    problem = rpm_htb_problem((X - nx.centre) / nx.scale, (Y - ny.centre) / ny.scale, family, int(matches),
+    problem = rpm_htb_problem((X - nx.centre) / nx.scale, (Y - ny.centre) / ny.scale, family, matches,
                               root_lo, root_hi)
     energy_scale = ny.scale ** 2
     searched = RpmHtbSearch(problem, keep=int(refine))
     result = search(searched, rtol=rtol, atol=atol / energy_scale, max_depth=int(max_depth),
                     max_evaluations=max_evaluations, time_limit=time_limit, selection="best", split="longest",
                     batch=1)
-    theta = result.best_state["theta"][0]
+    # (a time limit can end the search before its first evaluation: start from the identity then)
+    theta = result.best_state["theta"][0] if result.best_state else np.clip(family.identity, root_lo, root_hi)
     refined = 0
     if refine:
         best = np.inf
@@ -937,25 +956,47 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
             if energy < best:
                 best, theta = energy, candidate
     rows, cols, theta = problem.settle(theta)
-    # back to input units: y = s_y T(( x - c_x) / s_x) + c_y
+
+    # back to input units: y = s_y T((x - c_x) / s_x) + c_y
     A, t = family.linear_part(theta)
     linear = (ny.scale / nx.scale) * A
     translation = ny.centre + ny.scale * t - linear @ nx.centre
-    matrix = homogeneous_matrix(linear, translation)
     correspondence = np.full(len(X), -1, dtype=np.int64)
     correspondence[rows] = cols
     diff = Y[cols] - (X[rows] @ linear.T + translation)
     energy = float(np.sum(diff * diff))
     lower = min(float(result.lower[0]) * energy_scale, energy)
     gap = max(energy - lower, 0.0)
+    certified = bool(result.certified[0]) or gap <= max(atol, rtol * energy)
     history = [(k + 1, float(u[0]) * energy_scale, float(low[0]) * energy_scale)
                for k, (_, u, low) in enumerate(result.history)]
-    return RpmHtbAlignment(matrix=matrix, correspondence=correspondence, energy=energy, lower_bound=lower, gap=gap,
-                           certified=bool(result.certified[0]), transform=transform, matches=int(matches),
-                           parameters=theta, iterations=int(result.rounds),
+    return RpmHtbAlignment(matrix=homogeneous_matrix(linear, translation), correspondence=correspondence,
+                           energy=energy, lower_bound=lower, gap=gap, certified=certified, transform=family.name,
+                           matches=matches, parameters=theta, iterations=int(result.rounds),
                            evaluations=int(result.evaluations) + 2 * family.size + refined + 1,
                            seconds=time.perf_counter() - start,
-                           stop_reason=str(result.stop_reason[0]), history=history)
+                           stop_reason="certified" if certified else str(result.stop_reason[0]), history=history)
+
+
+def _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_evaluations,
+                   time_limit) -> tuple[LinearFamily, int]:
+    """The family and ``n_p`` of a call of :func:`rpm_htb_linear`, or a ``ValueError`` naming the parameter."""
+    if transform not in TRANSFORMS:
+        raise ValueError(f"unknown transform {transform!r}; choose one of {', '.join(TRANSFORMS)}")
+    limit = min(len(X), len(Y))
+    matches = limit if matches is None else matches
+    if isinstance(matches, bool) or not isinstance(matches, (int, np.integer)) or not 1 <= matches <= limit:
+        raise ValueError(f"matches must be a whole number in [1, {limit}] (min of the set sizes), got {matches!r}")
+    for name, value in (("max_depth", max_depth), ("refine", refine)):
+        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+            raise ValueError(f"{name} must be a non-negative whole number, got {value!r}")
+    if not (rtol >= 0 and atol >= 0):
+        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
+    if max_evaluations is not None and max_evaluations < 1:
+        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
+    if time_limit is not None and not time_limit > 0:
+        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    return TRANSFORMS[transform], int(matches)
 
 
 def _root_box(bounds, family: LinearFamily) -> tuple[np.ndarray, np.ndarray]:
