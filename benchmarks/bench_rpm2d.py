@@ -6,6 +6,10 @@ RPM-HTB with the similarity and the affine family at ``n_p`` = each fraction
 of the true number of matches (the model size; the scene size for
 occlusion).  Per run: the registration error and the seconds.
 
+Time: wall-clock and the CPU time of the benchmark process (``time.process_time``),
+which on a shared machine is the fairer of the two (the wall-clock grows
+with the other jobs' load).
+
 Error (as the data's README defines it): the RMS distance of the transformed
 model inliers to their ground-truth scene partners (row ``i`` of the model
 matches row ``i`` of ``y2``); for occlusion, where the remaining rows are not
@@ -20,7 +24,7 @@ Runs are appended to ``benchmarks/results/rpm2d.jsonl`` as they finish and a
 rerun skips the runs already there (``--fresh`` starts over), so an
 interrupted benchmark resumes.  The summary (``rpm2d.txt``) and the figure
 (``rpm2d.png``, the paper's Fig. 6 layout: error per level for each shape,
-then seconds per level) are written from all stored runs.
+then CPU seconds per level) are written from all stored runs.
 
 Run: .venv/bin/python benchmarks/bench_rpm2d.py [--instances 10] [--fractions 0.5,0.75,1]
      [--transforms similarity,affine] [--categories def,noise,outlier,occlusion,rot] [--refine N]
@@ -88,14 +92,15 @@ def run_one(method: str, shape: str, category: str, level: int, instance: int, f
     model, scene, inliers = load_instance(shape, category, level, instance)
     n_true = true_matches(category, model, scene)
     matches = max(1, int(round(fraction * n_true)))
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     result = rpm_htb_linear(model, scene, matches=matches, refine=refine, **METHODS[method])
-    seconds = time.perf_counter() - start
+    seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
     error = registration_error(category, model, scene, inliers, result.linear, result.translation)
     radius = float(np.sqrt(np.mean(np.sum((model - model.mean(axis=0)) ** 2, axis=1))))
     return {"method": method, "shape": shape, "category": category, "level": level, "instance": instance,
             "fraction": fraction, "refine": refine, "matches": matches, "model": len(model), "scene": len(scene),
-            "error": error, "relative_error": error / radius, "seconds": seconds, "energy": result.energy,
+            "error": error, "relative_error": error / radius, "seconds": seconds, "cpu_seconds": cpu_seconds,
+            "energy": result.energy,
             "lower_bound": result.lower_bound, "evaluations": result.evaluations, "stop": result.stop_reason}
 
 
@@ -123,12 +128,28 @@ def summarise(rows: list[dict], refine: int) -> str:
               and r["fraction"] == 1.0 and r["refine"] == refine]
     if target:
         seconds = [r["seconds"] for r in target]
-        lines.append(f"instances: {len(target)}; median seconds per instance: {_median(seconds):.2f} "
-                     f"(target < 1 s: {'met' if _median(seconds) < 1.0 else 'not met'}); "
-                     f"mean {np.mean(seconds):.2f}, max {np.max(seconds):.2f}; "
-                     f"recovered {sum(r['relative_error'] < RECOVERED for r in target)}/{len(target)}")
+        cpu = [r["cpu_seconds"] for r in target]
+        lines.append(f"instances: {len(target)}; median per instance: {_median(seconds):.2f} s wall-clock, "
+                     f"{_median(cpu):.2f} s CPU of this process (target < 1 s: "
+                     f"{'met' if _median(cpu) < 1.0 else 'not met'}); mean {np.mean(seconds):.2f} s wall, "
+                     f"{np.mean(cpu):.2f} s CPU; recovered {sum(r['relative_error'] < RECOVERED for r in target)}"
+                     f"/{len(target)}")
+    compared = [r for r in rows if r["method"] == "RPM-HTB similarity" and r["category"] == "outlier"
+                and r["fraction"] == 1.0]
+    refines = sorted({r["refine"] for r in compared})
+    if len(refines) > 1:
+        common = set.intersection(*({(r["shape"], r["level"], r["instance"]) for r in compared if r["refine"] == v}
+                                    for v in refines))
+        lines += ["", "## The final refinement (refine = 0: the paper's upper bound alone), "
+                      f"same {len(common)} outlier instances, similarity, n_p = true count"]
+        for v in refines:
+            picked = [r for r in compared if r["refine"] == v and (r["shape"], r["level"], r["instance"]) in common]
+            lines.append(f"refine {v}: recovered {sum(r['relative_error'] < RECOVERED for r in picked)}/{len(picked)}, "
+                         f"median error {_median([r['error'] for r in picked]):.4f}, median energy "
+                         f"{_median([r['energy'] for r in picked]):.4g}, median CPU "
+                         f"{_median([r['cpu_seconds'] for r in picked]):.2f} s")
     lines += ["", "## Per level: method, refine, shape, category, level, n_p / true, instances, "
-                  "recovered, median error, mean error, median seconds, median evaluations"]
+                  "recovered, median error, mean error, median wall seconds, median CPU seconds, median evaluations"]
     groups: dict[tuple, list[dict]] = {}
     for r in rows:
         groups.setdefault((r["method"], r["refine"], r["shape"], r["category"], r["level"], r["fraction"]), []).append(r)
@@ -137,6 +158,7 @@ def summarise(rows: list[dict], refine: int) -> str:
         lines.append(f"{method}, {ref}, {shape}, {category}, {level}, {fraction:g}, {len(group)}, "
                      f"{sum(r['relative_error'] < RECOVERED for r in group)}, {_median(errors):.4f}, "
                      f"{np.mean(errors):.4f}, {_median([r['seconds'] for r in group]):.2f}, "
+                     f"{_median([r['cpu_seconds'] for r in group]):.2f}, "
                      f"{int(_median([r['evaluations'] for r in group]))}")
     return "\n".join(lines) + "\n"
 
@@ -167,13 +189,13 @@ def plot(rows: list[dict], refine: int, path: Path) -> None:
                       and r["category"] == category]
             levels = sorted({r["level"] for r in picked})
             if levels:
-                axes[2, c].plot(levels, [np.mean([r["seconds"] for r in picked if r["level"] == v]) for v in levels],
+                axes[2, c].plot(levels, [np.mean([r["cpu_seconds"] for r in picked if r["level"] == v]) for v in levels],
                                 label=label, **style)
         axes[0, c].set_title(category)
         axes[2, c].set_xlabel("level")
     for s, shape in enumerate(SHAPES):
         axes[s, 0].set_ylabel(f"{shape}: error")
-    axes[2, 0].set_ylabel("seconds (both shapes)")
+    axes[2, 0].set_ylabel("CPU seconds (both shapes)")
     axes[0, -1].legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -45,7 +45,7 @@ the average of its two McCormick facets (:func:`trilinear_underestimator`,
 
 on the box, and its minimum separates into an ``n_p``-cardinality linear
 assignment over ``p`` (cost ``m_1``) plus a box-constrained convex QP over
-``theta`` (:func:`box_qp`, certified by its linearisation).  Only ``theta``
+``theta`` (:class:`BoxQuadratic`, certified by its linearisation).  Only ``theta``
 is branched: as the box shrinks the facets converge to the monomials.
 
 Upper bound (Section 4.4).  The assignment's matching ``P``, with ``theta``
@@ -441,11 +441,6 @@ class BoxQuadratic:
         grad = 2.0 * theta @ self.H + g
         lower = value + np.sum(np.minimum(grad * (lo - theta), grad * (hi - theta)), axis=1)
         return BoxQP(theta=theta, value=value, lower=np.minimum(lower, value))
-
-
-def box_qp(H: np.ndarray, g: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> BoxQP:
-    """:meth:`BoxQuadratic.solve` for a single use of ``H``."""
-    return BoxQuadratic(H).solve(g, lo, hi)
 
 
 # --------------------------------------------------------------------------------------------------
