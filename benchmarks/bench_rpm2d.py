@@ -134,6 +134,16 @@ def summarise(rows: list[dict], refine: int) -> str:
                      f"{'met' if _median(cpu) < 1.0 else 'not met'}); mean {np.mean(seconds):.2f} s wall, "
                      f"{np.mean(cpu):.2f} s CPU; recovered {sum(r['relative_error'] < RECOVERED for r in target)}"
                      f"/{len(target)}")
+    lines += ["", f"## Overview (refine {refine}): method, n_p / true, category, instances, recovered, "
+                  "median error, median CPU seconds"]
+    overview: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["refine"] == refine:
+            overview.setdefault((r["method"], r["fraction"], list(CATEGORIES).index(r["category"])), []).append(r)
+    for (method, fraction, c), group in sorted(overview.items()):
+        lines.append(f"{method}, {fraction:g}, {list(CATEGORIES)[c]}, {len(group)}, "
+                     f"{sum(r['relative_error'] < RECOVERED for r in group)}, {_median([r['error'] for r in group]):.4f}, "
+                     f"{_median([r['cpu_seconds'] for r in group]):.2f}")
     compared = [r for r in rows if r["method"] == "RPM-HTB similarity" and r["category"] == "outlier"
                 and r["fraction"] == 1.0]
     refines = sorted({r["refine"] for r in compared})
@@ -196,8 +206,14 @@ def plot(rows: list[dict], refine: int, path: Path) -> None:
     for s, shape in enumerate(SHAPES):
         axes[s, 0].set_ylabel(f"{shape}: error")
     axes[2, 0].set_ylabel("CPU seconds (both shapes)")
-    axes[0, -1].legend(fontsize=7)
-    fig.tight_layout()
+    handles: dict[str, object] = {}
+    for ax in axes.flat:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    fig.legend(list(handles.values()), list(handles.keys()), loc="lower center", ncol=min(6, len(handles)), fontsize=8)
+    fig.suptitle("RPM-HTB on rpm2d_prgls: mean registration error and CPU seconds per level (Lian & Zuo Fig. 6 layout)",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
