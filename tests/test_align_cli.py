@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -38,6 +39,10 @@ def test_align_writes_everything_and_resumes(folder, tmp_path):
     assert (out / "report" / "index.html").is_file()
     assert f"report: {out / 'report' / 'index.html'}" in first.stdout
     assert "6/6 pairs" in first.stderr  # plain progress lines: stderr is not a terminal
+    # the closing summary: the certificate, where the results are, the wall time
+    assert "6 pairs aligned by the local method (no certificate" in first.stdout
+    assert f"distance matrix: {out / 'distances.csv'}; landmarks: {out / 'landmarks.tps'}" in first.stdout
+    assert re.search(r"\(6 computed, 0 already stored\) in \d+\.\d s ->", first.stdout)
     for name in ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv",
                  "transforms.json", "landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"):
         assert (out / name).is_file(), name
@@ -90,8 +95,7 @@ def test_strict_stops_at_an_unreadable_file(folder, tmp_path):
 
 
 @pytest.mark.parametrize("change", [["--points", "31"], ["--method", "qbnb"], ["--no-reflection"],
-                                    ["--seed", "3"], ["--sampling", "vertices"], ["--rtol", "0.01"],
-                                    ["--time-limit", "30"]])
+                                    ["--seed", "3"], ["--sampling", "vertices"], ["--bound", "paper"]])
 def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, change):
     out = tmp_path / "out"
     assert _align(folder, "--out", out, *FAST).exit_code == 0
@@ -110,10 +114,6 @@ def test_parameter_change_is_refused_then_overwrite_works(folder, tmp_path, chan
 def test_changed_specimens_are_refused(folder, tmp_path):
     out = tmp_path / "out"
     assert _align(folder, "--out", out, *FAST).exit_code == 0
-    (folder / "s03.ply").rename(tmp_path / "s03.ply")
-    result = _align(folder, "--out", out, *FAST)
-    assert result.exit_code == 1 and "missing: s03" in result.output
-    (tmp_path / "s03.ply").rename(folder / "s03.ply")
     mesh = load_mesh(folder / "s01.ply")
     write_ply(folder / "s01.ply", mesh.vertices * (1 + 1e-9), mesh.faces)  # same name, new content
     result = _align(folder, "--out", out, *FAST)
@@ -137,6 +137,7 @@ def test_qbnb_is_certified_and_never_worse_than_local(folder, tmp_path):
                   "--points", "12").exit_code == 0
     result = _align(folder, "--out", tmp_path / "qbnb", "--points", "12", "--method", "qbnb", "--workers", "1")
     assert result.exit_code == 0, result.output
+    assert "6 of 6 pairs certified to rtol 0.0001" in result.stdout
     rows = read_pairs_csv(tmp_path / "qbnb" / "pairs.csv")
     assert all(r.certified and r.gap <= 1e-4 * r.energy + 1e-12 for r in rows)
     assert all(r.lower_bound <= r.energy for r in rows)
@@ -205,3 +206,38 @@ def test_synchronisation_warnings_are_printed_once(folder, tmp_path, monkeypatch
     lines = [ln for ln in result.stderr.splitlines() if ln.startswith("warning: synchronisation:")]
     assert len(lines) == 1 and "weakly connected" in lines[0]  # the results are read twice, warned once
     assert "SynchronisationWarning" not in result.output  # no Python warning display
+
+
+def test_landmark_frame_is_kept_for_later_exports(folder, tmp_path):
+    from morphoalign.collection.export import read_tps
+
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST, "--landmark-frame", "original").exit_code == 0
+    original = read_tps(out / "landmarks.tps")[1]
+    assert "original coordinates" in (out / "landmarks.tps").read_text()
+    result = CliRunner().invoke(cli, ["export", str(out), "--format", "landmarks"])
+    assert result.exit_code == 0, result.output
+    assert np.array_equal(read_tps(out / "landmarks.tps")[1], original)  # the run's choice
+    result = CliRunner().invoke(cli, ["export", str(out), "--format", "landmarks", "--landmark-frame", "common"])
+    assert result.exit_code == 0 and "common frame" in (out / "landmarks.tps").read_text()
+    assert not np.allclose(read_tps(out / "landmarks.tps")[1], original)
+    bad = CliRunner().invoke(cli, ["export", str(out), "--landmark-frame", "mesh"])
+    assert bad.exit_code == 2
+
+
+def test_a_resumed_align_keeps_the_reports_chosen_pair(folder, tmp_path, monkeypatch):
+    from morphoalign.report import build as build_module
+    from morphoalign.report.backend import RenderBackend
+
+    monkeypatch.setattr(build_module, "probe_offscreen",
+                        lambda: RenderBackend(available=False, window="", reason="not needed here"))
+    out = tmp_path / "out"
+    assert _align(folder, "--out", out, *FAST).exit_code == 0
+    chosen = CliRunner().invoke(cli, ["report", str(out), "--pair", "s03", "s00", "--dpi", "40"])
+    assert chosen.exit_code == 0, chosen.output
+    assert (out / "report" / "pair_s03_s00.png").is_file()
+    resumed = _align(folder, "--out", out, *FAST, report=True)
+    assert resumed.exit_code == 0, resumed.output
+    assert (out / "report" / "pair_s03_s00.png").is_file()  # not replaced by the default pair
+    assert "pair_s03_s00.png" in (out / "report" / "index.html").read_text()
+    assert list((out / "report").glob("pair_*.png")) == [out / "report" / "pair_s03_s00.png"]

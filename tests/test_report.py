@@ -12,14 +12,13 @@ import pytest
 
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 
+import click  # noqa: E402
 import trimesh  # noqa: E402
 from matplotlib.image import imread  # noqa: E402
 from scipy.spatial.distance import cdist  # noqa: E402
 
 from morphoalign.collection.result import CollectionResult, SyncResult, to_common_frame  # noqa: E402
 from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
-import click  # noqa: E402
-
 from morphoalign.errors import ParameterError  # noqa: E402
 from morphoalign.io import write_ply  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
@@ -34,6 +33,7 @@ from morphoalign.report.geometry import (  # noqa: E402
     principal_frame,
     standard_views,
 )
+from morphoalign.report.html import MAX_PAIR_ROWS  # noqa: E402
 from morphoalign.report.style import FigureStyle  # noqa: E402
 
 SHARED_DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data"
@@ -333,7 +333,7 @@ def test_render_tiles_centre_every_specimen(collection, backend, tmp_path):
     for sid in collection.specimens:
         vertices, faces, note = build_module._load_surface(collection, Path("/nonexistent"), sid)
         assert note == "" and faces is not None
-        tiles.append(TileMesh(vertices, faces, collection.sync.mirrored[sid]))
+        tiles.append(TileMesh(vertices, faces))
     sizes = [(round(120 * w / frame.half_height), 120) for w in frame.half_widths]
     rows = list(render_tiles(tiles, frame.views, parallel_scale=frame.half_height, sizes=sizes))
     assert len(rows) == len(collection.specimens)
@@ -363,7 +363,8 @@ def test_common_frame_undoes_the_known_poses(tmp_path):
 # ------------------------------------------------------------------ the report
 
 
-EXPECTED = {"gallery", "overlay", "pair", "distances", "mds", "convergence_pair", "convergence_summary"}
+EXPECTED = {"gallery", "overlay", "pair", "distances", "mds", "landmarks", "residuals", "convergence_pair",
+            "convergence_summary"}
 
 
 def test_build_report_writes_every_figure_as_a_real_picture(collection, tmp_path, backend):
@@ -385,9 +386,13 @@ def test_build_report_writes_every_figure_as_a_real_picture(collection, tmp_path
                     _assert_centred(tile, f"gallery tile {sid}/{k}")
         else:
             _assert_picture(figure.path, style.pixels)
-    # the default pair is the one with the largest gap (the uncertified one)
-    assert (summary.report_dir / "pair_sp01_sp03.png").exists()
+    # the convergence figure shows the weakest certificate (the uncertified pair), the correspondences a
+    # typical pair (median distance), and the captions say so
     assert (summary.report_dir / "convergence_sp01_sp03.png").exists()
+    typical = build_module.median_pair(collection)
+    assert (summary.report_dir / f"pair_{typical[0]}_{typical[1]}.png").exists()
+    captions = {f.name: f.caption for f in summary.figures}
+    assert "median Procrustes distance" in captions["pair"] and "largest optimality gap" in captions["convergence_pair"]
 
 
 def test_index_references_exactly_the_files_that_exist(collection, tmp_path, backend):
@@ -397,7 +402,7 @@ def test_index_references_exactly_the_files_that_exist(collection, tmp_path, bac
     summary = build_report(collection, tmp_path / "out", dpi=60, pair=("sp04", "sp00"))
     links = _links(summary.index)
     assert all(not re.match(r"^[a-z]+://", link) for link in links), "no network resources"
-    files = {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    files = {p.name for p in report_dir.iterdir() if p.name not in ("index.html", "settings.json")}
     assert links == files
     assert "pair_old_one.png" not in files
     assert "pair_sp04_sp00.png" in files
@@ -429,6 +434,15 @@ def test_without_rendering_the_numeric_figures_are_still_made(collection, tmp_pa
     assert "Alignment gallery" in warning and "no off-screen OpenGL backend: test says so" in warning
     assert "gallery.png" not in _links(summary.index)
     assert (summary.report_dir / "pairs.csv").read_text().count("\n") == 1 + len(collection.pairs)
+    # the report's tables share the export's schema and spell booleans as R and pandas read them
+    from morphoalign.collection.export import PAIR_COLUMNS, SPECIMEN_COLUMNS
+
+    pairs_text = (summary.report_dir / "pairs.csv").read_text()
+    specimens_text = (summary.report_dir / "specimens.csv").read_text()
+    assert pairs_text.splitlines()[0] == ",".join(PAIR_COLUMNS)
+    assert specimens_text.splitlines()[0] == ",".join(SPECIMEN_COLUMNS)
+    assert "TRUE" in specimens_text and "FALSE" in specimens_text
+    assert "True" not in pairs_text + specimens_text and "false" not in pairs_text + specimens_text
 
 
 def test_a_figure_that_fails_is_named_and_the_rest_are_made(collection, tmp_path, monkeypatch):
@@ -566,7 +580,7 @@ def test_report_command_end_to_end_from_a_real_store(tmp_path, method, monkeypat
     assert res.exit_code == 0, res.output
     report_dir = out / "report"
     links = _links(report_dir / "index.html")
-    assert links == {p.name for p in report_dir.iterdir() if p.name != "index.html"}
+    assert links == {p.name for p in report_dir.iterdir() if p.name not in ("index.html", "settings.json")}
     pngs = sorted(report_dir.glob("*.png"))
     rendering = method == "qbnb" and probe_offscreen().available
     expected = len(EXPECTED) - (0 if rendering else 1)
@@ -574,7 +588,11 @@ def test_report_command_end_to_end_from_a_real_store(tmp_path, method, monkeypat
     for png in pngs:
         _assert_picture(png, None if png.name == "gallery.png" else (300, 200))
     text = (report_dir / "index.html").read_text(encoding="utf-8")
-    assert f"<td><code>{method}</code></td>" in text
+    # parameters as a user says them
+    said = {"qbnb": "qbnb (certified global optimum)", "local": "local (auto3dgm&#x27;s principal-axis starts"}[method]
+    assert f"<th>method</th><td><code>{said}" in text
+    assert "<th>time limit</th><td><code>none</code>" in text
+    assert "<th>reference</th><td><code>medoid (" in text
 
 
 def test_report_command_without_a_store_fails_in_one_line(tmp_path):
@@ -606,3 +624,84 @@ def test_real_molar_is_centred_in_its_tiles(backend):
     (row,) = render_tiles([TileMesh(vertices, specimen.faces)], views, parallel_scale=half, sizes=[(150, 150)] * 3)
     for k in range(3):
         _assert_centred(row[k], f"{path.name} view {k}")
+
+
+# ------------------------------------------------------------------ readable from 5 to 500 specimens
+
+
+def _label_boxes(fig, ax):
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    return [t.get_window_extent(renderer) for t in ax.texts]
+
+
+def _no_overlap(boxes):
+    for k, a in enumerate(boxes):
+        for b in boxes[k + 1:]:
+            assert not a.overlaps(b), (a, b)
+
+
+@pytest.fixture(scope="module")
+def study_of_120(tmp_path_factory):
+    result, _ = make_collection(tmp_path_factory.mktemp("big"), n=120, k=20, mirrored=tuple(range(1, 120, 3)),
+                                uncertified=())
+    return result
+
+
+@pytest.mark.parametrize("n", [5, 25])
+def test_small_mds_names_every_specimen_without_overlaps(tmp_path, n):
+    from morphoalign.report.figures import draw_mds
+
+    result, _ = make_collection(tmp_path / "m", n=n, k=12, mirrored=(1, 2), uncertified=())
+    mds = classical_mds(result.distances, 2)
+    figure = draw_mds(mds, result.specimens, [], result.specimens[0], [result.sync.mirrored[s] for s in
+                      result.specimens], FigureStyle(dpi=60))
+    ax = figure.axes[0]
+    assert sorted(t.get_text() for t in ax.texts) == sorted(result.specimens)
+    _no_overlap(_label_boxes(figure, ax))
+
+
+def test_large_study_figures_stay_readable(study_of_120):
+    from morphoalign.report.figures import (
+        MAX_TICK_LABELS,
+        MDS_FEW_LABELS,
+        OVERLAY_SPECIMENS,
+        draw_distances,
+        draw_mds,
+        draw_overlay,
+    )
+
+    result, style = study_of_120, FigureStyle(dpi=60)
+    ids = result.specimens
+    mirrored = [result.sync.mirrored[s] for s in ids]
+    # MDS: a few names that matter, none overprinting another
+    figure = draw_mds(classical_mds(result.distances, 2), ids, [], ids[0], mirrored, style, outliers=[ids[7]])
+    ax = figure.axes[0]
+    names = [t.get_text() for t in ax.texts]
+    assert 3 <= len(names) <= MDS_FEW_LABELS and ids[0] in names and ids[7] in names
+    _no_overlap(_label_boxes(figure, ax))
+    # heatmap: a stride of names, readable size
+    figure = draw_distances(result.distances, ids, cluster_order(result.distances), style)
+    heat = figure.axes[1]
+    for ticks in (heat.get_xticklabels(), heat.get_yticklabels()):
+        assert 20 <= len(ticks) <= MAX_TICK_LABELS
+        assert min(t.get_fontsize() for t in ticks) >= 5.5
+    # overlay: a density and a few coloured specimens, a short legend, panels that are not postage stamps
+    frame = build_module._frame(result, Path("/nonexistent"))
+    figure = draw_overlay([frame.common_clouds[s] for s in ids], ids, ids[0], frame.views, frame.half_extent, style,
+                          shown=list(range(1, 8)))
+    legend = figure.axes[3].get_legend()
+    assert len(legend.get_texts()) <= OVERLAY_SPECIMENS
+    figure.canvas.draw()
+    for ax in figure.axes[:3]:
+        assert ax.get_position().width > 0.25 and ax.get_xlabel().startswith("axis ")
+
+
+def test_large_study_report_is_complete_and_light(study_of_120, tmp_path):
+    summary = build_report(study_of_120, tmp_path / "out", dpi=50, probe=_unavailable)
+    assert {f.name for f in summary.figures} == EXPECTED - {"gallery"}
+    for figure in summary.figures:
+        _assert_picture(figure.path, FigureStyle(dpi=50).pixels)
+    index = summary.index.read_text(encoding="utf-8")
+    assert index.count("<tr") < 3 * MAX_PAIR_ROWS + 200  # tables are capped; every row is in the CSVs
+    assert (summary.report_dir / "mds.csv").read_text().count("\n") == 1 + 120

@@ -37,6 +37,18 @@ def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarra
     return centred @ np.asarray(rotation, dtype=float).T / float(scale)
 
 
+def orient_faces(faces, rotation) -> np.ndarray:
+    """Triangles of a mesh moved by the orthogonal ``rotation``, wound so that its normals still point outwards.
+
+    A reflection (``det < 0``) turns every triangle's winding, so normals
+    computed from it would point inwards (inside-out shading, wrong signs of
+    curvature and other normal-based measures); the vertex order of each
+    triangle is then reversed, as auto3dgm does. Shape (F, 3).
+    """
+    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    return faces[:, ::-1].copy() if np.linalg.det(np.asarray(rotation, dtype=float)) < 0 else faces
+
+
 @dataclass
 class SyncResult:
     """One consistent frame for a collection.
@@ -53,8 +65,9 @@ class SyncResult:
     mirrored : dict of str -> bool
         True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
     residuals : dict of str -> float
-        Degrees: the median over specimen ``i``'s certified edges (all its
-        edges when none is) of the edge residuals.
+        Degrees: the (lower) median of the edge residuals over specimen
+        ``i``'s closest certified edges (see
+        :func:`morphoalign.collection.sync.consistency_residuals`).
     outliers : list of str
         Specimens whose residual exceeds ``threshold``.
     edge_residuals : dict of (str, str) -> float
@@ -110,8 +123,13 @@ class CollectionResult:
     mst_edges : list of (str, str)
         Edges of the minimum spanning tree on ``distances``.
     correspondences : dict of str -> ndarray of int, shape (k,)
-        ``correspondences[i][l]`` is the index in ``clouds[i]`` of landmark
-        ``l`` (the identity for the reference), composed along the tree.
+        ``correspondences[i][l]`` is the index in ``landmark_clouds[i]`` of
+        landmark ``l`` (the identity for the reference), composed along the tree.
+    landmark_clouds : dict of str -> ndarray, shape (k, 3)
+        The clouds the pseudo-landmarks are taken from, in the normalised
+        frame of ``clouds`` (``clouds`` themselves unless dense landmarks
+        were asked for: then a larger nested sample whose first points are
+        ``clouds``).
     """
 
     specimens: list[str]
@@ -127,6 +145,11 @@ class CollectionResult:
     landmarks: dict[str, np.ndarray]
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
+    landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def common_frame_faces(self, specimen: str, faces) -> np.ndarray:
+        """:func:`orient_faces` of ``specimen``'s mesh triangles for the common frame."""
+        return orient_faces(faces, self.sync.transforms[specimen])
 
     def common_frame(self, specimen: str, points, *, original_size: bool = False) -> np.ndarray:
         """:func:`to_common_frame` of ``points`` (original coordinates of ``specimen``), at unit centroid
