@@ -11,11 +11,9 @@ from morphoalign.registration.rpm_htb_linear import (
     SIMILARITY,
     TRANSFORMS,
     BoxQuadratic,
-    bilinear_underestimator,
-    partial_assignment,
+    best_partial_matching,
     rpm_htb_linear,
     rpm_htb_problem,
-    trilinear_underestimator,
 )
 
 # --- independent oracles ------------------------------------------------------------------------------
@@ -91,57 +89,20 @@ def test_family_splits_jtj_into_constant_and_feature_patterns(family):
     np.testing.assert_allclose(family.apply(family.identity, X), X)
 
 
-@pytest.mark.parametrize("shape, k", [((3, 4), 2), ((4, 3), 2), ((4, 4), 3), ((3, 5), 3), ((5, 3), 3), ((4, 4), 4)])
-def test_partial_assignment_against_enumeration(shape, k):
+@pytest.mark.parametrize("shape, k", [((3, 4), 2), ((4, 3), 2), ((4, 4), 3), ((3, 5), 3), ((5, 3), 3), ((4, 4), 4),
+                                      ((4, 6), 4)])
+def test_best_partial_matching_against_enumeration(shape, k):
+    """Each kernel the dispatch uses (square auction, rectangular, k below the smaller size) is exact."""
     rng = np.random.default_rng(sum(shape) + k)
     C = rng.normal(size=shape)
     best = min(C[rows, cols].sum() for rows, cols in all_partial_matchings(*shape, k))
-    match = partial_assignment(C, k)
+    match = best_partial_matching(C, k)
     assert len(match.rows) == k and len(set(match.rows)) == k and len(set(match.cols)) == k
     assert match.value == pytest.approx(best, abs=1e-12)
     assert match.value == pytest.approx(C[match.rows, match.cols].sum(), abs=1e-12)
+    assert match.lower <= best + 1e-12 and match.lower >= best - 1e-8
     with pytest.raises(ValueError, match="matches must lie in"):
-        partial_assignment(C, min(shape) + 1)
-
-
-def _sample(lo, hi, rng, count):
-    return lo[:, None, :] + rng.random((len(lo), count, lo.shape[1])) * (hi - lo)[:, None, :]
-
-
-def _random_boxes(rng, count, dimension):
-    lo = rng.normal(size=(count, dimension)) * 2
-    hi = lo + rng.exponential(size=(count, dimension))
-    # boxes straddling zero, touching it and wholly negative or positive all occur
-    lo[: count // 4, -1] = 0.0
-    return lo, hi
-
-
-def test_bilinear_and_trilinear_underestimators_are_never_above_the_monomials():
-    rng = np.random.default_rng(1)
-    lo, hi = _random_boxes(rng, 3000, 3)
-    coef = trilinear_underestimator(lo, hi)
-    points = _sample(lo, hi, rng, 64)
-    corners = lo[:, None, :] + np.array(list(product((0, 1), repeat=3)))[None] * (hi - lo)[:, None, :]
-    for pts in (points, corners):
-        minorant = np.einsum("npi,ni->np", pts, coef[:, :3]) + coef[:, 3:]
-        assert np.all(minorant <= np.prod(pts, axis=2) + 1e-12)
-    lo2, hi2 = lo[:, :2], hi[:, :2]
-    coef2 = bilinear_underestimator(lo2, hi2)
-    pts2 = _sample(lo2, hi2, rng, 64)
-    assert np.all(np.einsum("npi,ni->np", pts2, coef2[:, :2]) + coef2[:, 2:] <= np.prod(pts2, axis=2) + 1e-12)
-
-
-def test_trilinear_underestimator_converges_when_two_ranges_shrink():
-    rng = np.random.default_rng(2)
-    gaps = []
-    for h in (1.0, 1e-1, 1e-2, 1e-3):
-        lo = np.array([[0.4, -0.7, -1.5]])
-        hi = lo + np.array([[h, h, 2.5]])                                  # the third range stays wide
-        coef = trilinear_underestimator(lo, hi)
-        pts = _sample(lo, hi, rng, 2000)
-        gaps.append(np.max(np.prod(pts, axis=2) - (np.einsum("npi,ni->np", pts, coef[:, :3]) + coef[:, 3:])))
-    assert all(b < 0.2 * a for a, b in zip(gaps, gaps[1:]))                 # linear in h
-    assert gaps[-1] < 1e-2
+        best_partial_matching(C, min(shape) + 1)
 
 
 @pytest.mark.parametrize("coupled", [False, True])

@@ -37,9 +37,10 @@ value of ``s_k`` at the fuzziest correspondence ``p_0 = n_p / (n_x n_y)``,
 
 Lower bound on a box (Section 4.3).  Each trilinear monomial ``c theta_a
 theta_b w_k`` is replaced by the average of the facets of its convex envelope
-over ``[theta_a] x [theta_b] x [c w_k]`` and each bilinear ``theta_a v_a`` by
-the average of its two McCormick facets (:func:`trilinear_underestimator`,
-:func:`bilinear_underestimator`); both are affine, so the bound function is
+over ``[theta_a] x [theta_b] x [w_k]`` and each bilinear ``theta_a v_a`` by
+the average of its two McCormick facets
+(:func:`morphoalign.registration.envelopes.monomial_minorants`, certified at
+the vertices); both are affine, so the bound function is
 
 .. math:: E_l = \\theta^T H \\theta + m_0^T \\theta + m_1^T p + m_2 \\le E
 
@@ -67,22 +68,22 @@ Both point sets are centred and scaled to unit RMS radius first (the paper
 rescales to unit size), so that a fixed root box (default ``[-3, 3]`` per
 parameter, as in the paper) fits every pair; results are mapped back.
 
-The ``n_p``-cardinality assignment (:func:`partial_assignment`) and the
-monomial minorants (:func:`trilinear_underestimator`,
-:func:`bilinear_underestimator`) are small kernels kept here behind one
-function each.
+The ``n_p``-cardinality assignments go through :func:`best_partial_matching`,
+which picks the fastest exact kernel of the package for each shape of problem.
 """
 
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from itertools import combinations, product
+from itertools import product
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from morphoalign.assignment import RELATIVE_RESOLUTION, linear_assignment
+from morphoalign.partial_assignment import partial_assignment
+from morphoalign.registration.envelopes import monomial_minorants
 from morphoalign.registration.result import homogeneous_matrix
 from morphoalign.registration.search import Boxes, Evaluation, search
 
@@ -201,7 +202,7 @@ def trilinear_terms(family: LinearFamily) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------
-# Kernels: partial assignment, affine underestimators, box QP
+# Kernels: partial assignment, box QP
 # --------------------------------------------------------------------------------------------------
 
 #: Largest square assignment given to the auction kernel (its resolution is 1e-9 of the cost spread up to ~1100).
@@ -213,7 +214,7 @@ class PartialMatching:
     """An optimal ``k``-cardinality matching: ``rows[t]`` matched to ``cols[t]``.
 
     ``value`` is its cost; ``lower`` a certified lower bound on the minimum
-    (``value`` itself for an exact solver, less a resolution margin otherwise).
+    (``value`` itself for an exact solver, less its resolution otherwise).
     """
 
     rows: np.ndarray
@@ -222,20 +223,18 @@ class PartialMatching:
     lower: float
 
 
-def partial_assignment(cost: np.ndarray, matches: int) -> PartialMatching:
+def best_partial_matching(cost: np.ndarray, matches: int) -> PartialMatching:
     """Minimum-cost matching of exactly ``matches`` pairs in an ``m x n`` cost matrix.
 
     ``min sum_ij c_ij p_ij`` over 0/1 ``p`` with at most one 1 per row and per
-    column and ``sum p = k``.  A square matrix with ``k = n`` is the ordinary
-    assignment problem, solved by :func:`morphoalign.assignment.linear_assignment`
-    (exact to ``RELATIVE_RESOLUTION`` of the cost spread, which ``lower``
-    subtracts).  Otherwise, with ``k = min(m, n)`` this is a rectangular
-    assignment; for smaller ``k`` (``m <= n`` after transposing) ``m - k``
-    dummy columns of cost ``min(c) - 1`` are appended: using every dummy is
-    then strictly better than any matching that leaves one unused (moving a
-    row from a real column to a free dummy lowers the cost), so exactly ``k``
-    rows keep real columns.  Both by scipy's shortest augmenting path,
-    ``O(m^2 (n + m - k))``.
+    column and ``sum p = k``, by the fastest exact kernel for the case
+    (measured on RPM-HTB's costs, ``benchmarks/results/rpm2d.txt``):
+
+    * ``k = m = n``: the auction of :func:`morphoalign.assignment.linear_assignment`
+      (exact to ``RELATIVE_RESOLUTION`` of the cost spread, which ``lower`` subtracts);
+    * ``k = min(m, n) < max(m, n)``: scipy's rectangular shortest augmenting path;
+    * ``k < min(m, n)``: :func:`morphoalign.partial_assignment.partial_assignment`
+      (successive shortest paths, certified ``lower``).
     """
     cost = np.asarray(cost, dtype=np.float64)
     m, n = cost.shape
@@ -249,88 +248,14 @@ def partial_assignment(cost: np.ndarray, matches: int) -> PartialMatching:
         spread = float(cost.max() - cost.min())
         return PartialMatching(np.arange(m, dtype=np.int64), solved.permutation.astype(np.int64), value,
                                value - 2.0 * RELATIVE_RESOLUTION * spread)
-    transposed = m > n
-    C = cost.T if transposed else cost
-    m, n = C.shape
-    if matches < m:
-        C = np.hstack([C, np.full((m, m - matches), float(C.min()) - 1.0)])
-    rows, cols = linear_sum_assignment(C)
-    real = cols < n
-    rows, cols = rows[real], cols[real]
-    if transposed:
-        rows, cols = cols, rows
-        order = np.argsort(rows)
-        rows, cols = rows[order], cols[order]
+    if matches < min(m, n):
+        solved = partial_assignment(cost, matches)
+        rows = np.flatnonzero(solved.row_to_col >= 0)
+        return PartialMatching(rows.astype(np.int64), solved.row_to_col[rows].astype(np.int64), float(solved.cost),
+                               min(float(solved.lower), float(solved.cost)))
+    rows, cols = linear_sum_assignment(cost)
     value = float(cost[rows, cols].sum())
     return PartialMatching(rows.astype(np.int64), cols.astype(np.int64), value, value)
-
-
-def bilinear_underestimator(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Average of the two McCormick facets of ``x y`` on boxes ``[lo, hi]`` (rows ``(x, y)``).
-
-    ``(x - x_l)(y - y_l) >= 0`` and ``(x_u - x)(y_u - y) >= 0`` give
-    ``x y >= x_l y + y_l x - x_l y_l`` and ``x y >= x_u y + y_u x - x_u y_u``;
-    their mean is the paper's Eq. (A.1).
-
-    Returns
-    -------
-    ndarray, shape (N, 3)
-        ``(alpha, beta, delta)`` with ``x y >= alpha x + beta y + delta`` on the box.
-    """
-    lo = np.asarray(lo, dtype=np.float64)
-    hi = np.asarray(hi, dtype=np.float64)
-    xl, yl, xu, yu = lo[:, 0], lo[:, 1], hi[:, 0], hi[:, 1]
-    return np.column_stack([0.5 * (yl + yu), 0.5 * (xl + xu), -0.5 * (xl * yl + xu * yu)])
-
-
-_CUBE = np.array(list(product((0.0, 1.0), repeat=3)))                      # the 8 vertices of [0, 1]^3
-_CUBE_AFFINE = np.hstack([np.ones((8, 1)), _CUBE])                        # rows (1, u)
-_SIMPLICES = np.array([s for s in combinations(range(8), 4)
-                       if abs(np.linalg.det(_CUBE_AFFINE[list(s)])) > 0.5])  # 58 non-coplanar 4-subsets
-_SIMPLEX_INVERSES = np.linalg.inv(_CUBE_AFFINE[_SIMPLICES])              # (58, 4, 4)
-
-
-def trilinear_underestimator(lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """Average of the facets of the convex envelope of ``x y z`` on boxes ``[lo, hi]``.
-
-    The convex envelope of a multilinear function on a box is the lower
-    convex hull of its values at the 8 vertices (Rikun 1997); its facets are
-    the affine functions through 4 affinely independent vertices that lie
-    on or below the function at all 8 (Meyer & Floudas list them case by case;
-    here they are found by testing the 58 vertex simplices).  An affine ``l``
-    with ``l <= x y z`` at the vertices satisfies it on the whole box (``x y z
-    - l`` is multilinear, so its minimum is at a vertex).  As in the paper's
-    Eq. (2) the facets are averaged: one affine underestimator, which
-    converges to ``x y z`` as any two of the three ranges shrink.  A final
-    shift makes the vertex inequalities hold in floating point.
-
-    Parameters
-    ----------
-    lo, hi : ndarray, shape (N, 3)
-        Box corners, ``hi > lo`` in every coordinate.
-
-    Returns
-    -------
-    ndarray, shape (N, 4)
-        ``(alpha, beta, gamma, delta)``: ``x y z >= alpha x + beta y + gamma z + delta`` on the box.
-    """
-    lo = np.asarray(lo, dtype=np.float64)
-    hi = np.asarray(hi, dtype=np.float64)
-    width = hi - lo
-    vertices = lo[:, None, :] + _CUBE[None] * width[:, None, :]             # (N, 8, 3)
-    f = np.prod(vertices, axis=2)                                           # (N, 8)
-    # Affine functions of the unit-cube coordinates u through each simplex, and their vertex values.
-    coef = np.einsum("sij,nsj->nsi", _SIMPLEX_INVERSES, f[:, _SIMPLICES])   # (N, 58, 4)
-    values = coef @ _CUBE_AFFINE.T                                          # (N, 58, 8)
-    scale = np.max(np.abs(f), axis=1, keepdims=True) + 1e-300
-    valid = np.all(values <= f[:, None, :] + 1e-12 * scale[:, :, None], axis=2)
-    mean = np.einsum("ns,nsi->ni", valid.astype(np.float64), coef) / valid.sum(axis=1)[:, None]
-    # u = (v - lo) / width: back to the box's own coordinates.
-    slopes = mean[:, 1:] / width
-    delta = mean[:, 0] - np.sum(slopes * lo, axis=1)
-    excess = np.max(np.einsum("nvi,ni->nv", vertices, slopes) + delta[:, None] - f, axis=1)
-    delta = delta - np.maximum(excess, 0.0)
-    return np.column_stack([slopes, delta])
 
 
 @dataclass
@@ -501,8 +426,8 @@ class RpmHtbProblem:
         The trilinear monomials ``c theta_a theta_b w_k`` as rows ``(k, a, b, c)``,
         without those whose ``w_k`` is constant (e.g. every ``w_k`` when
         ``n_p = n_x``: all row sums are then 1).
-    term_range : ndarray, shape (T, 2)
-        Range of ``c w_k`` over all matchings.
+    w_range : ndarray, shape (K, 2)
+        Range of ``w_k`` over all matchings (0 inside, Proposition 1).
     v_range : ndarray, shape (m, 2)
         Range of ``v_a = -2 a_a(P)`` over all matchings.
     scene_sq : ndarray, shape (n_y,)
@@ -522,7 +447,7 @@ class RpmHtbProblem:
     H: np.ndarray
     d: np.ndarray
     terms: np.ndarray
-    term_range: np.ndarray
+    w_range: np.ndarray
     v_range: np.ndarray
     scene_sq: np.ndarray
     quadratic: BoxQuadratic
@@ -560,7 +485,7 @@ class RpmHtbProblem:
         """The best ``n_p``-matching for a fixed ``theta``: costs ``||y_j - T(x_i)||^2``."""
         mapped = self.family.apply(theta, self.model)
         cost = self.scene_sq + np.sum(mapped * mapped, axis=1)[:, None] - 2.0 * (mapped @ self.scene.T)
-        return partial_assignment(cost, self.matches)
+        return best_partial_matching(cost, self.matches)
 
     def settle(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(rows, cols, theta')``: the best matching for ``theta``, then its least squares.
@@ -606,19 +531,24 @@ class RpmHtbProblem:
         T = len(self.terms)
         if T:
             k, a, b = (self.terms[:, c].astype(np.int64) for c in range(3))
-            c = self.terms[:, 3]
-            tlo = np.stack([lo[:, a], lo[:, b], np.broadcast_to(self.term_range[:, 0], (N, T))], axis=2)
-            thi = np.stack([hi[:, a], hi[:, b], np.broadcast_to(self.term_range[:, 1], (N, T))], axis=2)
-            coef = trilinear_underestimator(tlo.reshape(-1, 3), thi.reshape(-1, 3)).reshape(N, T, 4)
-            # c w_k = z: the slope in w_k is gamma * c
+            w_lo = np.broadcast_to(self.w_range[k, 0], (N, T))
+            w_hi = np.broadcast_to(self.w_range[k, 1], (N, T))
+            tlo = np.stack([lo[:, a], lo[:, b], w_lo], axis=2).reshape(-1, 3)
+            thi = np.stack([hi[:, a], hi[:, b], w_hi], axis=2).reshape(-1, 3)
+            minorants = monomial_minorants(tlo, thi, np.tile(self.terms[:, 3], N))
+            coef = minorants.coefficients.reshape(N, T, 3)
             np.add.at(m0.T, a, coef[:, :, 0].T)
             np.add.at(m0.T, b, coef[:, :, 1].T)
-            np.add.at(gamma.T, k, (coef[:, :, 2] * c).T)
-            m2 += coef[:, :, 3].sum(axis=1)
-        # theta_a v_a with v_a in v_range: slope mid(v_a) in theta_a, slope mid(theta_a) in v_a
-        m0 += 0.5 * (self.v_range[:, 0] + self.v_range[:, 1])
-        beta = 0.5 * (lo + hi)
-        m2 += -0.5 * (lo @ self.v_range[:, 0] + hi @ self.v_range[:, 1]) - gamma @ self.d
+            np.add.at(gamma.T, k, coef[:, :, 2].T)
+            m2 += minorants.constants.reshape(N, T).sum(axis=1)
+        # theta_a v_a with v_a in v_range: slope mid(v_a) in theta_a, slope mid(theta_a) in v_a (Eq. A.1)
+        blo = np.stack([lo, np.broadcast_to(self.v_range[:, 0], (N, m))], axis=2).reshape(-1, 2)
+        bhi = np.stack([hi, np.broadcast_to(self.v_range[:, 1], (N, m))], axis=2).reshape(-1, 2)
+        bilinear = monomial_minorants(blo, bhi)
+        slopes = bilinear.coefficients.reshape(N, m, 2)
+        m0 += slopes[:, :, 0]
+        beta = slopes[:, :, 1]
+        m2 += bilinear.constants.reshape(N, m).sum(axis=1) - gamma @ self.d
         # m_1: ||y_j||^2 + sum_k gamma_k phi_k(x_i) - 2 y_j . (J_i beta)
         mapped = np.einsum("iap,np->nia", self.jacobians, beta)             # (N, n_x, 2)
         cost = self.scene_sq + (gamma @ self.features.T)[:, :, None] - 2.0 * (mapped @ self.scene.T)
@@ -638,7 +568,7 @@ class RpmHtbProblem:
         cols = np.empty((N, self.matches), dtype=np.int64)
         assignment = np.empty(N)
         for t in range(N):
-            match = partial_assignment(cost[t], self.matches)
+            match = best_partial_matching(cost[t], self.matches)
             rows[t], cols[t], assignment[t] = match.rows, match.cols, match.lower
         theta = self.fit(rows, cols)
         upper = self.energies(rows, cols, theta)
@@ -672,9 +602,9 @@ def _projected_descent(H: np.ndarray, a: np.ndarray, start: np.ndarray, lo: np.n
 
 
 def _extreme_matchings(values: np.ndarray, matches: int) -> tuple[float, float]:
-    """``(min, max)`` of ``sum_ij p_ij values_ij`` over ``n_p``-matchings (two assignments)."""
-    low = partial_assignment(values, matches).value
-    high = -partial_assignment(-values, matches).value
+    """Bounds ``(low, high)`` on ``sum_ij p_ij values_ij`` over ``n_p``-matchings (two certified assignments)."""
+    low = best_partial_matching(values, matches).lower
+    high = -best_partial_matching(-values, matches).lower
     return low, high
 
 
@@ -701,8 +631,6 @@ def rpm_htb_problem(model: np.ndarray, scene: np.ndarray, family: LinearFamily, 
     constant = np.all(s_sorted == s_sorted[0], axis=0) | (matches == n_x)
     terms = trilinear_terms(family)
     terms = terms[~constant[terms[:, 0].astype(np.int64)]]
-    scaled = terms[:, 3:4] * w_range[terms[:, 0].astype(np.int64)]
-    term_range = np.column_stack([scaled.min(axis=1), scaled.max(axis=1)])
     v_range = np.empty((family.size, 2))
     for a in range(family.size):
         JY = J[:, :, a] @ Y.T                                               # (J_i^T y_j)_a
@@ -710,7 +638,7 @@ def rpm_htb_problem(model: np.ndarray, scene: np.ndarray, family: LinearFamily, 
         v_range[a] = (-2.0 * high, -2.0 * low)
     return RpmHtbProblem(family=family, model=X, scene=Y, matches=matches,
                          root_lo=np.asarray(root_lo, dtype=np.float64), root_hi=np.asarray(root_hi, dtype=np.float64),
-                         jacobians=J, features=Phi, H=H, d=d, terms=terms, term_range=term_range, v_range=v_range,
+                         jacobians=J, features=Phi, H=H, d=d, terms=terms, w_range=w_range, v_range=v_range,
                          scene_sq=np.sum(Y * Y, axis=1), quadratic=BoxQuadratic(H))
 
 
