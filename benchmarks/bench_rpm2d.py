@@ -46,6 +46,8 @@ import numpy as np  # noqa: E402
 import scipy.io  # noqa: E402
 from machine import describe  # noqa: E402
 
+from morphoalign.registration.pair import align_pair  # noqa: E402
+from morphoalign.registration.procrustes import procrustes_fit  # noqa: E402
 from morphoalign.registration.rpm_htb_linear import REFINED_STARTS, rpm_htb_linear  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,13 +59,38 @@ CATEGORIES = {"def": 5, "noise": 6, "outlier": 5, "occlusion": 6, "rot": 6}
 #: Recovered: error below this fraction of the model's RMS radius.
 RECOVERED = 0.5
 
-# The certified bijective 2D qBnB (align_pair on n x 2 arrays, rigid, all points matched) joins
-# here for the instances whose two sets have the same size (def, noise, rot, outlier level 1):
-# add a runner to METHODS taking (model, scene, n_true, fraction) and returning
-# (linear (2, 2), translation (2,), seconds, evaluations), with fractions=(1.0,).
+
+
+def run_rpm_htb(model, scene, matches: int, refine: int, transform: str) -> dict:
+    result = rpm_htb_linear(model, scene, matches=matches, refine=refine, transform=transform)
+    return {"linear": result.linear, "translation": result.translation, "energy": result.energy,
+            "lower_bound": result.lower_bound, "evaluations": result.evaluations, "stop": result.stop_reason}
+
+
+def run_qbnb(model, scene, matches: int, refine: int) -> dict | None:
+    """The certified bijective 2-D search (rotations only: the data holds no mirror images), on clouds at unit
+    centroid size as the pipeline aligns them; the map into the scene carries the ratio of the sizes.  Only for
+    sets of equal size with every point matched."""
+    if not len(model) == len(scene) == matches:
+        return None
+    cm, cs = model.mean(axis=0), scene.mean(axis=0)
+    sm, ss = np.linalg.norm(model - cm), np.linalg.norm(scene - cs)
+    P, Q = (model - cm) / sm, (scene - cs) / ss
+    result = align_pair(P, Q, reflection=False)
+    # The energy of the ground-truth correspondence (row i to row i) with its best rotation: a certified
+    # optimum is never above it.
+    truth = procrustes_fit(P, Q, 1).energy
+    linear = (ss / sm) * result.rotation
+    return {"linear": linear, "translation": cs - linear @ cm, "energy": result.energy,
+            "lower_bound": result.lower_bound, "evaluations": result.evaluations, "stop": result.stop_reason,
+            "certified": result.certified, "tolerance": result.tolerance, "truth_energy": truth}
+
+
+#: name -> (runner, keyword arguments); a runner returns None where the method does not apply.
 METHODS = {
-    "RPM-HTB similarity": {"transform": "similarity"},
-    "RPM-HTB affine": {"transform": "affine"},
+    "RPM-HTB similarity": (run_rpm_htb, {"transform": "similarity"}),
+    "RPM-HTB affine": (run_rpm_htb, {"transform": "affine"}),
+    "qBnB rigid bijective": (run_qbnb, {}),
 }
 
 
@@ -92,16 +119,18 @@ def run_one(method: str, shape: str, category: str, level: int, instance: int, f
     model, scene, inliers = load_instance(shape, category, level, instance)
     n_true = true_matches(category, model, scene)
     matches = max(1, int(round(fraction * n_true)))
+    runner, kwargs = METHODS[method]
     start, cpu_start = time.perf_counter(), time.process_time()
-    result = rpm_htb_linear(model, scene, matches=matches, refine=refine, **METHODS[method])
+    result = runner(model, scene, matches, refine, **kwargs)
     seconds, cpu_seconds = time.perf_counter() - start, time.process_time() - cpu_start
-    error = registration_error(category, model, scene, inliers, result.linear, result.translation)
+    if result is None:
+        return None
+    error = registration_error(category, model, scene, inliers, result.pop("linear"), result.pop("translation"))
     radius = float(np.sqrt(np.mean(np.sum((model - model.mean(axis=0)) ** 2, axis=1))))
     return {"method": method, "shape": shape, "category": category, "level": level, "instance": instance,
             "fraction": fraction, "refine": refine, "matches": matches, "model": len(model), "scene": len(scene),
             "error": error, "relative_error": error / radius, "seconds": seconds, "cpu_seconds": cpu_seconds,
-            "energy": result.energy,
-            "lower_bound": result.lower_bound, "evaluations": result.evaluations, "stop": result.stop_reason}
+            **result}
 
 
 def key(row: dict) -> tuple:
@@ -134,6 +163,19 @@ def summarise(rows: list[dict], refine: int) -> str:
                      f"{'met' if _median(cpu) < 1.0 else 'not met'}); mean {np.mean(seconds):.2f} s wall, "
                      f"{np.mean(cpu):.2f} s CPU; recovered {sum(r['relative_error'] < RECOVERED for r in target)}"
                      f"/{len(target)}")
+    bijective = [r for r in rows if r["method"] == "qBnB rigid bijective"]
+    if bijective:
+        lines += ["", "## Certified bijective qBnB (rotations, unit centroid size): category, instances, certified, "
+                      "consistent with the ground truth (lower bound <= its energy, energy <= its energy + tolerance), recovered "
+                      "(the optimum is the ground truth's pose), median CPU seconds"]
+        for category in CATEGORIES:
+            picked = [r for r in bijective if r["category"] == category]
+            consistent = [r["lower_bound"] <= r["truth_energy"] and r["energy"] - r["tolerance"] <= r["truth_energy"]
+                          for r in picked]
+            if picked:
+                lines.append(f"{category}, {len(picked)}, {sum(r['certified'] for r in picked)}, {sum(consistent)}, "
+                             f"{sum(r['relative_error'] < RECOVERED for r in picked)}, "
+                             f"{_median([r['cpu_seconds'] for r in picked]):.3f}")
     lines += ["", f"## Overview (refine {refine}): method, n_p / true, category, instances, recovered, "
                   "median error, median CPU seconds"]
     overview: dict[tuple, list[dict]] = {}
@@ -181,7 +223,7 @@ def plot(rows: list[dict], refine: int, path: Path) -> None:
         return
     series = sorted({(r["method"], r["fraction"]) for r in rows})
     fig, axes = plt.subplots(3, len(categories), figsize=(3.2 * len(categories), 8.4), squeeze=False)
-    styles = {"RPM-HTB similarity": "-", "RPM-HTB affine": "--"}
+    styles = {"RPM-HTB similarity": "-", "RPM-HTB affine": "--", "qBnB rigid bijective": ":"}
     colours = plt.cm.viridis(np.linspace(0.0, 0.85, max(1, len({f for _, f in series}))))
     fractions = sorted({f for _, f in series})
     for c, category in enumerate(categories):
@@ -248,6 +290,8 @@ def main() -> None:
                 if (method, shape, category, level, instance, fraction, args.refine) in done:
                     continue
                 row = run_one(method, shape, category, level, instance, fraction, args.refine)
+                if row is None:
+                    continue
                 fh.write(json.dumps(row) + "\n")
                 fh.flush()
                 rows.append(row)

@@ -13,7 +13,7 @@ Bounds.  ``evaluate`` returns for each box ``B`` a number ``lower(B)`` that
 is at most the minimum of ``F`` over ``B`` *whenever ``B`` contains a global
 minimiser* (a quasi-lower bound, Dym & Kovalsky 2019; a true lower bound on
 ``B`` qualifies too), and a value ``value(B)`` of ``F`` at some feasible
-point (``inf`` if none was computed).  Because the live and parked boxes
+point found while evaluating it (``inf`` if none was computed).  Because the live and parked boxes
 always cover every global minimiser that has not been ruled out, and a box
 containing a minimiser ``x*`` has ``lower(B) <= F(x*)``,
 
@@ -132,7 +132,8 @@ class Evaluation:
     lower : ndarray, shape (m,)
         Certified (quasi-)lower bound of each box (see the module docstring).
     value : ndarray, shape (m,)
-        ``F`` at a feasible point of each box (``inf`` when none).
+        ``F`` at a feasible point found while evaluating each box (not
+        necessarily inside it; ``inf`` when none); used only as an incumbent.
     state : dict of str -> ndarray
         Per-box arrays (leading dimension ``m``): what the children are
         warm-started from and what reconstructs the solution of ``value``.
