@@ -7,7 +7,8 @@ import json
 
 import numpy as np
 import pytest
-from collection_fixtures import write_family
+from collection_fixtures import blob, random_orthogonal, write_family
+from scipy.spatial import cKDTree
 
 from morphoalign.collection.export import (
     MARKUPS_SCHEMA,
@@ -24,7 +25,8 @@ from morphoalign.collection.export import (
 )
 from morphoalign.collection.result import to_common_frame
 from morphoalign.collection.run import align_collection, read_results
-from morphoalign.io import load_mesh
+from morphoalign.errors import ParameterError
+from morphoalign.io import load_mesh, write_ply
 
 
 @pytest.fixture(scope="module")
@@ -57,7 +59,13 @@ def test_distance_matrices(finished):
 def test_pairs_csv(finished):
     out, result = finished
     rows = read_pairs_csv(out / "pairs.csv")
-    assert (out / "pairs.csv").read_text().splitlines()[0] == ",".join(PAIR_COLUMNS)
+    lines = (out / "pairs.csv").read_text().splitlines()
+    assert lines[0] == ",".join(PAIR_COLUMNS)
+    # booleans as R and pandas read logicals
+    certified, reflection = PAIR_COLUMNS.index("certified"), PAIR_COLUMNS.index("reflection")
+    for line in lines[1:]:
+        cells = line.split(",")
+        assert cells[certified] in ("TRUE", "FALSE") and cells[reflection] in ("TRUE", "FALSE")
     assert len(rows) == len(result.specimens) * (len(result.specimens) - 1) // 2
     for row in rows:
         p = result.pairs[(row.a, row.b)]
@@ -93,7 +101,36 @@ def test_aligned_meshes(finished):
         aligned = load_mesh(out / "aligned" / f"{i}.ply")
         expected = (original.vertices - result.centroids[i]) @ result.sync.transforms[i].T
         assert np.allclose(aligned.vertices, expected, atol=1e-12)
-        assert np.array_equal(aligned.faces, original.faces)
+        assert np.array_equal(aligned.faces, result.common_frame_faces(i, original.faces))
+
+
+def _normals(vertices, faces):
+    """Unit face normals from the winding: (v1 - v0) x (v2 - v0)."""
+    v = np.asarray(vertices)[np.asarray(faces)]
+    n = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    return n / np.linalg.norm(n, axis=1, keepdims=True)
+
+
+def test_mirrored_aligned_meshes_are_not_inside_out(tmp_path):
+    """After a reflection the winding is reversed: every face normal is the moved outward normal R n."""
+    vertices, faces = blob(np.random.default_rng(3), wobble=0.1)
+    rng = np.random.default_rng(4)
+    for k, mirrored in enumerate((False, True, False)):
+        pose = np.eye(3) if k == 0 else random_orthogonal(rng, mirrored=mirrored)
+        # an input mesh is a real surface: its triangles wound outwards, also for a mirror image
+        write_ply(tmp_path / "in" / f"c{k:02d}.ply", vertices @ pose.T + k, faces[:, ::-1] if mirrored else faces)
+    align_collection(tmp_path / "in", tmp_path / "out", points=30, method="local", workers=1, quiet=True,
+                     reference="c00")
+    result = read_results(tmp_path / "out")
+    assert result.sync.mirrored == {"c00": False, "c01": True, "c02": False}
+    for i in result.specimens:
+        original = load_mesh(result.mesh_paths[i])
+        aligned = load_mesh(tmp_path / "out" / "aligned" / f"{i}.ply")
+        outward = _normals(original.vertices, original.faces)  # the blob's faces are wound outwards
+        centres = original.vertices[original.faces].mean(axis=1) - original.vertices.mean(axis=0)
+        assert np.einsum("ij,ij->i", outward, centres).mean() > 0
+        moved = outward @ result.sync.transforms[i].T
+        assert np.einsum("ij,ij->i", _normals(aligned.vertices, aligned.faces), moved).min() > 1 - 1e-9, i
 
 
 def test_landmark_files_agree(finished):
@@ -116,6 +153,42 @@ def test_landmark_files_agree(finished):
         system, labels, positions = read_markups(out / "landmarks" / f"{i}.mrk.json")
         assert system == "LPS" and labels[0] == f"{i}-1" and len(labels) == k
         assert np.array_equal(positions, coords[i])
+        markup = doc["markups"][0]
+        assert markup["coordinateUnits"] == "mm" and "common frame" in markup["description"]
+        assert not markup["locked"] and not any(cp["locked"] for cp in markup["controlPoints"])
+    text = (out / "landmarks.tps").read_text()
+    assert text.count("SCALE=1\n") == len(result.specimens)
+    comments = [ln for ln in text.splitlines() if ln.startswith("COMMENT=")]
+    assert len(comments) == len(result.specimens) and "common frame" in comments[0]
+    # geomorph's readers take any TPS line holding these words for a field, and any '=' for a command
+    for word in ("LM", "SCALE", "ID", "IMAGE", "CURVES", "POINTS", "scale", "="):
+        assert word not in comments[0].partition("=")[2], word
+
+
+def test_landmarks_in_the_original_frame_lie_on_the_input_meshes(finished, tmp_path):
+    out, result = finished
+    written = write_exports(tmp_path, result, ["landmarks", "transforms"], landmark_frame="original")
+    assert tmp_path / "landmarks.tps" in written
+    ids, tps = read_tps(tmp_path / "landmarks.tps")
+    common = landmark_coordinates(result, "common")
+    for n, i in enumerate(ids):
+        # the original coordinates are the sampled points themselves ...
+        raw = result.clouds[i] * result.scales[i] + result.centroids[i]
+        order = result.correspondences[i]
+        assert np.allclose(tps[n], raw[order], atol=1e-9)
+        # ... the common frame's landmarks moved back by the specimen's transform
+        assert np.allclose(tps[n], common[i] @ result.sync.transforms[i] + result.centroids[i], atol=1e-9)
+        # and they sit on the input mesh (the samples are on its triangles), not near the origin
+        mesh = load_mesh(result.mesh_paths[i])
+        edges = np.linalg.norm(mesh.vertices[mesh.faces] - mesh.vertices[np.roll(mesh.faces, 1, axis=1)], axis=2)
+        distance, _ = cKDTree(mesh.vertices).query(tps[n])
+        assert distance.max() <= edges.max()
+    doc = json.loads((tmp_path / "landmarks" / f"{ids[0]}.mrk.json").read_text())
+    assert "original coordinates" in doc["markups"][0]["description"]
+    assert "original coordinates" in read_transforms_json(tmp_path / "transforms.json")["landmark_frame"]
+    assert "original coordinates" in (tmp_path / "landmarks.tps").read_text()
+    with pytest.raises(ParameterError, match="landmark_frame"):
+        write_exports(tmp_path, result, ["landmarks"], landmark_frame="mesh")
 
 
 def test_landmarks_lie_on_the_aligned_samples_in_one_order(finished):
