@@ -17,6 +17,7 @@ from morphoalign.registration.evaluate import (
     subsample_size,
     sum_sq_of,
 )
+from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.pair import align_pair
 from morphoalign.registration.qbnb import rotations_from_exponential
 from morphoalign.sampling import farthest_point_sampling
@@ -33,6 +34,21 @@ def molar_like(rng, n):
     d = rng.normal(size=(n, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     return normalised(d * (1.0 + 0.1 * rng.normal(size=(n, 1))) * [1.6, 1.1, 0.5])
+
+
+def assert_certified_against_brute_force(rng, reflection, trials=3):
+    """align_pair on 7-point clouds: certified, bracketing the brute-force minimum over 7! permutations,
+    with the reported energy that of the reported map and permutation in float64."""
+    for _ in range(trials):
+        P = normalised(rng.normal(size=(7, 3)) * [2.0, 1.0, 0.5])
+        Q = normalised(P[rng.permutation(7)] @ random_rotation(rng).T + 0.1 * rng.normal(size=(7, 3)))
+        exact = brute_force_minimum(P, Q, reflection=reflection)
+        result = align_pair(P, Q, reflection=reflection, rtol=1e-4)
+        assert result.certified
+        assert result.lower_bound <= exact + 1e-12
+        assert exact - 1e-12 <= result.energy <= exact + 1e-4 * exact + 1e-7
+        direct = matched_energy(P, Q, result.rotation[None], result.permutation[None])[0]
+        assert abs(result.energy - direct) <= 1e-12 * max(1.0, direct)
 
 
 @pytest.fixture
@@ -125,15 +141,7 @@ def test_search_with_coarse_evaluations_against_brute_force(small_subsamples, mo
         return result
 
     monkeypatch.setattr(qbnb, "evaluate_cubes", counting)
-    rng = np.random.default_rng(62)
-    for _ in range(3):
-        P = normalised(rng.normal(size=(7, 3)) * [2.0, 1.0, 0.5])
-        Q = normalised(P[rng.permutation(7)] @ random_rotation(rng).T + 0.1 * rng.normal(size=(7, 3)))
-        exact = brute_force_minimum(P, Q, reflection=reflection)
-        result = align_pair(P, Q, reflection=reflection, rtol=1e-4)
-        assert result.certified
-        assert result.lower_bound <= exact + 1e-12
-        assert exact - 1e-12 <= result.energy <= exact + 1e-4 * exact + 1e-7
+    assert_certified_against_brute_force(np.random.default_rng(62), reflection)
     assert sum(coarse) > 20  # the coarse depths really were evaluated coarsely
 
 
@@ -183,3 +191,53 @@ def test_candidate_lists_in_cube_evaluations(monkeypatch):
         assert np.all(result.value[solved] >= exact[solved] - 1e-12)
         assert np.all(exact[result.status != SOLVED] - 1e-3 > incumbent)
     assert np.array_equal(dense.status, cached.status)
+
+
+def test_reduced_precision_never_discards_a_cube_that_beats_the_incumbent(monkeypatch):
+    """float32 screening and 32-bit auctions at the edge of the discard test: an incumbent just above
+    F(c) - delta forbids the discard, one well below it allows it; every decision is checked against scipy."""
+    monkeypatch.setattr(evaluate, "screen_in_single", lambda *args: True)
+    rng = np.random.default_rng(66)
+    n = 80
+    P, Q = molar_like(rng, n), molar_like(rng, n)
+    centre = rng.uniform(-1, 1, size=3)
+    parent = max_inner_assignment(P @ rotations_from_exponential(centre[None])[0].T, Q)
+    R = rotations_from_exponential(centre + rng.uniform(-0.05, 0.05, size=(12, 3)))
+    exact = np.array([exact_energy(P, Q, r) for r in R])
+    delta = 1e-3
+    discarded = 0
+    for i in range(len(R)):
+        # warm from the parent, or from the cube's own optimal prices (a screen as tight as it gets)
+        own = max_inner_assignment(P @ R[i].T, Q)
+        warm = parent if i % 2 else own
+        args = (P, Q, R[i:i + 1], np.ones(1), np.zeros(1, dtype=np.int64), warm.prices[None],
+                warm.permutation[None])
+        for precision in ("int32", "auto"):
+            for margin in (1e-12, 1e-9, 1e-6):
+                # F(c) - delta < incumbent: a discard would drop a cube that may hold a better point
+                kept = evaluate_cubes(*args, delta=delta, incumbent=exact[i] - delta + margin, target_gap=1e-3,
+                                      precision=precision)
+                assert kept.status[0] == SOLVED
+                assert kept.lower[0] <= exact[i] + 1e-12 and kept.value[0] >= exact[i] - 1e-12
+            far = evaluate_cubes(*args, delta=delta, incumbent=exact[i] - delta - 0.05, target_gap=1e-3,
+                                 precision=precision)
+            assert far.lower[0] <= exact[i] + 1e-12
+            discarded += far.status[0] != SOLVED
+    assert discarded >= 12  # the far incumbents are decided without a full solve
+
+
+@pytest.mark.parametrize("reflection", [True, False])
+def test_search_in_reduced_precision_against_brute_force(monkeypatch, reflection):
+    """Every solve on the 32-bit kernels and every screen in float32: the certificate still holds against
+    brute force over 7! permutations, and the reported energy is that of the reported map in float64."""
+    monkeypatch.setattr(evaluate, "screen_in_single", lambda *args: True)
+    screened = []
+
+    def reduced(*args, **kwargs):
+        result = evaluate_cubes(*args, **kwargs, precision="int32")
+        screened.append(int(np.sum(result.status == SCREENED)))
+        return result
+
+    monkeypatch.setattr(qbnb, "evaluate_cubes", reduced)
+    assert_certified_against_brute_force(np.random.default_rng(67), reflection)
+    assert sum(screened) > 50

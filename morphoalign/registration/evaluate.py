@@ -27,7 +27,7 @@ from numba import njit
 from scipy.optimize import linear_sum_assignment
 
 from morphoalign.assignment import (
-    PRECISION_AUTO,
+    PRECISIONS,
     STOP_DISCARD,
     assign_inner_product,
     assign_inner_product_nb,
@@ -127,7 +127,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
+                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -177,7 +177,7 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
         decide_below = -np.inf
     decide_above = decide_below if flags & STOP_WHEN_KEPT else np.inf
     rec = assign_inner_product_nb(X, Q, warm_prices, warm_perm, target_gap,
-                                  decide_below, decide_above, PRECISION_AUTO, candidates)
+                                  decide_below, decide_above, precision, candidates)
     status[i] = DISCARDED if rec.stop == STOP_DISCARD else SOLVED
     # (an early-stopped solve's bracket can be wider than the failed screen)
     lower[i] = sum_sq - 2.0 * min(rec.upper, upper)
@@ -189,12 +189,12 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 @njit(cache=True, nogil=True)
 def _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
+                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
                            status, lower, value, prices, perms, phases):
     """Evaluate the cubes ``order`` (indices into the batch), writing their rows of the outputs."""
     for i in order:
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates,
+                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
                        status, lower, value, prices, perms, phases)
 
 
@@ -240,7 +240,7 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
                    parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
                    *, delta: float, incumbent: float, target_gap: float,
                    flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = False,
-                   candidates: int = 0) -> CubeEvaluations:
+                   candidates: int = 0, precision: str = "auto") -> CubeEvaluations:
     """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
 
     For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
@@ -265,6 +265,18 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
        ``target_gap`` (benefit units), its certified upper bound decides the
        cube (flag :data:`DECIDE`), or (flag :data:`STOP_WHEN_KEPT`) its
        feasible value shows that the cube cannot be discarded.
+
+    Every discard compares a certified upper bound on the maximum benefit
+    with ``decide_below = (||P||^2 + ||Q||^2 - delta - incumbent) / 2``, so
+    reduced precision changes how often a cube is discarded, never whether
+    a discard is right.  The float32 dual bounds add their own rounding
+    allowance, ``8 n 2^-24 (sqrt(3) max|x| max|y| + max|v - centre|)`` per
+    pass plus the float64 summation error; the 32-bit auctions bracket the
+    maximum by ``[value, upper]`` with ``upper - value <= 2 n (hi - lo) /
+    2^27`` plus float64 rounding after a complete phase at step 1, ``upper``
+    certified at any stop.  ``value`` (and so the incumbent built from it)
+    is always the float64 benefit of the returned permutation, whatever the
+    kernel's precision.
 
     Parameters
     ----------
@@ -293,6 +305,11 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
         bids), used for cubes with ``n >= CANDIDATES_MIN_POINTS`` and
         ``delta <= CANDIDATES_DELTA * sum_sq`` only; the brackets are those of
         the dense bids.
+    precision : {"auto", "int32", "int64"}
+        Integer kernels of the auctions of step 3
+        (:func:`morphoalign.assignment.assign_inner_product`): ``"auto"``
+        takes the 32-bit ones when ``target_gap`` is at least 16 times their
+        resolution.
 
     Returns
     -------
@@ -319,7 +336,7 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     cols = farthest_point_sampling(Q, size) if size else np.zeros(0, dtype=np.int64)
     cached = int(candidates) if candidates and n >= CANDIDATES_MIN_POINTS and delta <= CANDIDATES_DELTA * sum_sq else 0
     scalars = (sum_sq, float(delta), float(incumbent), float(target_gap), int(flags),
-               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, cached)
+               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, cached, PRECISIONS[precision])
 
     def run(order: np.ndarray) -> None:
         # Each thread writes only the rows of its own cubes.
