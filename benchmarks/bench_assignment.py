@@ -29,7 +29,6 @@ from scipy.spatial.transform import Rotation
 
 from morphoalign.assignment import (
     assign_inner_product,
-    assign_inner_product_nb,
     dual_bounds_nb,
     dual_upper_bound,
     linear_assignment,
@@ -145,11 +144,6 @@ def main() -> None:
                     2 * (dual_upper_bound(X, Y, parent.prices) - truth), extra)
                 add(f"  after one dual sweep, {theta:g} rad",
                     2 * (dual_bounds_nb(X, Y, parent.prices, -np.inf, False)[1] - truth), extra)
-                if theta <= 0.01:
-                    for K in (4, 8):
-                        add(f"warm prices+perm, {theta:g} rad, {K} candidates",
-                            median_time(lambda: assign_inner_product_nb(
-                                X, Y, parent.prices, parent.permutation, 0.0, -np.inf, np.inf, 0, K), repeat))
                 add(f"  phases warm prices+perm, {theta:g} rad",
                     assign_inner_product(X, Y, prices=parent.prices,
                                          permutation=parent.permutation).phases, extra)
@@ -198,7 +192,7 @@ def main() -> None:
     text = ("Linear assignment kernel benchmark (benchmarks/bench_assignment.py)\n"
             "ratios are scipy time / method time (>1 = faster than scipy); all times\n"
             "include the Python wrapper (input checks) and forming the matrix (the jitted\n"
-            "entry points, for candidate lists and dual bounds, have no wrapper).\n"
+            "entry points, for dual bounds, have no wrapper).\n"
             "Exact solves use the 64-bit kernels unless said; early stops at a coarse gap\n"
             "choose the 32-bit ones (precision='auto').\n"
             "F gap: target on F = |P|^2+|Q|^2-2*benefit, i.e. target_gap = gap/2.\n"

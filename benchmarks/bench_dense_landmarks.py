@@ -20,8 +20,10 @@ import argparse
 import shutil
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from machine import describe
 
 from morphoalign.collection.run import align_collection, read_results
@@ -31,14 +33,39 @@ DATA = ROOT / ".." / "shared" / "data" / "teeth15" / "meshes"
 RESULTS = Path(__file__).parent / "results" / "dense_landmarks.txt"
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, action="append", help="folder(s) of meshes (default: teeth15)")
-    parser.add_argument("--points", type=int, default=200)
-    parser.add_argument("--landmarks", type=int, default=1024)
-    parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    folders = args.data or [DATA]
+@dataclass
+class DenseRun:
+    """Timings of one plain run, its resumed twin and the dense run on the plain run's folder."""
+
+    folders: list
+    points: int
+    landmarks: int
+    workers: int
+    specimens: int
+    pairs: int
+    certified: int
+    plain_seconds: float
+    resumed_seconds: float
+    dense_seconds: float
+    pair_seconds: np.ndarray  # per-pair solve seconds of the plain run
+
+    def lines(self) -> list[str]:
+        net = self.dense_seconds - self.resumed_seconds
+        return [
+            f"data: {', '.join(str(f) for f in self.folders)}",
+            f"specimens: {self.specimens}; pairs: {self.pairs} ({self.certified} certified); "
+            f"points: {self.points}; landmarks: {self.landmarks}; workers: {self.workers}",
+            f"plain align (every pair solved): {self.plain_seconds:.1f} s",
+            f"plain align resumed (nothing to solve): {self.resumed_seconds:.1f} s",
+            f"dense align on the plain run's folder (dense samples, {self.specimens - 1} dense correspondences, "
+            f"exports): {self.dense_seconds:.1f} s",
+            f"extra over the plain run: {self.dense_seconds:.1f} s = {100 * self.dense_seconds / self.plain_seconds:.1f}% "
+            f"(net of the shared resumed-run cost: {net:.1f} s = {100 * net / self.plain_seconds:.1f}%)",
+        ]
+
+
+def dense_run(folders: list[Path], points: int, landmarks: int, workers: int) -> DenseRun:
+    """Plain run, resumed plain run and dense run of the meshes of ``folders`` (linked into one folder)."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         data = tmp / "meshes"
@@ -47,33 +74,33 @@ def main() -> None:
             for mesh in sorted(folder.iterdir()):
                 if mesh.is_file():
                     (data / mesh.name).symlink_to(mesh.resolve())
-        common = dict(points=args.points, workers=args.workers, quiet=True)
+        common = dict(points=points, workers=workers, quiet=True)
         t0 = time.perf_counter()
         plain = align_collection(data, tmp / "plain", **common)
         plain_seconds = time.perf_counter() - t0
+        pair_seconds = np.array([p.seconds for p in read_results(tmp / "plain").pairs.values()])
         shutil.copytree(tmp / "plain", tmp / "dense")
         t0 = time.perf_counter()
         align_collection(data, tmp / "plain", **common)
         resumed_seconds = time.perf_counter() - t0
         t0 = time.perf_counter()
-        align_collection(data, tmp / "dense", landmarks=args.landmarks, **common)
+        align_collection(data, tmp / "dense", landmarks=landmarks, **common)
         dense_seconds = time.perf_counter() - t0
         result = read_results(tmp / "dense")
         certified = sum(p.certified for p in result.pairs.values())
-    net = dense_seconds - resumed_seconds
-    lines = [
-        "# Dense pseudo-landmarks: extra time over a plain run",
-        describe(),
-        f"data: {', '.join(str(f) for f in folders)}",
-        f"specimens: {len(plain.specimens)}; pairs: {plain.pairs_total} ({certified} certified); "
-        f"points: {args.points}; landmarks: {args.landmarks}; workers: {args.workers}",
-        f"plain align (every pair solved): {plain_seconds:.1f} s",
-        f"plain align resumed (nothing to solve): {resumed_seconds:.1f} s",
-        f"dense align on the plain run's folder (dense samples, {len(plain.specimens) - 1} dense correspondences, "
-        f"exports): {dense_seconds:.1f} s",
-        f"extra over the plain run: {dense_seconds:.1f} s = {100 * dense_seconds / plain_seconds:.1f}% "
-        f"(net of the shared resumed-run cost: {net:.1f} s = {100 * net / plain_seconds:.1f}%)",
-    ]
+    return DenseRun(list(folders), points, landmarks, workers, len(plain.specimens), plain.pairs_total, certified,
+                    plain_seconds, resumed_seconds, dense_seconds, pair_seconds)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, action="append", help="folder(s) of meshes (default: teeth15)")
+    parser.add_argument("--points", type=int, default=200)
+    parser.add_argument("--landmarks", type=int, default=1024)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    run = dense_run(args.data or [DATA], args.points, args.landmarks, args.workers)
+    lines = ["# Dense pseudo-landmarks: extra time over a plain run", describe()] + run.lines()
     text = "\n".join(lines) + "\n"
     RESULTS.parent.mkdir(exist_ok=True)
     RESULTS.write_text(text)

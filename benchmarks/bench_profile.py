@@ -30,8 +30,8 @@ Two more modes append their own tables to the results file:
     pairs per second, per-pair seconds (median, p99, worst), certified.
 ``--single N ...``  single pairs at each size ``N`` with ``--threads`` threads
     inside the pair (median, worst, solves); ``--evaluate`` sets keyword
-    arguments of ``evaluate_cubes`` (e.g. ``subsample=True, candidates=8``)
-    that the search does not pass yet, by wrapping it for this run.
+    arguments of ``evaluate_cubes`` (e.g. ``subsample=False, precision='int64'``)
+    other than the search's own, by wrapping it for this run.
 
 Run ``python benchmarks/bench_profile.py [--sizes 50 100 200 500 1000] [--pairs 12]``;
 writes ``benchmarks/results/profile.txt``.  Exits 0 with a message when the
@@ -307,7 +307,7 @@ def depth_table(p: PairProfile, screen_s: list[float] | None) -> list[str]:
 
 
 def evaluate_options(text: str) -> dict:
-    """``"subsample=True, candidates=8"`` -> keyword arguments (Python literals)."""
+    """``"subsample=True, precision='int64'"`` -> keyword arguments (Python literals)."""
     import ast
 
     options = {}
@@ -387,7 +387,7 @@ def main(argv=None) -> int:
     parser.add_argument("--workers", type=int, default=2, help="worker processes of --collection")
     parser.add_argument("--single", type=int, nargs="*", default=None, help="sizes of single-pair timings")
     parser.add_argument("--threads", type=int, default=2, help="threads per pair of --single")
-    parser.add_argument("--evaluate", default="", help="evaluate_cubes options of --single, e.g. 'subsample=True'")
+    parser.add_argument("--evaluate", default="", help="evaluate_cubes options of --single, e.g. 'subsample=False'")
     args = parser.parse_args(argv)
     paths = collection_paths()
     if paths is None:

@@ -46,3 +46,17 @@ def machine_facts() -> dict:
 def describe() -> str:
     """:func:`machine_facts`, one ``key: value`` per line."""
     return "\n".join(f"{key}: {value}" for key, value in machine_facts().items())
+
+
+def load_average() -> str:
+    """The 1-, 5- and 15-minute load averages, for lines written during a run."""
+    return " ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "unknown"
+
+
+def append_results(path, lines: list[str]) -> str:
+    """Close ``lines`` with the load average, print them and append them to ``path``; returns the text."""
+    text = "\n".join(lines + [f"load average at the end: {load_average()} (machine shared with other work)"]) + "\n"
+    print(text)
+    with open(path, "a") as fh:
+        fh.write(("\n" if fh.tell() else "") + text)
+    return text

@@ -72,20 +72,6 @@ asked for a gap of at least :data:`GAP_FACTOR_32` times that resolution uses
 them (every decision stays certified; it is conservative by at most the
 resolution); exact solves use the 64-bit kernels.
 
-Candidate lists
----------------
-With ``candidates = K > 0`` a person's first bid scans its row once and
-keeps its ``K`` best objects and the ``(K+1)``-th best value ``t_i``; since
-prices only rise within a solve, every other object stays worth at most
-``t_i`` (plus the common shift between phases).  Later bids look only at the
-list: when its best is at least ``t_i`` the bid's best object is exact and
-``max(second in list, t_i)`` is at least the true second best, so the bid
-keeps eps-complementary slackness (it raises the price no more than an exact
-bid); otherwise the row is scanned again.  Slack passes take a cached row's
-maximum from its list under the same test.  The brackets are those of the
-dense bids; a bid costs ``O(K)`` instead of ``O(n)``, which pays for warm
-starts from very close rotations at large ``n`` (benchmarks/results/assignment.txt).
-
 Complexity
 ----------
 Quantisation is ``O(n^2)``; each scaling phase costs one ``O(n^2)`` slack pass
@@ -286,75 +272,7 @@ def _levels(n):
 
 
 @njit(cache=True)
-def _scan_row(A, prices, i, cands):
-    """Full scan of row ``i``: its ``K`` best objects into the cache and a bound on the others.
-
-    ``cands = (objects (n, K), bound (n,), valid (n,))``.  ``bound[i]`` is
-    the ``(K+1)``-th largest ``A_ij - v_j``: every object outside the list
-    is worth at most that, and stays so while prices only rise (the common
-    shift between phases is added to it).  ``O(n)``, insertions rare.
-    """
-    objects, bound, valid = cands
-    n = A.shape[0]
-    K = objects.shape[1]
-    neg = _lowest(prices)
-    top_v = np.full(K + 1, neg, dtype=prices.dtype)
-    top_j = np.full(K + 1, -1, dtype=np.int64)
-    for j in range(n):
-        val = _narrow(A[i, j] - prices[j], neg)
-        if val > top_v[K]:
-            t = K
-            while t > 0 and top_v[t - 1] < val:
-                top_v[t] = top_v[t - 1]
-                top_j[t] = top_j[t - 1]
-                t -= 1
-            top_v[t] = val
-            top_j[t] = j
-    for t in range(K):
-        objects[i, t] = top_j[t]
-    bound[i] = top_v[K]
-    valid[i] = True
-
-
-@njit(cache=True)
-def _best_two_cached(A, prices, i, cands):
-    """``(best, its object, second best)`` of row ``i`` from its cache, rescanning it when stale.
-
-    Exact whenever the cached best is at least the bound on the other
-    objects; the second best returned is ``max(cached second, bound)``, at
-    least the true second best, which keeps a bid eps-complementary (it
-    raises the price by no more than the exact bid would).
-    """
-    objects, bound, valid = cands
-    if not valid[i]:
-        _scan_row(A, prices, i, cands)
-    neg = _lowest(prices)
-    best = neg
-    best_j = -1
-    second = neg
-    for attempt in range(2):
-        best = neg
-        best_j = -1
-        second = neg
-        for t in range(objects.shape[1]):
-            j = objects[i, t]
-            if j < 0:
-                continue
-            val = _narrow(A[i, j] - prices[j], neg)
-            if val > best:
-                second = best
-                best = val
-                best_j = j
-            elif val > second:
-                second = val
-        if best >= bound[i]:
-            break
-        _scan_row(A, prices, i, cands)
-    return best, best_j, max(second, bound[i])
-
-
-@njit(cache=True)
-def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, budget, cands):
+def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, budget):
     """Forward Gauss-Seidel auction until every person holds an object.
 
     ``queue[:count]`` lists the unassigned persons; it is used as a circular
@@ -377,26 +295,23 @@ def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, b
         if head == n:
             head = 0
         count -= 1
-        if cands is None:
-            # Best and second-best value in three branch-free passes that the
-            # compiler vectorises (a single pass tracking both with branches
-            # does not vectorise).  Same result as the single pass: the first
-            # maximiser, and the largest value among the other objects.
-            best = neg
-            for j in range(n):
-                val = _narrow(A[i, j] - prices[j], neg)
-                best = max(best, val)
-            best_j = 0
-            while _narrow(A[i, best_j] - prices[best_j], neg) != best:
-                best_j += 1
-            second = neg
-            for j in range(n):
-                val = _narrow(A[i, j] - prices[j], neg)
-                if j == best_j:
-                    val = neg
-                second = max(second, val)
-        else:
-            best, best_j, second = _best_two_cached(A, prices, i, cands)
+        # Best and second-best value in three branch-free passes that the
+        # compiler vectorises (a single pass tracking both with branches
+        # does not vectorise).  Same result as the single pass: the first
+        # maximiser, and the largest value among the other objects.
+        best = neg
+        for j in range(n):
+            val = _narrow(A[i, j] - prices[j], neg)
+            best = max(best, val)
+        best_j = 0
+        while _narrow(A[i, best_j] - prices[best_j], neg) != best:
+            best_j += 1
+        second = neg
+        for j in range(n):
+            val = _narrow(A[i, j] - prices[j], neg)
+            if j == best_j:
+                val = neg
+            second = max(second, val)
         prices[best_j] += best - second + eps
         previous = person_of_obj[best_j]
         person_of_obj[best_j] = i
@@ -412,7 +327,7 @@ def _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, b
 
 
 @njit(cache=True)
-def _slack_pass(A, prices, obj_of_person, slack, cands):
+def _slack_pass(A, prices, obj_of_person, slack):
     """Per-person slack of a complete assignment; ``O(n^2)``.
 
     ``slack[i] = max_j (A_ij - v_j) - (A_i,pi(i) - v_pi(i)) >= 0``.  Returns
@@ -426,18 +341,9 @@ def _slack_pass(A, prices, obj_of_person, slack, cands):
     primal = np.int64(0)
     for i in range(n):
         best = neg
-        if cands is not None and cands[2][i]:
-            # a cached row's maximum, when its list still holds it
-            for t in range(cands[0].shape[1]):
-                j = cands[0][i, t]
-                if j >= 0:
-                    best = max(best, _narrow(A[i, j] - prices[j], neg))
-            if best < cands[1][i]:
-                best = neg
-        if best == neg:
-            for j in range(n):
-                val = _narrow(A[i, j] - prices[j], neg)
-                best = max(best, val)
+        for j in range(n):
+            val = _narrow(A[i, j] - prices[j], neg)
+            best = max(best, val)
         j0 = obj_of_person[i]
         s = np.int64(best) - (A[i, j0] - prices[j0])
         slack[i] = s
@@ -465,7 +371,7 @@ def _bracket(n, scale, lo, quantum, margin, slack_sum, primal):
 
 @njit(cache=True)
 def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, quantum, margin,
-                    target_gap, decide_below, decide_above, cands):
+                    target_gap, decide_below, decide_above):
     """Epsilon-scaled auction on the integer matrix ``A`` (``n >= 2``).
 
     Parameters
@@ -490,11 +396,6 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, qu
         Real-unit conversion of ``A`` (see module docstring).
     target_gap, decide_below, decide_above : float
         Stopping rules (``0``, ``-inf``, ``inf`` disable them).
-    cands : tuple or None
-        Per-person candidate lists (:func:`_scan_row`): bids then cost
-        ``O(K)`` instead of ``O(n)`` while the list holds the best object;
-        ``None`` for the dense bids.
-
     Returns
     -------
     phases, stop, slack_sum, primal : int
@@ -512,7 +413,7 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, qu
     slack_sum = np.int64(0)
     primal = np.int64(0)
     if warm:
-        slack_max, slack_sum, primal = _slack_pass(A, prices, obj_of_person, slack, cands)
+        slack_max, slack_sum, primal = _slack_pass(A, prices, obj_of_person, slack)
         eps = max(np.int64(1), min(eps, slack_max // SCALING_FACTOR))
         fallback_eps = eps
         if eps < final_step:
@@ -531,9 +432,6 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, qu
         pmin = prices.min()
         for j in range(n):
             prices[j] -= pmin
-        if cands is not None:
-            for i in range(n):
-                cands[1][i] += pmin
         # Keep the pairs that already satisfy eps-CS for the new step.
         count = 0
         for i in range(n):
@@ -551,7 +449,7 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, qu
                 # war whose length grows with the skipped step ratio.  The
                 # partial state is then finished at the regular step.
                 if not _auction_phase(A, prices, obj_of_person, person_of_obj, eps,
-                                      queue, count, JUMP_BUDGET * n, cands):
+                                      queue, count, JUMP_BUDGET * n):
                     eps = fallback_eps
                     count = 0
                     for i in range(n):
@@ -559,11 +457,11 @@ def _scaled_auction(A, prices, obj_of_person, eps, fallback, warm, scale, lo, qu
                             queue[count] = i
                             count += 1
                     _auction_phase(A, prices, obj_of_person, person_of_obj, eps,
-                                   queue, count, -1, cands)
+                                   queue, count, -1)
             else:
-                _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, -1, cands)
+                _auction_phase(A, prices, obj_of_person, person_of_obj, eps, queue, count, -1)
             phases += 1
-        slack_max, slack_sum, primal = _slack_pass(A, prices, obj_of_person, slack, cands)
+        slack_max, slack_sum, primal = _slack_pass(A, prices, obj_of_person, slack)
         checked = True
         # The step jumps straight below the largest remaining slack: phases
         # that could not unassign anybody are skipped.
@@ -680,7 +578,7 @@ def linear_assignment_nb(cost):
         eps0 = max(np.int64(1), (scale * levels) // SCALING_FACTOR)
         obj = np.full(n, -1, dtype=np.int64)
         _scaled_auction(A, prices, obj, eps0, np.int64(1), False, scale, -cmax, quantum, 0.0,
-                        0.0, -np.inf, np.inf, None)
+                        0.0, -np.inf, np.inf)
         perm = obj
     total = 0.0
     for i in range(n):
@@ -834,12 +732,11 @@ def _quantise(X, Y, lo, quantum, scale, A):
 
 @njit(cache=True)
 def _solve_quantised(X, Y, A, iprices, prices, perm, have_perm, have_prices, scale, levels, lo, quantum,
-                     margin, target_gap, decide_below, decide_above, candidates):
+                     margin, target_gap, decide_below, decide_above):
     """Quantise into ``A``, warm-start and run the scaled auction; ``(perm, phases, stop, upper, prices)``.
 
     ``A`` (n, n) and ``iprices`` (n,) are work arrays of one integer dtype
-    (int64 with ``scale = n + 1``, or int32 with ``scale = 1``);
-    ``candidates > 0`` caches that many objects per bidding person.
+    (int64 with ``scale = n + 1``, or int32 with ``scale = 1``).
     """
     n = X.shape[0]
     _quantise(X, Y, lo, quantum, scale, A)
@@ -861,16 +758,9 @@ def _solve_quantised(X, Y, A, iprices, prices, perm, have_perm, have_prices, sca
         # accurate to ~1/512 of the benefit range.
         fallback = max(np.int64(1), eps0 // (SCALING_FACTOR * SCALING_FACTOR))
         eps0 = np.int64(1)
-    if candidates > 0:
-        cands = (np.full((n, candidates), -1, dtype=np.int64), np.zeros(n, dtype=iprices.dtype),
-                 np.zeros(n, dtype=np.bool_))
-        phases, stop, slack_sum, primal = _scaled_auction(
-            A, iprices, obj, eps0, fallback, warm, scale, lo, quantum, margin,
-            target_gap, decide_below, decide_above, cands)
-    else:
-        phases, stop, slack_sum, primal = _scaled_auction(
-            A, iprices, obj, eps0, fallback, warm, scale, lo, quantum, margin,
-            target_gap, decide_below, decide_above, None)
+    phases, stop, slack_sum, primal = _scaled_auction(
+        A, iprices, obj, eps0, fallback, warm, scale, lo, quantum, margin,
+        target_gap, decide_below, decide_above)
     _, upper = _bracket(n, scale, lo, quantum, margin, slack_sum, primal)
     out_prices = np.empty(n)
     factor = quantum / scale
@@ -881,7 +771,7 @@ def _solve_quantised(X, Y, A, iprices, prices, perm, have_perm, have_prices, sca
 
 @njit(cache=True, nogil=True)
 def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below, decide_above,
-                            precision=PRECISION_AUTO, candidates=0):
+                            precision=PRECISION_AUTO):
     """Jitted :func:`assign_inner_product`.
 
     Parameters are as in the Python function with these encodings: ``prices``
@@ -891,8 +781,7 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
     float64 C-contiguous (n, 3); ``prices`` float64 (n,) or (0,);
     ``permutation`` int64 (n,) or (0,), a valid permutation when given.
     ``precision``: :data:`PRECISION_AUTO`, :data:`PRECISION_32` or
-    :data:`PRECISION_64`; ``candidates``: objects cached per bidding person,
-    0 for dense bids (see :func:`assign_inner_product`).
+    :data:`PRECISION_64` (see :func:`assign_inner_product`).
 
     Returns
     -------
@@ -930,13 +819,13 @@ def assign_inner_product_nb(X, Y, prices, permutation, target_gap, decide_below,
             perm, phases, stop, upper, out_prices = _solve_quantised(
                 X, Y, np.empty((n, n), dtype=np.int32), np.zeros(n, dtype=np.int32), prices, perm,
                 have_perm, have_prices, np.int64(1), np.int64(LEVELS_32), lo, quantum32, margin,
-                target_gap, decide_below, decide_above, candidates)
+                target_gap, decide_below, decide_above)
         else:
             levels = _levels(n)
             perm, phases, stop, upper, out_prices = _solve_quantised(
                 X, Y, np.empty((n, n), dtype=np.int64), np.zeros(n, dtype=np.int64), prices, perm,
                 have_perm, have_prices, np.int64(n + 1), levels, lo, (hi - lo) / levels, margin,
-                target_gap, decide_below, decide_above, candidates)
+                target_gap, decide_below, decide_above)
     value = 0.0
     for i in range(n):
         j = perm[i]

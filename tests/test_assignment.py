@@ -21,7 +21,6 @@ from morphoalign.assignment import (
     STOP_EXACT,
     STOP_GAP,
     STOP_KEEP,
-    InnerAssignment,
     assign_inner_product,
     assign_inner_product_nb,
     dual_bounds_nb,
@@ -557,65 +556,6 @@ def test_automatic_precision_follows_the_target_gap():
                        atol=1e-6)
     with pytest.raises(ValueError, match="precision"):
         assign_inner_product(X, Q, precision="float16")
-
-
-# ---------------------------------------------------------------------------
-# candidate lists (bids over a few cached objects, exactness by the bound on the others)
-# ---------------------------------------------------------------------------
-
-
-def solve_with_candidates(X, Y, candidates, **kwargs):
-    """assign_inner_product_nb with candidate lists (the jitted entry point has the option)."""
-    empty_p, empty_perm = np.zeros(0), np.zeros(0, dtype=np.int64)
-    prices = kwargs.get("prices", empty_p)
-    permutation = kwargs.get("permutation", empty_perm)
-    return assign_inner_product_nb(np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(Y, dtype=float),
-                                   prices, permutation, kwargs.get("target_gap", 0.0), -np.inf, np.inf,
-                                   kwargs.get("precision", 0), candidates)
-
-
-@pytest.mark.parametrize("n", [2, 3, 5, 6])
-def test_candidate_lists_against_brute_force_with_ties(n):
-    for X, Y in small_clouds(np.random.default_rng(400 + n), n):
-        truth = -brute_force_cost(-(X @ Y.T))
-        for K in (1, 2, 4, 8):
-            for precision in (32, 64):
-                rec = solve_with_candidates(X, Y, K, precision=precision)
-                res = InnerAssignment(rec.permutation, rec.value, rec.upper, rec.prices, rec.phases, rec.stop)
-                assert_bracket(res, truth, X, Y)
-                assert rec.upper - rec.value <= resolution_32(X, Y)
-
-
-@pytest.mark.parametrize("kind", ["gauss", "tooth"])
-def test_candidate_lists_agree_with_dense_bids_and_scipy(kind):
-    """Same certified bracket as the dense kernel, on warm starts from near and far rotations."""
-    rng = np.random.default_rng(410)
-    n = 150
-    for theta in (1e-3, 2e-2, 0.5):
-        P, Q, R = random_pair(n, rng, kind)
-        X = rotated(P, R)
-        truth = true_max(X, Q)
-        parent = assign_inner_product(rotated(P, perturbed(R, theta, rng)), Q)
-        for K in (0, 4, 8):
-            rec = solve_with_candidates(X, Q, K, prices=parent.prices, permutation=parent.permutation)
-            res = InnerAssignment(rec.permutation, rec.value, rec.upper, rec.prices, rec.phases, rec.stop)
-            assert res.stop == STOP_EXACT
-            assert_bracket(res, truth, X, Q)
-            spread = 2 * np.linalg.norm(X, axis=1).max() * np.linalg.norm(Q, axis=1).max()
-            assert truth - res.value <= 3e-9 * spread
-
-
-def test_candidate_lists_on_degenerate_clouds():
-    rng = np.random.default_rng(420)
-    repeated = np.repeat(rng.normal(size=(5, 3)), 8, axis=0)
-    line = np.outer(np.linspace(-1, 1, 40), [0.3, -0.5, 0.8])
-    for X, Y in ((repeated, repeated[rng.permutation(40)]), (line, line[::-1].copy()), (line, repeated)):
-        truth = true_max(X, Y)
-        for K in (2, 8):
-            rec = solve_with_candidates(X, Y, K)
-            res = InnerAssignment(rec.permutation, rec.value, rec.upper, rec.prices, rec.phases, rec.stop)
-            assert_bracket(res, truth, X, Y)
-            assert truth - res.value <= resolution_32(X, Y)
 
 
 def test_deterministic_inner_product():

@@ -170,29 +170,6 @@ def test_single_precision_screening_is_chosen_by_the_cube_bound():
     assert not screen_in_single(P, Q, np.zeros((0, 200)), 0.1)
 
 
-def test_candidate_lists_in_cube_evaluations(monkeypatch):
-    """Fine cubes solved with candidate lists: same soundness as the dense bids."""
-    monkeypatch.setattr(evaluate, "CANDIDATES_MIN_POINTS", 10)
-    monkeypatch.setattr(evaluate, "CANDIDATES_DELTA", 1.0)
-    rng = np.random.default_rng(65)
-    n = 60
-    P, Q = molar_like(rng, n), molar_like(rng, n)
-    centre = np.array([0.4, 0.1, -0.3])
-    parent = max_inner_assignment(P @ rotations_from_exponential(centre[None])[0].T, Q)
-    R = rotations_from_exponential(centre + rng.uniform(-0.02, 0.02, size=(16, 3)))
-    args = (P, Q, R, np.ones(16), np.zeros(16, dtype=np.int64), parent.prices[None], parent.permutation[None])
-    exact = np.array([exact_energy(P, Q, r) for r in R])
-    incumbent = float(np.median(exact))
-    dense = evaluate_cubes(*args, delta=1e-3, incumbent=incumbent, target_gap=1e-7)
-    cached = evaluate_cubes(*args, delta=1e-3, incumbent=incumbent, target_gap=1e-7, candidates=4)
-    for result in (dense, cached):
-        assert np.all(result.lower <= exact + 1e-12)
-        solved = result.status == SOLVED
-        assert np.all(result.value[solved] >= exact[solved] - 1e-12)
-        assert np.all(exact[result.status != SOLVED] - 1e-3 > incumbent)
-    assert np.array_equal(dense.status, cached.status)
-
-
 def test_reduced_precision_never_discards_a_cube_that_beats_the_incumbent(monkeypatch):
     """float32 screening and 32-bit auctions at the edge of the discard test: an incumbent just above
     F(c) - delta forbids the discard, one well below it allows it; every decision is checked against scipy."""

@@ -127,7 +127,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
+                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -177,7 +177,7 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
         decide_below = -np.inf
     decide_above = decide_below if flags & STOP_WHEN_KEPT else np.inf
     rec = assign_inner_product_nb(X, Q, warm_prices, warm_perm, target_gap,
-                                  decide_below, decide_above, precision, candidates)
+                                  decide_below, decide_above, precision)
     status[i] = DISCARDED if rec.stop == STOP_DISCARD else SOLVED
     # (an early-stopped solve's bracket can be wider than the failed screen)
     lower[i] = sum_sq - 2.0 * min(rec.upper, upper)
@@ -189,12 +189,12 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 @njit(cache=True, nogil=True)
 def _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
+                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
                            status, lower, value, prices, perms, phases):
     """Evaluate the cubes ``order`` (indices into the batch), writing their rows of the outputs."""
     for i in order:
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, candidates, precision,
+                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
                        status, lower, value, prices, perms, phases)
 
 
@@ -239,8 +239,8 @@ class CubeEvaluations:
 def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: np.ndarray,
                    parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
                    *, delta: float, incumbent: float, target_gap: float,
-                   flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = False,
-                   candidates: int = 0, precision: str = "auto") -> CubeEvaluations:
+                   flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = True,
+                   precision: str = "auto") -> CubeEvaluations:
     """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
 
     For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
@@ -252,8 +252,8 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
        the parent's prices and, when that fails, of one dual sweep
        (``O(n^2)`` each; :func:`morphoalign.assignment.dual_bounds_nb`, in
        float32 when :func:`screen_in_single` allows);
-    2. with ``subsample`` and a cube bound large enough
-       (:func:`subsample_size`), by the dual bound of prices solved on ``m``
+    2. with ``subsample`` (the default) and a cube bound large enough for
+       ``n`` (:func:`subsample_size`: the coarse depths at ``n >= 200``), by the dual bound of prices solved on ``m``
        farthest-point samples of ``P`` and ``Q`` at the cube's own rotation
        and extended to all columns
        (:func:`morphoalign.assignment.subsample_prices_nb`): ``O(m^2)``
@@ -299,12 +299,11 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     workers : int
         Threads, each running the GIL-free kernel on every ``workers``-th cube.
     subsample : bool
-        Allow the coarse evaluations of step 2 (off: every kept cube is solved).
-    candidates : int
-        Objects per bidding person cached by the auction of step 3 (0: dense
-        bids), used for cubes with ``n >= CANDIDATES_MIN_POINTS`` and
-        ``delta <= CANDIDATES_DELTA * sum_sq`` only; the brackets are those of
-        the dense bids.
+        Allow the coarse evaluations of step 2 (off: every kept cube is
+        solved).  On the 55-molar collection they cut a certified pair's CPU
+        time by about 1.04x at n = 200, 1.5x at n = 500 and 1.6-2x at
+        n = 1,000 (benchmarks/results/versus.txt), despite about 20% more
+        solves (children of coarse cubes start cold).
     precision : {"auto", "int32", "int64"}
         Integer kernels of the auctions of step 3
         (:func:`morphoalign.assignment.assign_inner_product`): ``"auto"``
@@ -334,9 +333,8 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     size = subsample_size(n, delta, sum_sq) if subsample else 0
     rows = farthest_point_sampling(P, size) if size else np.zeros(0, dtype=np.int64)
     cols = farthest_point_sampling(Q, size) if size else np.zeros(0, dtype=np.int64)
-    cached = int(candidates) if candidates and n >= CANDIDATES_MIN_POINTS and delta <= CANDIDATES_DELTA * sum_sq else 0
     scalars = (sum_sq, float(delta), float(incumbent), float(target_gap), int(flags),
-               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, cached, PRECISIONS[precision])
+               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, PRECISIONS[precision])
 
     def run(order: np.ndarray) -> None:
         # Each thread writes only the rows of its own cubes.
@@ -358,12 +356,6 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     return CubeEvaluations(status=status, lower=lower, value=value, prices=prices,
                            permutations=perms, phases=phases)
 
-
-#: Candidate lists per bidding person (``candidates``) are used from this many points ...
-CANDIDATES_MIN_POINTS = 500
-#: ... for cubes with ``delta <= CANDIDATES_DELTA * sum_sq``: children within about 0.02 rad of
-#: their parent, whose persons mostly bid for the same few objects as before.
-CANDIDATES_DELTA = 2e-4
 
 #: Coarse evaluations use at least this many points ...
 SUBSAMPLE_MIN = 64
