@@ -9,7 +9,8 @@ ratio baseline / variant per pair, their geometric mean and range.  Several
 *variants* of this tree can run beside it, each a set of keyword arguments
 of :func:`morphoalign.registration.evaluate.evaluate_cubes` that the search
 then passes (``precision='int64'``, ``subsample=True``),
-or ``single_screen=False`` (no float32 screening).
+``single_screen=False`` (no float32 screening), or ``evaluate.NAME=value`` (a
+module constant of :mod:`morphoalign.registration.evaluate`, e.g. ``SUBSAMPLE_MAX_FRACTION``).
 
 Pairs: :func:`bench_profile.spread_pairs` of the 55 specimens, the clouds
 sampled once here (surface FPS, seed 0, as ``morphoalign align`` samples
@@ -49,6 +50,8 @@ SERVER = textwrap.dedent("""
     options = json.loads(sys.argv[1])
     if options.pop("single_screen", True) is False:
         evaluate.screen_in_single = lambda *args: False
+    for key in [k for k in options if k.startswith("evaluate.")]:
+        setattr(evaluate, key.split(".", 1)[1], options.pop(key))
     if options:
         qbnb.evaluate_cubes = functools.partial(evaluate.evaluate_cubes, **options)
     warm = np.random.default_rng(0).normal(size=(40, 3))

@@ -61,8 +61,8 @@ def small_subsamples(monkeypatch):
 def test_subsample_size_rule():
     assert subsample_size(1000, 0.2, 2.0) == evaluate.SUBSAMPLE_MIN   # the minimum
     assert subsample_size(1000, 0.1, 2.0) == 88                       # 4.4 sum_sq / delta
-    assert subsample_size(1000, 0.02, 2.0) == 0                       # 440 points: too many for n = 1000
-    assert subsample_size(2000, 0.02, 2.0) == 440
+    assert subsample_size(1000, 0.018, 2.0) == 0                      # 489 points: too many for n = 1000
+    assert subsample_size(2000, 0.018, 2.0) == 489
     assert subsample_size(100, 1.0, 2.0) == 0                         # the minimum is most of the cloud
     assert subsample_size(1000, 0.0, 2.0) == 0
 

@@ -359,8 +359,9 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
 
 #: Coarse evaluations use at least this many points ...
 SUBSAMPLE_MIN = 64
-#: ... and at most this fraction of ``n`` (beyond it a full solve costs little more).
-SUBSAMPLE_MAX_FRACTION = 0.35
+#: ... and at most this fraction of ``n`` (beyond it a full solve costs little more; 0.45
+#: rather than 0.35 makes the fifth depth coarse at n = 200: 1.05x side by side).
+SUBSAMPLE_MAX_FRACTION = 0.45
 #: ``m`` is chosen so that the extended prices' gap, about ``1.1 / m`` of
 #: ``||P||^2 + ||Q||^2``, is a quarter of the cube bound: ``m = 4.4 sum_sq / delta``.
 SUBSAMPLE_GAP_SCALE = 4.4
