@@ -345,6 +345,12 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
     CSV, Slicer markups). Results are stored as each pair finishes in
     OUT/results.sqlite: running the same command again resumes.
 
+    A folder without meshes is read for point files (TPS with one or many
+    specimens, CSV, text; 2D or 3D; DIRECTORY may also be one TPS file):
+    each specimen keeps its own points (farthest-point sampled down to
+    POINTS when it has more), a 2D study is aligned over O(2), and
+    aligned.tps replaces aligned/ID.ply.
+
     Example:
 
     \b
@@ -393,8 +399,9 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
                   if time_limit is not None else "their stop_reason is in pairs.csv")
         click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
     out_path = summary.out
+    slicer = f" and {out_path / 'landmarks'}/ for 3D Slicer" if summary.dimension == 3 else ""
     click.echo(f"distance matrix: {out_path / 'distances.csv'}; landmarks: {out_path / 'landmarks.tps'} "
-               f"(also morphologika, CSV and {out_path / 'landmarks'}/ for 3D Slicer)")
+               f"(also morphologika, CSV{slicer})")
     click.echo(f"reference: {summary.reference}")
     if summary.mirrored:
         click.echo(f"mirrored relative to the reference ({len(summary.mirrored)}): {names(summary.mirrored)}")
@@ -512,7 +519,7 @@ def make_samples_command(out, seed, per_species, quiet):
         click.echo(f"wrote {len(specimens)} specimens ({reflected} reflected) and {TRUTH_FILE} in {out}")
 
 
-@cli.command("pair", short_help="Align two meshes; print the certified Procrustes distance.")
+@cli.command("pair", short_help="Align two meshes or point files; print the certified Procrustes distance.")
 @click.argument("mesh_a", metavar="A", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
 @_options(
@@ -531,7 +538,10 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
 
     Each mesh is sampled into POINTS points spread evenly over its surface
     (farthest-point sampling; --sampling vertices for FPS over the mesh
-    vertices), centred and scaled to unit centroid size. The
+    vertices), centred and scaled to unit centroid size. A and B may also
+    be point files of one specimen each (TPS, CSV or text, 2D or 3D): their
+    own points are used, farthest-point sampled down to POINTS when there are
+    more, and two 2D specimens are aligned over O(2). The
     orthogonal map R (a rotation, or a reflection unless --no-reflection)
     and the one-to-one correspondence pi minimising
 
@@ -554,12 +564,14 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     import json
     from pathlib import Path
 
-    from morphoalign.io import atomic_write_text, load_mesh
+    from morphoalign.collection.inputs import check_same_dimension, load_one
+    from morphoalign.io import atomic_write_text
     from morphoalign.registration.pair import align_pair
-    from morphoalign.sampling import check_sample_size, required_vertices, sample_specimens
+    from morphoalign.sampling import check_sample_size, sample_specimens
 
     check_sample_size(points, sampling)
-    specimens = [load_mesh(path, min_vertices=required_vertices(points, sampling)) for path in (mesh_a, mesh_b)]
+    specimens = [load_one(path, points=points, sampling=sampling) for path in (mesh_a, mesh_b)]
+    check_same_dimension(specimens)
     clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
                         atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers)

@@ -23,6 +23,7 @@ from numba import njit
 
 from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io import Specimen
+from morphoalign.pointfiles import PointSpecimen
 
 #: Size of the dense area-weighted surface sample FPS runs on. It does not
 #: depend on the number of points requested, which keeps samples nested.
@@ -41,9 +42,10 @@ class SampledCloud:
 
     Attributes
     ----------
-    points : ndarray, shape (k, 3)
-        Centred, unit centroid size (Frobenius norm 1).
-    centroid : ndarray, shape (3,)
+    points : ndarray, shape (k, d)
+        Centred, unit centroid size (Frobenius norm 1); ``d`` = 3 for meshes,
+        2 or 3 for point files.
+    centroid : ndarray, shape (d,)
         Mean of the raw sample.
     scale : float
         Centroid size of the raw sample, ``||raw - centroid||_F``.
@@ -95,7 +97,7 @@ def farthest_point_sampling(points, k: int, *, start: int | None = None) -> np.n
 
     Parameters
     ----------
-    points : array_like, shape (m, 3)
+    points : array_like, shape (m, 3) or (m, 2)
     k : int
         Number of points, ``1 <= k <= m``.
     start : int, optional
@@ -114,8 +116,11 @@ def farthest_point_sampling(points, k: int, *, start: int | None = None) -> np.n
     the result is deterministic.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
+    if points.ndim == 2 and points.shape[1] == 2:
+        # A plane point set is its own embedding at z = 0: the same distances, the same sample.
+        points = np.ascontiguousarray(np.column_stack([points, np.zeros(len(points))]))
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (m, 3), got {points.shape}")
+        raise ValueError(f"points must have shape (m, 2) or (m, 3), got {points.shape}")
     m = points.shape[0]
     if not 1 <= k <= m:
         raise ValueError(f"cannot sample {k} points from {m}")
@@ -248,11 +253,37 @@ def required_vertices(k: int, mode: str) -> int:
     return int(k) if mode == "vertices" else 0
 
 
-def sample_points(specimen: Specimen, k: int, *, mode: str = "surface", seed: int = 0) -> np.ndarray:
-    """A specimen's ``k``-point farthest-point sample in the mesh's coordinates, shape (k, 3).
+def sample_given_points(points, k: int, *, keep_order: bool = True) -> np.ndarray:
+    """``k`` of a point set's own points: all of them, as given, when there are exactly ``k`` (and
+    ``keep_order``), else their farthest-point sample. Shape (k, d).
 
-    Samples are nested: the first ``k1`` points of a ``k2``-point sample
-    (same mode and seed) are the ``k1``-point sample, bit for bit.
+    A landmark or outline file holds the specimen itself, not a surface to
+    sample: its points are taken as they are, and only thinned (FPS, which
+    is deterministic) when there are more than ``k``.
+
+    Raises
+    ------
+    ValueError
+        Fewer than ``k`` points.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if len(points) < k:
+        raise ValueError(f"only {len(points)} points, fewer than the requested sample size {k}")
+    if len(points) == k and keep_order:
+        return points.copy()
+    return points[farthest_point_sampling(points, k)]
+
+
+def sample_points(specimen: Specimen | PointSpecimen, k: int, *, mode: str = "surface", seed: int = 0,
+                  keep_order: bool = True) -> np.ndarray:
+    """A specimen's ``k``-point farthest-point sample in the file's coordinates, shape (k, d).
+
+    Samples of meshes are nested: the first ``k1`` points of a ``k2``-point
+    sample (same mode and seed) are the ``k1``-point sample, bit for bit.
+    A point-set specimen (:class:`~morphoalign.pointfiles.PointSpecimen`,
+    2D or 3D) is sampled from its own points whatever the mode
+    (:func:`sample_given_points`); nested too, unless exactly ``k2`` points
+    are kept in their given order (``keep_order=False`` orders them by FPS).
 
     Raises
     ------
@@ -260,6 +291,10 @@ def sample_points(specimen: Specimen, k: int, *, mode: str = "surface", seed: in
         As :func:`sample_specimen`.
     """
     try:
+        if isinstance(specimen, PointSpecimen):
+            if mode not in SAMPLING_MODES:
+                raise ParameterError("mode", f"must be one of {', '.join(SAMPLING_MODES)}, not {mode!r}")
+            return sample_given_points(specimen.points, k, keep_order=keep_order)
         if mode == "surface":
             if specimen.n_faces == 0:
                 raise ValueError("surface sampling needs faces")

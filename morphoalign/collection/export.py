@@ -12,6 +12,13 @@ the common (reference) frame at unit centroid size by
 files use the same frame at the specimen's original size,
 ``R (x - centroid)``, so that centroid size stays available to
 geometric-morphometrics software and the landmarks lie on the aligned meshes.
+
+Point-set studies (TPS, CSV or text point files, 2D or 3D) have no meshes:
+their ``aligned`` export is ``aligned.tps``, every specimen's given points in
+the same frame, one block per specimen (``LM=`` in 2D, ``LM3=`` in 3D);
+landmark files of a 2D study hold ``x y`` (``LM=`` blocks in TPS), and its
+transforms carry the homogeneous 3 x 3 ``matrix`` of the whole map too.
+Slicer markups are written for 3D studies only.
 """
 
 from __future__ import annotations
@@ -29,19 +36,43 @@ import numpy as np
 from morphoalign.collection.result import CollectionResult
 from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
+from morphoalign.pointfiles import points_digest, read_point_file
+from morphoalign.pointfiles import read_tps as read_tps_specimens
 from morphoalign.registration.result import PairAlignment
 
-#: Every file an ``align`` run writes in OUT, by export group (``--format``).
+#: Every file an ``align`` run writes in OUT, by export group (``--format``); a study writes those
+#: :func:`study_outputs` keeps.
 OUTPUT_FILES = {
     "csv": ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv"),
     "transforms": ("transforms.json",),
-    "aligned": (),
+    "aligned": ("aligned.tps",),
     "landmarks": ("landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"),
 }
 #: Folders of one file per specimen, by export group: ``(folder, suffix)``.
 OUTPUT_FOLDERS = {"aligned": ("aligned", ".ply"), "landmarks": ("landmarks", ".mrk.json")}
 #: The export groups, in the order they are written.
 FORMATS = tuple(OUTPUT_FILES)
+#: Outputs of one kind of study only: the aligned point files of a point-set study (its specimens have no mesh),
+#: the aligned meshes of a mesh study, and the Slicer markups, which hold 3D points.
+POINT_STUDY_FILES = ("aligned.tps",)
+MESH_STUDY_FOLDERS = ("aligned",)
+SPATIAL_FOLDERS = ("landmarks",)
+
+
+def is_point_study(result: CollectionResult) -> bool:
+    """Whether the study's specimens came from point files (TPS, CSV, text) rather than meshes."""
+    return result.parameters.get("inputs") == "points"
+
+
+def study_outputs(result: CollectionResult) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, str]]]:
+    """The entries of :data:`OUTPUT_FILES` and :data:`OUTPUT_FOLDERS` that ``result``'s study writes."""
+    points = is_point_study(result)
+    files = {group: tuple(n for n in names if points or n not in POINT_STUDY_FILES)
+             for group, names in OUTPUT_FILES.items()}
+    folders = {group: entry for group, entry in OUTPUT_FOLDERS.items()
+               if not (points and entry[0] in MESH_STUDY_FOLDERS)
+               and not (result.dimension != 3 and entry[0] in SPATIAL_FOLDERS)}
+    return files, folders
 
 
 @dataclass(frozen=True)
@@ -133,6 +164,21 @@ TRANSFORM_CONVENTION = (
     "specimen's certified pairwise alignments disagree with these transforms; above "
     "outlier_threshold_degrees the specimen is an outlier."
 )
+#: Added to :data:`TRANSFORM_CONVENTION` in a plane study, whose transforms also carry their matrix.
+PLANE_TRANSFORM_CONVENTION = (
+    " In this 2D study matrix is the same map as one homogeneous 3x3 matrix: [x_common, 1] = matrix @ [x, 1], "
+    "matrix = [[R / scale, -R @ centroid / scale], [0, 0, 1]]."
+)
+
+
+def homogeneous_matrix(rotation, centroid, scale: float) -> np.ndarray:
+    """The ``(d+1) x (d+1)`` matrix of ``x -> R (x - centroid) / scale`` acting on ``[x, 1]``."""
+    r = np.asarray(rotation, dtype=float)
+    d = len(r)
+    matrix = np.eye(d + 1)
+    matrix[:d, :d] = r / float(scale)
+    matrix[:d, d] = -(r @ np.asarray(centroid, dtype=float)) / float(scale)
+    return matrix
 
 
 def fmt(value: float) -> str:
@@ -250,8 +296,10 @@ def transforms_document(result: CollectionResult, landmark_frame: str = "common"
             "outlier": i in sync.outliers,
             "mesh": result.mesh_paths[i],
         }
+        if result.dimension == 2:
+            specimens[i]["matrix"] = homogeneous_matrix(r, result.centroids[i], result.scales[i]).tolist()
     return {
-        "convention": TRANSFORM_CONVENTION,
+        "convention": TRANSFORM_CONVENTION + (PLANE_TRANSFORM_CONVENTION if result.dimension == 2 else ""),
         "reference": sync.reference,
         "sync": sync.method,
         "outlier_threshold_degrees": float(sync.threshold),
@@ -266,12 +314,15 @@ def write_transforms_json(path: str | Path, result: CollectionResult, landmark_f
 
 
 def read_transforms_json(path: str | Path) -> dict:
-    """``transforms.json`` with ``rotation`` and ``centroid`` as arrays."""
+    """``transforms.json`` with ``rotation``, ``centroid`` (and a 2D study's ``matrix``) as arrays."""
     with open(path, encoding="utf-8") as fh:
         doc = json.load(fh)
     for entry in doc["specimens"].values():
-        entry["rotation"] = np.asarray(entry["rotation"], dtype=float).reshape(3, 3)
-        entry["centroid"] = np.asarray(entry["centroid"], dtype=float).reshape(3)
+        d = len(entry["centroid"])
+        entry["rotation"] = np.asarray(entry["rotation"], dtype=float).reshape(d, d)
+        entry["centroid"] = np.asarray(entry["centroid"], dtype=float).reshape(d)
+        if "matrix" in entry:
+            entry["matrix"] = np.asarray(entry["matrix"], dtype=float).reshape(d + 1, d + 1)
     return doc
 
 
@@ -305,6 +356,36 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
         write_ply(target, vertices, result.common_frame_faces(i, specimen.faces))
 
 
+def write_aligned_points(path: str | Path, result: CollectionResult, comment: str = "") -> None:
+    """``aligned.tps``: every point of each specimen's point file as ``R (x - centroid)``, one block per specimen.
+
+    The point-set counterpart of :func:`write_aligned_meshes`: the given
+    points (all of them, not only the sample), in the common frame at the
+    specimen's original size, ``ID=`` the specimen.
+
+    Raises
+    ------
+    MorphoalignError
+        When a point file is gone or a specimen's points changed since it was sampled.
+    """
+    hashes = result.parameters.get("sha256", {})
+    aligned = {}
+    files: dict[str, dict] = {}
+    for i in result.specimens:
+        source = Path(result.mesh_paths[i])
+        if not source.exists():
+            raise MorphoalignError(
+                f"{source}: point file of specimen {i} not found, so {Path(path).name} cannot be written; align the "
+                "collection again with the folder that holds its files (nothing is recomputed)")
+        if source not in files:
+            files[source] = {s.id: s for s in read_point_file(source)}
+        specimen = files[source].get(i)
+        if specimen is None or (i in hashes and points_digest(specimen.points) != hashes[i]):
+            raise MorphoalignError(f"{source}: points of specimen {i} changed since alignment; re-run align")
+        aligned[i] = result.common_frame(i, specimen.points, original_size=True)
+    write_tps(path, list(result.specimens), aligned, comment)
+
+
 # -- landmarks ------------------------------------------------------------------
 
 
@@ -322,7 +403,7 @@ def landmark_frame_description(result: CollectionResult, frame: str) -> str:
 
 
 def landmark_coordinates(result: CollectionResult, frame: str = "common") -> dict[str, np.ndarray]:
-    """Pseudo-landmarks of every specimen in one shared order, shape (k, 3) each, in mesh units.
+    """Pseudo-landmarks of every specimen in one shared order, shape (k, d) each, in mesh units.
 
     Parameters
     ----------
@@ -344,8 +425,8 @@ def landmark_coordinates(result: CollectionResult, frame: str = "common") -> dic
 
 def write_morphologika(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
     """Morphologika text (as auto3dgm writes it): header blocks, then one block per specimen."""
-    k = len(landmarks[ids[0]])
-    lines = ["[individuals]", str(len(ids)), "[landmarks]", str(k), "[dimensions]", "3", "[names]"]
+    k, d = np.shape(landmarks[ids[0]])
+    lines = ["[individuals]", str(len(ids)), "[landmarks]", str(k), "[dimensions]", str(d), "[names]"]
     lines += list(ids)
     lines += ["", "[rawpoints]"]
     for i in ids:
@@ -355,7 +436,7 @@ def write_morphologika(path: str | Path, ids: Sequence[str], landmarks: dict[str
 
 
 def read_morphologika(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """``(names, landmarks)`` with ``landmarks`` of shape (N, k, 3); header keys case-insensitive."""
+    """``(names, landmarks)`` with ``landmarks`` of shape (N, k, d); header keys case-insensitive."""
     with open(path, encoding="utf-8") as fh:
         lines = [ln.strip() for ln in fh]
     sections: dict[str, list[str]] = {}
@@ -374,7 +455,8 @@ def read_morphologika(path: str | Path) -> tuple[list[str], np.ndarray]:
 
 
 def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray], comment: str = "") -> None:
-    """TPS (Rohlf): ``LM3=k``, ``k`` lines ``x y z``, ``ID=name``, ``SCALE=1`` and ``COMMENT=`` per specimen.
+    """TPS (Rohlf): ``LM3=k``, ``k`` lines ``x y z``, ``ID=name``, ``SCALE=1`` and ``COMMENT=`` per specimen
+    (``LM=k`` and lines ``x y`` for 2D points).
 
     ``SCALE=1``: the coordinates are already in the mesh's units, so readers
     (geomorph's ``readland.tps``) apply no scale factor and do not warn that
@@ -383,7 +465,7 @@ def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndar
     """
     lines: list[str] = []
     for i in ids:
-        lines.append(f"LM3={len(landmarks[i])}")
+        lines.append(f"{'LM' if np.shape(landmarks[i])[1] == 2 else 'LM3'}={len(landmarks[i])}")
         lines += [" ".join(fmt(v) for v in row) for row in landmarks[i]]
         lines.append(f"ID={i}")
         lines.append("SCALE=1")
@@ -393,26 +475,10 @@ def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndar
 
 
 def read_tps(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """``(ids, landmarks)`` of a 3D TPS file, ``landmarks`` shape (N, k, 3), each block times its ``SCALE=``."""
-    with open(path, encoding="utf-8") as fh:
-        lines = [ln.strip() for ln in fh if ln.strip()]
-    ids, blocks, pos = [], [], 0
-    while pos < len(lines):
-        head = lines[pos]
-        if not head.upper().startswith("LM3="):
-            raise MorphoalignError(f"{path}: expected LM3= at line {pos + 1}, found {head!r}")
-        k = int(head.split("=", 1)[1])
-        block = np.array([[float(v) for v in ln.split()] for ln in lines[pos + 1 : pos + 1 + k]], dtype=float)
-        pos += 1 + k
-        while pos < len(lines) and not lines[pos].upper().startswith("LM3="):
-            key, _, value = lines[pos].partition("=")
-            if key.upper() == "ID":
-                ids.append(value)
-            elif key.upper() == "SCALE":
-                block = block * float(value)
-            pos += 1
-        blocks.append(block)
-    return ids, np.array(blocks, dtype=float)
+    """``(ids, landmarks)`` of a TPS file of equal-size blocks, ``landmarks`` shape (N, k, d), each block times its
+    ``SCALE=`` (:func:`morphoalign.pointfiles.read_tps`)."""
+    specimens = read_tps_specimens(path)
+    return [s.id for s in specimens], np.array([s.points for s in specimens], dtype=float)
 
 
 def markups_document(specimen: str, points: np.ndarray, description: str = "") -> dict:
@@ -480,20 +546,20 @@ def read_markups(path: str | Path) -> tuple[str, list[str], np.ndarray]:
 
 
 def write_landmarks_csv(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
-    """Wide CSV: ``id,x1,y1,z1,...,xk,yk,zk``, one row per specimen."""
-    k = len(landmarks[ids[0]])
-    header = ["id"] + [f"{axis}{n}" for n in range(1, k + 1) for axis in "xyz"]
+    """Wide CSV: ``id,x1,y1,z1,...,xk,yk,zk``, one row per specimen (``id,x1,y1,...,xk,yk`` in 2D)."""
+    k, d = np.shape(landmarks[ids[0]])
+    header = ["id"] + [f"{axis}{n}" for n in range(1, k + 1) for axis in "xyz"[:d]]
     rows = [header] + [[i] + [fmt(v) for v in np.asarray(landmarks[i]).ravel()] for i in ids]
     atomic_write_text(path, _csv_text(rows))
 
 
 def read_landmarks_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
-    """``(ids, landmarks)``, ``landmarks`` shape (N, k, 3)."""
+    """``(ids, landmarks)``, ``landmarks`` shape (N, k, d), ``d`` from the header (3 when it names ``z1``)."""
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
     ids = [r[0] for r in rows[1:]]
     values = np.array([[float(v) for v in r[1:]] for r in rows[1:]], dtype=float)
-    return ids, values.reshape(len(ids), -1, 3)
+    return ids, values.reshape(len(ids), -1, 3 if "z1" in rows[0] else 2)
 
 
 # -- everything -----------------------------------------------------------------
@@ -534,6 +600,7 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     if landmark_frame not in LANDMARK_FRAMES:
         raise ParameterError("landmark_frame", f"must be one of {', '.join(LANDMARK_FRAMES)}, not {landmark_frame!r}")
     _remove_partial_files(out)
+    files, folders = study_outputs(result)
     if "csv" in formats:
         distances, energies, matrix, order, pairs = (out / n for n in OUTPUT_FILES["csv"])
         write_matrix_csv(distances, ids, result.distances)
@@ -551,10 +618,15 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
         write_morphologika(morphologika, ids, coords)
         write_tps(tps, ids, coords, description)
         write_landmarks_csv(wide, ids, coords)
-        write_markups(out / OUTPUT_FOLDERS["landmarks"][0], ids, coords, description)
+        if "landmarks" in folders:
+            write_markups(out / folders["landmarks"][0], ids, coords, description)
     if "aligned" in formats:
-        write_aligned_meshes(out / OUTPUT_FOLDERS["aligned"][0], result)
-    return output_paths(out, ids, [g for g in FORMATS if g in formats])
+        if is_point_study(result):
+            (aligned,) = (out / n for n in files["aligned"])
+            write_aligned_points(aligned, result, landmark_frame_description(result, "common"))
+        else:
+            write_aligned_meshes(out / folders["aligned"][0], result)
+    return output_paths(out, ids, [g for g in FORMATS if g in formats], layout=(files, folders))
 
 
 def remove_specimen_files(out: str | Path, ids: Iterable[str]) -> None:
@@ -564,13 +636,17 @@ def remove_specimen_files(out: str | Path, ids: Iterable[str]) -> None:
             (Path(out) / folder / f"{i}{suffix}").unlink(missing_ok=True)
 
 
-def output_paths(out: str | Path, ids: Sequence[str], formats: Iterable[str] = FORMATS) -> list[Path]:
-    """Every path the export groups ``formats`` write in ``out`` for specimens ``ids``."""
+def output_paths(out: str | Path, ids: Sequence[str], formats: Iterable[str] = FORMATS, *,
+                 layout: tuple[dict, dict] | None = None) -> list[Path]:
+    """Every path the export groups ``formats`` write in ``out`` for specimens ``ids``, for the files and folders
+    ``layout`` (:func:`study_outputs`; default: those of a mesh study)."""
     out = Path(out)
+    files, folders = layout or ({g: tuple(n for n in names if n not in POINT_STUDY_FILES)
+                                 for g, names in OUTPUT_FILES.items()}, OUTPUT_FOLDERS)
     paths: list[Path] = []
     for group in formats:
-        paths += [out / name for name in OUTPUT_FILES[group]]
-        if group in OUTPUT_FOLDERS:
-            folder, suffix = OUTPUT_FOLDERS[group]
+        paths += [out / name for name in files[group]]
+        if group in folders:
+            folder, suffix = folders[group]
             paths += [out / folder / f"{i}{suffix}" for i in ids]
     return paths

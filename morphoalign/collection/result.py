@@ -105,8 +105,9 @@ class CollectionResult:
         Specimen IDs in a fixed (sorted) order; matrices use this order.
     parameters : dict
         The run's parameters (points, method, rtol, reflection, ...).
-    clouds : dict of str -> ndarray, shape (k, 3)
-        Normalised (centred, unit centroid size) sampled clouds.
+    clouds : dict of str -> ndarray, shape (k, d)
+        Normalised (centred, unit centroid size) sampled clouds; ``d`` = 3, or
+        2 for a study of plane point files (transforms are then d x d too).
     centroids : dict of str -> ndarray, shape (3,)
     scales : dict of str -> float
         Centroid size of the raw sample: ``raw = cloud * scale + centroid``.
@@ -146,6 +147,11 @@ class CollectionResult:
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
     landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def dimension(self) -> int:
+        """``d`` of the specimens' points: 3, or 2 for a plane study."""
+        return int(np.shape(next(iter(self.clouds.values())))[1]) if self.clouds else 3
 
     def common_frame_faces(self, specimen: str, faces) -> np.ndarray:
         """:func:`orient_faces` of ``specimen``'s mesh triangles for the common frame."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 import os
 import shutil
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, TextIO
@@ -26,6 +25,7 @@ from morphoalign.collection.export import (
     remove_specimen_files,
     write_exports,
 )
+from morphoalign.collection.inputs import is_point_file, load_study
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.result import CollectionResult
@@ -40,11 +40,10 @@ from morphoalign.collection.store import (
     store_path,
 )
 from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, minimum_spanning_tree, synchronise
-from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError
-from morphoalign.io import load_specimens
+from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
 from morphoalign.registration.bounds import BOUND_NAMES
 from morphoalign.registration.pair import METHODS
-from morphoalign.sampling import SAMPLING_MODES, check_sample_size, required_vertices, sample_points, sample_specimens
+from morphoalign.sampling import SAMPLING_MODES, check_sample_size, sample_points, sample_specimens
 
 
 @dataclass
@@ -77,6 +76,8 @@ class AlignSummary:
         Pairs whose optimality gap did not meet the tolerance.
     seconds : float
         Wall-clock time of the whole run.
+    dimension : int
+        3, or 2 for a study of plane point files.
     """
 
     out: Path
@@ -94,6 +95,7 @@ class AlignSummary:
     outliers: list[str] = field(default_factory=list)
     uncertified: list[tuple[str, str]] = field(default_factory=list)
     seconds: float = 0.0
+    dimension: int = 3
 
 
 def result_parameters(
@@ -181,7 +183,12 @@ def align_collection(
     Parameters
     ----------
     directory : path-like
-        Folder of meshes (or sub-folders with ``recursive``).
+        Folder of meshes (or sub-folders with ``recursive``), or of 2D or 3D
+        point files (TPS, CSV, text; see :mod:`morphoalign.collection.inputs`),
+        or one point file holding several specimens.  Point specimens are
+        sampled from their own points: all of them, as given, when they
+        number ``points``, their farthest-point sample when more; the
+        pairs of a 2D study are aligned over O(2).
     out : path-like
         Output folder; holds the results store and the exports.
     points : int
@@ -262,17 +269,13 @@ def align_collection(
     landmarks = _landmark_count(points, landmarks, sampling)
     directory = Path(directory)
     out = Path(out)
-    if directory.is_file():
+    if directory.is_file() and not is_point_file(directory):
         raise MorphoalignError(f"{directory}: align needs a folder of at least two meshes, not a file")
     if recursive and directory.is_dir() and out.resolve().is_relative_to(directory.resolve()):
         # The aligned meshes written into OUT would be read back as specimens.
         raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
                                     "choose a folder outside it")
-    with warnings.catch_warnings():
-        # Skipped files are reported in the summary instead.
-        warnings.simplefilter("ignore")
-        report = load_specimens(directory, recursive=recursive, strict=strict,
-                                min_vertices=required_vertices(points, sampling))
+    report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
     specimens = report.specimens
     ids = [s.id for s in specimens]
     if reference is not None and reference not in ids:
@@ -281,6 +284,9 @@ def align_collection(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
         time_limit=time_limit, bound=bound, atol=atol,
     )
+    if report.kind != "meshes":
+        # Only point-set studies say so, so that a mesh study's store stays as it was.
+        parameters["inputs"] = report.kind
     if out.exists() and not out.is_dir():
         raise MorphoalignError(f"{out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
@@ -347,6 +353,7 @@ def align_collection(
         outliers=list(result.sync.outliers),
         uncertified=sorted(k for k, p in result.pairs.items() if not p.certified),
         seconds=time.monotonic() - started,
+        dimension=result.dimension,
     )
 
 
@@ -374,6 +381,9 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
                          _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed))
         return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
     stored_parameters = store.parameters()
+    kinds = (stored_parameters.get("inputs", "meshes"), parameters.get("inputs", "meshes"))
+    if kinds[0] != kinds[1]:
+        raise StoredResultsMismatch(out, f"the existing results are of {kinds[0]}, {directory} holds {kinds[1]}")
     changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
     added = [s for s in specimens if s.id in set(changes.added)]
     store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed))
@@ -495,7 +505,9 @@ def dense_correspondences(store: ResultsStore, specimens, options: PairOptions, 
     if missing:
         dense = {}
         for sid in missing:
-            raw = sample_points(meshes[sid], count, mode=parameters["sampling"], seed=int(parameters["seed"]))
+            # Ordered by FPS even when all of a point set's points are kept, so that its first rows are the search cloud.
+            raw = sample_points(meshes[sid], count, mode=parameters["sampling"], seed=int(parameters["seed"]),
+                                keep_order=False)
             dense[sid] = (raw - stored[sid].centroid) / stored[sid].scale
         store.add_landmark_clouds(dense)
         have.update(dense)

@@ -112,9 +112,10 @@ class StoredSpecimen:
         Absolute path of the mesh when it was last seen.
     sha256 : str
         Content hash of that file when it was sampled.
-    cloud : ndarray, shape (k, 3)
-        Normalised sample (centred, Frobenius norm 1).
-    centroid : ndarray, shape (3,)
+    cloud : ndarray, shape (k, d)
+        Normalised sample (centred, Frobenius norm 1); ``d`` = 3, or 2 for a
+        plane study (the dimension is the blob's length over ``8 k``).
+    centroid : ndarray, shape (d,)
     scale : float
         ``raw = cloud * scale + centroid``, in the mesh's units.
     relative_path : str
@@ -338,7 +339,7 @@ class ResultsStore:
                 "INSERT INTO specimens (id, position, mesh_path, relative_path, sha256, points, cloud, centroid, scale)"
                 " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (s.id, position, str(s.mesh_path), s.relative_path, s.sha256, int(cloud.shape[0]), _to_blob(cloud),
-                 _to_blob(np.asarray(s.centroid, dtype=np.float64).reshape(3)), float(s.scale)),
+                 _to_blob(np.asarray(s.centroid, dtype=np.float64).reshape(-1)), float(s.scale)),
             )
 
     def add_specimens(self, specimens: Iterable[StoredSpecimen]) -> None:
@@ -402,8 +403,8 @@ class ResultsStore:
                 id=r[0],
                 mesh_path=r[1],
                 sha256=r[2],
-                cloud=_from_blob(r[4], (int(r[3]), 3)),
-                centroid=_from_blob(r[5], (3,)),
+                cloud=_from_blob(r[4], (int(r[3]), -1)),
+                centroid=_from_blob(r[5], (-1,)),
                 scale=float(r[6]),
                 relative_path=r[7] or Path(r[1]).name,
             )
@@ -494,7 +495,7 @@ class ResultsStore:
             return {}
         rows = self._db.execute("SELECT id, cloud FROM landmark_clouds WHERE points = ? ORDER BY id",
                                 (int(points),)).fetchall()
-        return {sid: _from_blob(blob, (int(points), 3)) for sid, blob in rows}
+        return {sid: _from_blob(blob, (int(points), -1)) for sid, blob in rows}
 
     def add_landmark_clouds(self, clouds: dict[str, np.ndarray]) -> None:
         """Store landmark clouds (replacing a specimen's cloud of another size), in one transaction."""

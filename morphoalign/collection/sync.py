@@ -30,6 +30,15 @@ Two methods:
     its weighted neighbours). A few reweighted solves then discount edges that
     disagree with the rest.
 
+Plane studies (``d = 2``) synchronise over O(2) with the same two methods.
+There ``-I`` is a rotation, so the determinant does not split off as a
+sign: the spectral start takes the top two eigenvectors of the ``2N x 2N``
+block matrix of the ``R_ij`` themselves (``H = Y Y^T`` again for consistent
+data, block ``j`` of ``Y`` equal to ``T_j^T``) and projects each block onto
+O(2), either determinant; the refinement, reweighting and residuals are
+those of O(3) (a plane rotation by ``theta`` has ``||M - I||_F = 2 sqrt(2)
+sin(theta / 2)`` too).
+
 Weights and connectivity
 ------------------------
 The distance weights ``w_ij = 1 / (1 + (d_ij / s)^2)`` favour close pairs,
@@ -95,7 +104,7 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
     """The graph of a collection: one node per specimen, one edge per aligned pair.
 
     Edge attributes: ``source`` (the specimen the stored alignment starts
-    from), ``rotation`` (3x3, taking ``source`` onto the other end),
+    from), ``rotation`` (d x d, taking ``source`` onto the other end),
     ``permutation`` (same direction), ``energy``, ``distance`` (``sqrt``
     of the energy) and ``certified``. Nodes and edges are inserted in sorted order so that
     tree algorithms break ties the same way every time.
@@ -189,7 +198,7 @@ def synchronise_mst(graph: nx.Graph, reference: str) -> dict[str, np.ndarray]:
     """
     _check_reference(graph, reference)
     tree = minimum_spanning_tree(graph)
-    transforms = {reference: np.eye(3)}
+    transforms = {reference: np.eye(_dimension(graph))}
     for child, parent in tree_parents(tree, reference):
         transforms[child] = transforms[parent] @ edge_rotation(graph, child, parent)
     return transforms
@@ -243,6 +252,8 @@ def _spectral_frames(index: np.ndarray, rotations: np.ndarray, weights: np.ndarr
     ``index`` (E, 2) holds each edge's ends ``(i, j)`` as node positions,
     ``rotations`` (E, 3, 3) its ``R_ij`` and ``weights`` (E,) a positive weight.
     """
+    if rotations.shape[-1] == 2:
+        return _plane_frames(index, rotations, weights, n)
     a, b = index[:, 0], index[:, 1]
     s_ij = np.where(np.linalg.det(rotations) > 0, 1.0, -1.0)
     # Sign synchronisation: s_i s_j ~ det(R_ij).
@@ -275,10 +286,30 @@ def _spectral_frames(index: np.ndarray, rotations: np.ndarray, weights: np.ndarr
     return signs[:, None, None] * proper
 
 
+def _plane_frames(index: np.ndarray, rotations: np.ndarray, weights: np.ndarray, n: int) -> np.ndarray:
+    """One spectral solve over O(2): ``T_i`` in an arbitrary common gauge, shape (N, 2, 2).
+
+    As :func:`_spectral_frames`, without the sign split (in the plane ``-R``
+    has the determinant of ``R``): ``H_ji = w_ij R_ij``, symmetrically
+    normalised; its top two eigenvectors hold ``T_j^T O`` for one orthogonal
+    ``O`` (the gauge), each block projected onto O(2).
+    """
+    a, b = index[:, 0], index[:, 1]
+    blocks = np.zeros((n, 2, n, 2))
+    blocks[b, :, a, :] = weights[:, None, None] * rotations
+    blocks[a, :, b, :] = (weights[:, None, None] * rotations).transpose(0, 2, 1)
+    degree = np.bincount(a, weights, n) + np.bincount(b, weights, n)
+    scale = np.repeat(1.0 / np.sqrt(np.maximum(degree, 1e-300)), 2)
+    blocks = blocks.reshape(2 * n, 2 * n) * scale[:, None] * scale[None, :]
+    _, vectors = np.linalg.eigh(blocks)
+    top = vectors[:, -2:].reshape(n, 2, 2)
+    return np.stack([project_orthogonal(block).T for block in top])
+
+
 def _refine_frames(
     index: np.ndarray, rotations: np.ndarray, weights: np.ndarray, frames: np.ndarray, *, sweeps: int = 50
 ) -> np.ndarray:
-    """Block coordinate ascent on ``sum_ij w_ij <T_i, T_j R_ij>`` from a start ``frames`` (N, 3, 3).
+    """Block coordinate ascent on ``sum_ij w_ij <T_i, T_j R_ij>`` from a start ``frames`` (N, d, d).
 
     The leading eigenvectors localise on the most tightly knit group when a
     collection holds several weakly linked groups (species), and then the
@@ -323,7 +354,7 @@ def _refine_frames(
 def _disagreements(frames: np.ndarray, index: np.ndarray, rotations: np.ndarray) -> np.ndarray:
     """Degrees, per edge: :func:`rotation_angle` of ``T_i^T T_j R_ij``, shape (E,)."""
     m = np.einsum("kba,kbc,kcd->kad", frames[index[:, 0]], frames[index[:, 1]], rotations)
-    half = np.linalg.norm(m - np.eye(3), axis=(1, 2)) / (2.0 * np.sqrt(2.0))
+    half = np.linalg.norm(m - np.eye(m.shape[-1]), axis=(1, 2)) / (2.0 * np.sqrt(2.0))
     angles = np.degrees(2.0 * np.arcsin(np.minimum(half, 1.0)))
     return np.where(np.linalg.det(m) < 0, 180.0, angles)
 
@@ -341,7 +372,8 @@ def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, mi
     distance_weights = edge_weights(graph)
     pairs = list(distance_weights)
     index = np.array([(position[i], position[j]) for i, j in pairs], dtype=np.int64).reshape(-1, 2)
-    rotations = np.array([edge_rotation(graph, i, j) for i, j in pairs]).reshape(-1, 3, 3)
+    d = _dimension(graph)
+    rotations = np.array([edge_rotation(graph, i, j) for i, j in pairs]).reshape(-1, d, d)
     base = np.array([distance_weights[p] for p in pairs])
     messages: list[str] = []
     connectivity = algebraic_connectivity(nodes, pairs, base)
@@ -404,12 +436,12 @@ def _gauge(frames: Mapping[str, np.ndarray], reference: str) -> dict[str, np.nda
     # (ref.T @ ref is I only to rounding) so that its exported transform is the identity.
     ref = frames[reference]
     transforms = {v: ref.T @ frames[v] for v in sorted(frames)}
-    transforms[reference] = np.eye(3)
+    transforms[reference] = np.eye(len(ref))
     return transforms
 
 
 def rotation_angle(matrix: np.ndarray) -> float:
-    """Geodesic angle in degrees of an orthogonal 3x3 ``matrix`` from the identity.
+    """Geodesic angle in degrees of an orthogonal 3x3 (or 2x2) ``matrix`` from the identity.
 
     For a rotation by ``theta``, ``||M - I||_F = 2 sqrt(2) sin(theta / 2)``,
     so ``theta = 2 arcsin(||M - I||_F / (2 sqrt 2))``, in ``[0, 180]``: unlike
@@ -419,7 +451,7 @@ def rotation_angle(matrix: np.ndarray) -> float:
     m = np.asarray(matrix, dtype=float)
     if np.linalg.det(m) < 0:
         return 180.0
-    half = np.linalg.norm(m - np.eye(3)) / (2.0 * np.sqrt(2.0))
+    half = np.linalg.norm(m - np.eye(len(m))) / (2.0 * np.sqrt(2.0))
     return float(np.degrees(2.0 * np.arcsin(min(1.0, half))))
 
 
@@ -433,8 +465,9 @@ def edge_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dic
     position = {v: k for k, v in enumerate(nodes)}
     pairs = sorted((min(i, j), max(i, j)) for i, j in graph.edges)
     index = np.array([(position[a], position[b]) for a, b in pairs], dtype=np.int64).reshape(-1, 2)
-    rotations = np.array([edge_rotation(graph, a, b) for a, b in pairs]).reshape(-1, 3, 3)
-    frames = np.array([transforms[v] for v in nodes], dtype=float).reshape(-1, 3, 3)
+    d = _dimension(graph)
+    rotations = np.array([edge_rotation(graph, a, b) for a, b in pairs]).reshape(-1, d, d)
+    frames = np.array([transforms[v] for v in nodes], dtype=float).reshape(-1, d, d)
     return dict(zip(pairs, (float(x) for x in _disagreements(frames, index, rotations))))
 
 
@@ -516,7 +549,7 @@ def synchronise(
     Returns
     -------
     SyncResult
-        Transforms ``T_i`` (3x3 orthogonal, ``x_ref = T_i x_i``), whether each
+        Transforms ``T_i`` (d x d orthogonal, ``x_ref = T_i x_i``), whether each
         is mirrored (``det T_i < 0``), residuals in degrees (per edge and per
         specimen), the outlier threshold and outliers, the algebraic
         connectivity and any warning.
@@ -562,6 +595,13 @@ def synchronise(
         connectivity=connectivity,
         warnings=messages,
     )
+
+
+def _dimension(graph: nx.Graph) -> int:
+    """``d`` of the edges' d x d orthogonal matrices (3 for a graph without edges)."""
+    for _, _, rotation in graph.edges(data="rotation"):
+        return int(np.shape(rotation)[-1])
+    return 3
 
 
 def _check_reference(graph: nx.Graph, reference: str) -> None:

@@ -1,0 +1,149 @@
+"""The specimens of a study: surface meshes, or point files (2D or 3D landmark and outline sets).
+
+A folder holding mesh files is a mesh study, as it always was (CSV and text
+files beside the meshes are metadata, not specimens); a folder without
+meshes is a point-set study of its ``.tps``, ``.csv`` and ``.txt`` files
+(:mod:`morphoalign.pointfiles`), every specimen of a TPS file counting as
+one specimen of the study.  TPS files beside meshes, and 2D specimens beside
+3D ones, are refused with one line naming a file of each kind.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Union
+
+from morphoalign.errors import MorphoalignError
+from morphoalign.io import Specimen, find_mesh_files, load_mesh, load_specimens
+from morphoalign.pointfiles import POINT_EXTENSIONS, PointSpecimen, find_point_files, load_point_specimens
+from morphoalign.sampling import required_vertices
+
+#: What a study is made of (the ``inputs`` parameter of a point-set study's store; mesh studies store none).
+INPUT_KINDS = ("meshes", "points")
+
+StudySpecimen = Union[Specimen, PointSpecimen]
+
+
+@dataclass
+class StudyInput:
+    """The usable specimens of a study and the files refused.
+
+    Attributes
+    ----------
+    specimens : list of Specimen or PointSpecimen
+        Sorted by ID.
+    problems : list of MorphoalignError
+        One per refused file (:class:`~morphoalign.errors.MeshError` or
+        :class:`~morphoalign.errors.PointFileError`), naming it and the reason.
+    kind : {"meshes", "points"}
+    dimension : int
+        3 for meshes; 2 or 3 for point files.
+    notes : list of str
+        What was done to point data on the way in (``SCALE=`` applied, ...).
+    """
+
+    specimens: list[StudySpecimen]
+    problems: list[MorphoalignError] = field(default_factory=list)
+    kind: str = "meshes"
+    dimension: int = 3
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def ids(self) -> list[str]:
+        return [s.id for s in self.specimens]
+
+
+def is_point_file(path: str | Path) -> bool:
+    """Whether ``path`` names a point file by its extension."""
+    return Path(path).suffix.lower() in POINT_EXTENSIONS
+
+
+def study_kind(path: str | Path, *, recursive: bool = False) -> str:
+    """``"meshes"`` or ``"points"``: what the file or folder ``path`` holds (see the module notes).
+
+    Raises
+    ------
+    MorphoalignError
+        A folder with both meshes and TPS files.
+    """
+    path = Path(path)
+    if path.is_file() or not path.exists():
+        return "points" if is_point_file(path) else "meshes"
+    meshes = find_mesh_files(path, recursive=recursive)
+    if not meshes:
+        return "points" if find_point_files(path, recursive=recursive) else "meshes"
+    tps = [p for p in find_point_files(path, recursive=recursive) if p.suffix.lower() == ".tps"]
+    if tps:
+        raise MorphoalignError(f"{path}: mixed meshes and point files: {meshes[0].name} is a mesh (3D), {tps[0].name} "
+                               "a TPS landmark file; put each study in its own folder")
+    return "meshes"
+
+
+def load_study(path: str | Path, *, points: int, sampling: str, recursive: bool = False,
+               strict: bool = False) -> StudyInput:
+    """Load the specimens of a folder (or a file) of meshes or point files for a ``points``-point study.
+
+    Meshes must allow the sample (:func:`morphoalign.sampling.required_vertices`);
+    a point specimen with fewer than ``points`` points refuses its file (in a
+    folder run it is skipped, as a mesh with too few vertices is).
+
+    Raises
+    ------
+    MorphoalignError
+        As :func:`morphoalign.io.load_specimens` and
+        :func:`morphoalign.pointfiles.load_point_specimens` (mixed 2D and 3D
+        specimens among them), and :func:`study_kind`.
+    """
+    kind = study_kind(path, recursive=recursive)
+    with warnings.catch_warnings():
+        # Refused files are returned in ``problems``, for the caller to report.
+        warnings.simplefilter("ignore")
+        if kind == "meshes":
+            report = load_specimens(path, recursive=recursive, strict=strict,
+                                    min_vertices=required_vertices(points, sampling))
+            return StudyInput(list(report.specimens), list(report.problems))
+        report = load_point_specimens(path, recursive=recursive, strict=strict, min_points=points)
+    return StudyInput(list(report.specimens), list(report.problems), kind="points", dimension=report.dimension or 2,
+                      notes=list(report.notes))
+
+
+def load_one(path: str | Path, *, points: int, sampling: str) -> StudySpecimen:
+    """The one specimen of a mesh or point file (``pair``'s A and B).
+
+    Raises
+    ------
+    MorphoalignError
+        As :func:`morphoalign.io.load_mesh` or
+        :func:`morphoalign.pointfiles.load_point_specimens`, and a point file
+        holding several specimens (naming how many).
+    """
+    if not is_point_file(path):
+        return load_mesh(path, min_vertices=required_vertices(points, sampling))
+    specimens = load_point_specimens(path, min_points=points).specimens
+    if len(specimens) != 1:
+        raise MorphoalignError(f"{path}: holds {len(specimens)} specimens ({', '.join(s.id for s in specimens[:5])}"
+                               f"{', ...' if len(specimens) > 5 else ''}); give a file of one specimen")
+    return specimens[0]
+
+
+def check_same_dimension(specimens: list[StudySpecimen]) -> int:
+    """The dimension shared by ``specimens`` (3 for meshes).
+
+    Raises
+    ------
+    MorphoalignError
+        2D and 3D specimens together, naming one of each.
+    """
+    dims = [_dimension(s) for s in specimens]
+    if len(set(dims)) > 1:
+        a, b = (specimens[dims.index(d)] for d in (2, 3))
+        raise MorphoalignError(f"mixed 2D and 3D specimens: {a.path} is 2D, {b.path} is 3D")
+    return dims[0]
+
+
+def _dimension(specimen: StudySpecimen) -> int:
+    return specimen.dimension if isinstance(specimen, PointSpecimen) else 3
+
+
