@@ -97,7 +97,7 @@ def farthest_point_sampling(points, k: int, *, start: int | None = None) -> np.n
 
     Parameters
     ----------
-    points : array_like, shape (m, 3) or (m, 2)
+    points : array_like, shape (m, 3)
     k : int
         Number of points, ``1 <= k <= m``.
     start : int, optional
@@ -116,11 +116,8 @@ def farthest_point_sampling(points, k: int, *, start: int | None = None) -> np.n
     the result is deterministic.
     """
     points = np.ascontiguousarray(points, dtype=np.float64)
-    if points.ndim == 2 and points.shape[1] == 2:
-        # A plane point set is its own embedding at z = 0: the same distances, the same sample.
-        points = np.ascontiguousarray(np.column_stack([points, np.zeros(len(points))]))
     if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must have shape (m, 2) or (m, 3), got {points.shape}")
+        raise ValueError(f"points must have shape (m, 3), got {points.shape}")
     m = points.shape[0]
     if not 1 <= k <= m:
         raise ValueError(f"cannot sample {k} points from {m}")
@@ -271,7 +268,9 @@ def sample_given_points(points, k: int, *, keep_order: bool = True) -> np.ndarra
         raise ValueError(f"only {len(points)} points, fewer than the requested sample size {k}")
     if len(points) == k and keep_order:
         return points.copy()
-    return points[farthest_point_sampling(points, k)]
+    # A plane set is sampled as its embedding at z = 0: the same distances, the same sample.
+    embedded = np.column_stack([points, np.zeros(len(points))]) if points.shape[1] == 2 else points
+    return points[farthest_point_sampling(embedded, k)]
 
 
 def sample_points(specimen: Specimen | PointSpecimen, k: int, *, mode: str = "surface", seed: int = 0,

@@ -20,6 +20,7 @@ from morphoalign.collection.export import (
     OUTPUT_FOLDERS,
     PairRecord,
     SpecimenRecord,
+    is_point_study,
     pair_records,
     specimen_records,
     write_records_csv,
@@ -37,7 +38,9 @@ from morphoalign.report.geometry import (
     View,
     classical_mds,
     cluster_order,
+    is_outline,
     open_side,
+    plane_view,
     principal_frame,
     spread_choice,
     standard_views,
@@ -245,6 +248,11 @@ class _Frame:
 def _frame(result: CollectionResult, out_dir: Path) -> _Frame:
     common = {s: np.asarray(result.clouds[s], dtype=float) @ np.asarray(result.sync.transforms[s], dtype=float).T
               for s in result.specimens}
+    if result.dimension == 2:
+        # A plane study is seen as it lies: no principal axes, no surface to read.
+        views = [plane_view()]
+        half = _FRAME_MARGIN * float(np.abs(np.concatenate(list(common.values()))).max())
+        return _Frame(views=views, half_widths=[half], half_height=half, common_clouds=common)
     reference = result.sync.reference if result.sync.reference in common else result.specimens[0]
     # An open reference surface (a crown scanned without its base) is seen
     # from outside in the first view, with its outer side up in the others.
@@ -257,6 +265,30 @@ def _frame(result: CollectionResult, out_dir: Path) -> _Frame:
     return _Frame(views=views, half_widths=widths, half_height=height, common_clouds=common)
 
 
+def _load_shape(result: CollectionResult, sid: str) -> tuple[np.ndarray, str]:
+    """A point-set specimen's given points in the common frame (normalised units) and a note.
+
+    Reads the specimen's point file; when it is gone or its points changed,
+    the sampled cloud is drawn instead.
+    """
+    from morphoalign.pointfiles import points_digest, read_point_file
+
+    expected = result.parameters.get("sha256", {}) if isinstance(result.parameters.get("sha256"), dict) else {}
+    path = result.mesh_paths.get(sid)
+    problem = "no point file stored"
+    if path:
+        try:
+            found = {s.id: s for s in read_point_file(path)}.get(sid)
+            if found is None or (sid in expected and points_digest(found.points) != expected[sid]):
+                problem = "points changed since alignment"
+            else:
+                return result.common_frame(sid, found.points), ""
+        except MorphoalignError as exc:
+            problem = f"point file unreadable ({getattr(exc, 'reason', exc)})"
+    cloud = np.asarray(result.clouds[sid], dtype=float) @ np.asarray(result.sync.transforms[sid], dtype=float).T
+    return cloud, f"{problem}; sampled points drawn"
+
+
 def _publish(staging: Path, report_dir: Path) -> None:
     """Move a finished report from ``staging`` into ``report_dir``.
 
@@ -267,7 +299,7 @@ def _publish(staging: Path, report_dir: Path) -> None:
     new_files = sorted(p.name for p in staging.iterdir() if p.is_file())
     for name in sorted(new_files, key=lambda n: n == "index.html"):
         os.replace(staging / name, report_dir / name)
-    patterns = ([spec.pattern or spec.filename for spec in FIGURES] + [name for name, _ in _TABLE_FILES]
+    patterns = ([spec.pattern or spec.filename for spec in FIGURES + PLANE_FIGURES] + [name for name, _ in _TABLE_FILES]
                 + ["index.html", SETTINGS_FILE])
     for pattern in patterns:
         for old in report_dir.glob(pattern):
@@ -449,6 +481,18 @@ def _draw_overlay(data: ReportData, style: FigureStyle, path: Path) -> None:
                        data.frame.half_extent, style, path, shown=[data.ids.index(s) for s in data.shown])
 
 
+def _draw_outlines(data: ReportData, style: FigureStyle, path: Path) -> None:
+    shapes = []
+    for s in data.ids:
+        shape, note = _load_shape(data.result, s) if is_point_study(data.result) else (data.frame.common_clouds[s], "")
+        if note:
+            data.notes.append(f"{s}: {note}")
+        shapes.append(shape)
+    half = _FRAME_MARGIN * max(float(np.abs(x).max()) for x in shapes)
+    fig.outlines_figure(shapes, [is_outline(x) for x in shapes], data.ids, data.reference, half, style, path,
+                        shown=[data.ids.index(s) for s in data.shown])
+
+
 def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
     result, chosen = data.result, data.pair
     tb = np.asarray(result.sync.transforms[chosen.b], dtype=float)
@@ -560,6 +604,43 @@ FIGURES = (
         "(median in blue) and each pair's final gap against its total work.",
         _draw_convergence_summary),
 )
+
+
+def _plane_spec(name: str, **changes) -> FigureSpec:
+    """The 3D figure ``name`` as a plane study draws it (a caption without principal axes, say)."""
+    return dataclasses.replace(next(spec for spec in FIGURES if spec.name == name), **changes)
+
+
+#: The figures of a plane (2D) study, in page order: its specimens drawn as they lie instead of rendered meshes
+#: and clouds seen along principal axes; nothing needs OpenGL.
+PLANE_FIGURES = (
+    FigureSpec(
+        "outlines", "outlines.png", "Specimens in the common frame",
+        lambda d: "Every specimen's given points after synchronisation (unit centroid size), superimposed: a closed "
+                  "line where the points trace an outline, dots for landmark sets; the reference in black"
+                  + ("." if len(d.ids) <= fig.OVERLAY_SPECIMENS else
+                     f", {len(d.shown) - 1} specimens chosen to spread over the collection in colour, the others grey.")
+                  + (" Notes: " + "; ".join(d.notes) + "." if d.notes else ""),
+        _draw_outlines),
+    _plane_spec(
+        "pair",
+        caption=lambda d: f"{d.pair.a} aligned onto {d.pair.b} by their pairwise optimum (blue) over {d.pair.b} "
+                          f"(orange), {d.pair.reason}; each segment joins a sampled point to its match, coloured by "
+                          "its length (viridis: dark = short), in the common frame."),
+    *(spec for spec in FIGURES if spec.name in ("distances", "mds")),
+    _plane_spec(
+        "landmarks",
+        caption=lambda d: f"The exported pseudo-landmarks of {min(len(d.shown), LANDMARK_SPECIMENS)} specimens spread "
+                          "over the collection (the reference first), in the common frame: each landmark is coloured "
+                          f"by where it lies on the reference and landmarks 1 to {fig.NAMED_LANDMARKS} are numbered, "
+                          "so the same number and colour should sit on the same part of every specimen."),
+    *(spec for spec in FIGURES if spec.name in ("residuals", "convergence_pair", "convergence_summary")),
+)
+
+
+def figure_specs(result: CollectionResult) -> tuple[FigureSpec, ...]:
+    """The figures of ``result``'s report: :data:`PLANE_FIGURES` for a 2D study, else :data:`FIGURES`."""
+    return PLANE_FIGURES if result.dimension == 2 else FIGURES
 
 
 def _draw_figures(
@@ -836,6 +917,10 @@ def build_report(
         final_dir.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise MorphoalignError(f"{final_dir}: cannot create the report folder ({exc.strerror or exc})") from None
+    specs = figure_specs(result)
+    if not any(spec.needs_rendering for spec in specs):
+        # Nothing to render (a plane study): no OpenGL probe either.
+        probe = probe or (lambda: RenderBackend(available=False, window="", reason="no figure needs rendering"))
     # The probe (a child process) runs while the figures that need no OpenGL are drawn.
     with ThreadPoolExecutor(max_workers=1) as pool:
         pending = pool.submit(probe or probe_offscreen)
@@ -848,7 +933,7 @@ def build_report(
                                      reason=f"rendering probe failed ({type(exc).__name__}: {exc})")
 
         data = report_data(result, out_dir, chosen)
-        figures, problems = _draw_figures(data, style, staging, FIGURES, backend)
+        figures, problems = _draw_figures(data, style, staging, specs, backend)
         found = backend()
     tables = _write_page(data, figures, problems, staging)
     settings = {"pair": list(chosen) if chosen else None, "dpi": style.dpi, "size": list(style.size)}

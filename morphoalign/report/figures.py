@@ -316,7 +316,8 @@ def _square_limits(ax, half: float) -> None:
 def _view_axes(ax, view: View, half: float) -> None:
     """Equal square limits, the screen axes named after the reference's principal axes, few ticks."""
     _square_limits(ax, half)
-    ax.set_title(f"view along {view.name}")
+    if view.name:  # a plane study's one view has none
+        ax.set_title(f"view along {view.name}")
     ax.set_xlabel(f"{view.axis_labels[0]} (unit centroid size)" if view.axis_labels[0] else "")
     ax.set_ylabel(view.axis_labels[1])
     ax.xaxis.set_major_locator(MaxNLocator(3, symmetric=True))
@@ -394,6 +395,75 @@ def draw_overlay(
                          title="specimens drawn one by one" if density else "specimen")
         fig.suptitle("Sampled clouds in the common frame")
         return fig
+
+
+def draw_outlines(
+    shapes: list[np.ndarray],
+    outlines: list[bool],
+    labels: list[str],
+    reference: str,
+    half_extent: float,
+    style: FigureStyle,
+    shown: list[int] | None = None,
+):
+    """A plane study's specimens superimposed in the common frame; returns the Figure.
+
+    Each specimen's given points (all of them, unit centroid size) are drawn
+    as a closed line where they trace an outline (``outlines[i]``) and as dots
+    otherwise (landmark sets). Up to :data:`OVERLAY_SPECIMENS` specimens each
+    get their own colour (the reference black); a larger collection is drawn
+    in light grey with the specimens ``shown`` (reference first) coloured on
+    top.
+
+    Parameters
+    ----------
+    shapes : list of ndarray, shape (m_i, 2)
+        ``T_i (x - centroid_i) / scale_i`` for each specimen's points.
+    """
+    n = len(labels)
+    ref = labels.index(reference) if reference in labels else 0
+    crowd = n > OVERLAY_SPECIMENS
+    if crowd:
+        chosen = [i for i in (shown or list(range(OVERLAY_SPECIMENS - 1))) if i != ref][: OVERLAY_SPECIMENS - 2]
+    else:
+        chosen = [i for i in range(n) if i != ref]
+    chosen.append(ref)
+    palette = specimen_colours(len(chosen) - 1)
+
+    def draw(ax, i, colour, width, size, zorder, label=None):
+        xy = np.asarray(shapes[i], dtype=float)
+        if outlines[i]:
+            closed = np.vstack([xy, xy[:1]])
+            return ax.plot(closed[:, 0], closed[:, 1], color=colour, linewidth=width, zorder=zorder, label=label)[0]
+        return ax.scatter(xy[:, 0], xy[:, 1], s=size, color=colour, linewidths=0, zorder=zorder, label=label)
+
+    with report_rc():
+        fig = new_figure(style)
+        ax = fig.subplots()
+        if crowd:
+            for i in range(n):
+                if i not in chosen:
+                    draw(ax, i, "#bbbbbb", 0.6, 4, 1)
+        handles, names = [], []
+        for slot, i in enumerate(chosen):
+            colour = REFERENCE_COLOUR if i == ref else palette[slot]
+            handles.append(draw(ax, i, colour, 1.8 if i == ref else 1.2, 12, 3 if i == ref else 2))
+            names.append(labels[i] + (" (reference)" if i == ref else ""))
+        if crowd:
+            handles.append(Rectangle((0, 0), 1, 1, color="#bbbbbb"))
+            names.append(f"the other {n - len(chosen)} specimens")
+        _square_limits(ax, half_extent)
+        ax.set_xlabel("x (unit centroid size)")
+        ax.set_ylabel("y")
+        ax.tick_params(labelsize=8)
+        fig.legend(handles, names, loc="outside right center", fontsize=8.5, markerscale=1.5, frameon=False)
+        fig.suptitle("Specimens in the common frame")
+        return fig
+
+
+def outlines_figure(shapes, outlines, labels, reference, half_extent, style, path, shown=None) -> None:
+    """:func:`draw_outlines` written to ``path``."""
+    save_figure(draw_outlines(shapes, outlines, labels, reference, half_extent, style, shown), path)
 
 
 def overlay_figure(clouds, labels, reference, views, half_extent, style, path, shown=None) -> None:

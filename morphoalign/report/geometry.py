@@ -146,6 +146,29 @@ def standard_views(frame: PrincipalFrame) -> list[View]:
     return views
 
 
+def plane_view() -> View:
+    """The one view of a plane study: its own ``x`` right and ``y`` up (no camera to place, nothing mirrored).
+
+    ``right`` and ``up`` are 2-vectors, so :meth:`View.project` takes ``(m, 2)`` points as they are.
+    """
+    return View(name="", direction=np.array([0.0, 0.0, 1.0]), up=np.array([0.0, 1.0]), right=np.array([1.0, 0.0]),
+                axis_labels=("x", "y"))
+
+
+def is_outline(points: np.ndarray) -> bool:
+    """Whether ``points`` (m, d) in file order trace a curve: consecutive points are nearly as close as nearest
+    neighbours (median step at most twice the median nearest-neighbour distance), as on an outline and
+    unlike landmarks listed in an arbitrary order. Cost ``O(m log m)``."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(points, dtype=float)
+    if len(x) < 4:
+        return False
+    nearest = cKDTree(x).query(x, k=2)[0][:, 1]
+    steps = np.linalg.norm(np.diff(x, axis=0), axis=1)
+    return bool(np.median(steps) <= 2.0 * max(float(np.median(nearest)), 1e-300))
+
+
 def classical_mds(distances: np.ndarray, dims: int = 2) -> "MDSResult":
     """Classical (Torgerson) multidimensional scaling of a distance matrix.
 
