@@ -426,9 +426,9 @@ def export_command(out, formats, landmark_frame, quiet):
     OUT is the output folder of `morphoalign align`. The formats are: csv
     (distances.csv, energies.csv, distances.npy, specimens.txt, pairs.csv),
     transforms (transforms.json), aligned (aligned/ID.ply, read from the
-    original meshes) and landmarks (landmarks.morphologika.txt,
-    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json for 3D Slicer), in
-    the frame of --landmark-frame.
+    original meshes; aligned.tps for a study of point files) and landmarks
+    (landmarks.morphologika.txt, landmarks.tps, landmarks.csv,
+    landmarks/ID.mrk.json for 3D Slicer), in the frame of --landmark-frame.
 
     Example:
 

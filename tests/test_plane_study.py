@@ -181,3 +181,38 @@ def test_o2_synchronisation_recovers_consistent_frames(method):
         np.testing.assert_allclose(result.transforms[sid], frames["s1"].T @ frame, atol=1e-9)
         assert result.mirrored[sid] == (np.linalg.det(frames["s1"].T @ frame) < 0)
     assert max(result.residuals.values()) < 1e-5
+
+
+def test_a_study_of_3d_point_files_is_aligned_over_o3(tmp_path):
+    rng = np.random.default_rng(6)
+    base = rng.normal(size=(12, 3)) * [3.0, 2.0, 1.0]
+    folder = tmp_path / "points3d"
+    folder.mkdir()
+    for k in range(3):
+        q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+        points = (base + rng.normal(0, 0.01, base.shape)) @ q.T + k
+        (folder / f"s{k}.txt").write_text("".join(" ".join(repr(float(v)) for v in row) + "\n" for row in points))
+    out = tmp_path / "out"
+    run = _invoke("align", folder, "--out", out, "--points", 12, "--workers", 1, "--no-report")
+    assert run.exit_code == 0, run.output
+    assert "3 of 3 pairs certified" in run.output
+    text = (out / "aligned.tps").read_text()
+    assert text.count("LM3=12") == 3
+    assert sorted(p.name for p in (out / "landmarks").iterdir()) == ["s0.mrk.json", "s1.mrk.json", "s2.mrk.json"]
+    assert "matrix" not in read_transforms_json(out / "transforms.json")["specimens"]["s0"]
+    assert read_results(out).energies.max() < 1e-3
+
+
+def test_a_changed_point_file_is_named_by_export_and_drawn_from_the_samples_by_report(tmp_path):
+    specimens = plane_collection(3, 10, seed=8)
+    folder = write_plane_study(tmp_path / "leaves", specimens)
+    out = tmp_path / "out"
+    assert _invoke("align", folder, "--out", out, "--points", 10, "--workers", 1, "--no-report").exit_code == 0
+    last = specimens[-1]
+    (folder / f"{last.id}.csv").write_text("".join(f"{float(x) + 1.0!r},{float(y)!r}\n" for x, y in last.points))
+    run = _invoke("export", out, "--format", "aligned")
+    assert run.exit_code == 1 and f"{last.id}.csv: points of specimen {last.id} changed" in run.output
+    run = _invoke("report", out)
+    assert run.exit_code == 0, run.output
+    assert (out / "report" / "outlines.png").is_file()
+    assert "sampled points drawn" in (out / "report" / "index.html").read_text()

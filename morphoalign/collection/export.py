@@ -356,6 +356,30 @@ def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
         write_ply(target, vertices, result.common_frame_faces(i, specimen.faces))
 
 
+def given_points(result: CollectionResult, specimen: str, files: dict | None = None) -> np.ndarray:
+    """A point-set specimen's points as its file holds them now, shape (m, d), checked against the store.
+
+    ``files`` caches the specimens of each file read (a TPS file holds many).
+
+    Raises
+    ------
+    MorphoalignError
+        When the point file is gone, or the specimen is no longer in it or its points changed since it was sampled.
+    """
+    files = {} if files is None else files
+    source = Path(result.mesh_paths[specimen])
+    if not source.exists():
+        raise MorphoalignError(f"{source}: point file of specimen {specimen} not found; align the collection again "
+                               "with the folder that holds its files (nothing is recomputed)")
+    if source not in files:
+        files[source] = {s.id: s for s in read_point_file(source)}
+    found = files[source].get(specimen)
+    expected = result.parameters.get("sha256", {}).get(specimen)
+    if found is None or (expected is not None and points_digest(found.points) != expected):
+        raise MorphoalignError(f"{source}: points of specimen {specimen} changed since alignment; re-run align")
+    return found.points
+
+
 def write_aligned_points(path: str | Path, result: CollectionResult, comment: str = "") -> None:
     """``aligned.tps``: every point of each specimen's point file as ``R (x - centroid)``, one block per specimen.
 
@@ -368,21 +392,8 @@ def write_aligned_points(path: str | Path, result: CollectionResult, comment: st
     MorphoalignError
         When a point file is gone or a specimen's points changed since it was sampled.
     """
-    hashes = result.parameters.get("sha256", {})
-    aligned = {}
-    files: dict[str, dict] = {}
-    for i in result.specimens:
-        source = Path(result.mesh_paths[i])
-        if not source.exists():
-            raise MorphoalignError(
-                f"{source}: point file of specimen {i} not found, so {Path(path).name} cannot be written; align the "
-                "collection again with the folder that holds its files (nothing is recomputed)")
-        if source not in files:
-            files[source] = {s.id: s for s in read_point_file(source)}
-        specimen = files[source].get(i)
-        if specimen is None or (i in hashes and points_digest(specimen.points) != hashes[i]):
-            raise MorphoalignError(f"{source}: points of specimen {i} changed since alignment; re-run align")
-        aligned[i] = result.common_frame(i, specimen.points, original_size=True)
+    files: dict = {}
+    aligned = {i: result.common_frame(i, given_points(result, i, files), original_size=True) for i in result.specimens}
     write_tps(path, list(result.specimens), aligned, comment)
 
 
@@ -396,6 +407,11 @@ LANDMARK_FRAMES = ("common", "original")
 def landmark_frame_description(result: CollectionResult, frame: str) -> str:
     """One line saying which frame the landmark files of ``frame`` are in (written into the files that can
     carry it); it avoids the words TPS readers take as fields."""
+    if is_point_study(result):
+        if frame == "common":
+            return (f"pseudo-landmarks in the common frame of reference specimen {result.sync.reference} at each "
+                    "specimen's original size (the point files' units, centred), as in aligned.tps")
+        return "pseudo-landmarks in the original coordinates of each point file"
     if frame == "common":
         return (f"pseudo-landmarks in the common frame of reference specimen {result.sync.reference} at each "
                 "specimen's original size (mesh units, centred); they lie on the aligned meshes")
@@ -587,9 +603,11 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
 
     Groups: ``csv`` (distances.csv, energies.csv, distances.npy,
     specimens.txt, pairs.csv), ``transforms`` (transforms.json), ``aligned``
-    (aligned/ID.ply), ``landmarks`` (landmarks.morphologika.txt,
-    landmarks.tps, landmarks.csv, landmarks/ID.mrk.json, in
-    ``landmark_frame``, see :func:`landmark_coordinates`).
+    (aligned/ID.ply; aligned.tps for a study of point files), ``landmarks``
+    (landmarks.morphologika.txt, landmarks.tps, landmarks.csv,
+    landmarks/ID.mrk.json for 3D studies, in ``landmark_frame``, see
+    :func:`landmark_coordinates`); :func:`study_outputs` says which files a
+    study writes.
     """
     out = Path(out)
     formats = set(formats)

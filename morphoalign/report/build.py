@@ -20,6 +20,7 @@ from morphoalign.collection.export import (
     OUTPUT_FOLDERS,
     PairRecord,
     SpecimenRecord,
+    given_points,
     is_point_study,
     pair_records,
     specimen_records,
@@ -271,20 +272,10 @@ def _load_shape(result: CollectionResult, sid: str) -> tuple[np.ndarray, str]:
     Reads the specimen's point file; when it is gone or its points changed,
     the sampled cloud is drawn instead.
     """
-    from morphoalign.pointfiles import points_digest, read_point_file
-
-    expected = result.parameters.get("sha256", {}) if isinstance(result.parameters.get("sha256"), dict) else {}
-    path = result.mesh_paths.get(sid)
-    problem = "no point file stored"
-    if path:
-        try:
-            found = {s.id: s for s in read_point_file(path)}.get(sid)
-            if found is None or (sid in expected and points_digest(found.points) != expected[sid]):
-                problem = "points changed since alignment"
-            else:
-                return result.common_frame(sid, found.points), ""
-        except MorphoalignError as exc:
-            problem = f"point file unreadable ({getattr(exc, 'reason', exc)})"
+    try:
+        return result.common_frame(sid, given_points(result, sid)), ""
+    except MorphoalignError as exc:
+        problem = str(exc)
     cloud = np.asarray(result.clouds[sid], dtype=float) @ np.asarray(result.sync.transforms[sid], dtype=float).T
     return cloud, f"{problem}; sampled points drawn"
 
@@ -752,6 +743,11 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
     """The run's parameters as a user would say them (``reference: medoid (alpha_03)``, ``time limit: none``)."""
     p = dict(result.parameters)
     said: dict[str, str] = {}
+    if "points" in p and p.get("inputs") == "points":
+        # Point files are sampled from their own points: sampling mode and seed play no part.
+        for key in ("sampling", "seed", "inputs"):
+            p.pop(key, None)
+        said["points per specimen"] = f"{p.pop('points')} (the given points, farthest-point sampled when more)"
     if "points" in p:
         said["points per specimen"] = f"{p.pop('points')} ({p.pop('sampling', 'surface')} sampling, seed {p.pop('seed', 0)})"
     if "method" in p:
@@ -779,7 +775,9 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
         said["input folder"] = str(p.pop("input"))
     p.pop("input_from_out", None)
     hashes = p.pop("sha256", None)
-    if isinstance(hashes, dict):
+    if isinstance(hashes, dict) and is_point_study(result):
+        said["point-set specimens"] = f"{len(hashes)} (their points are checked when the report reads them)"
+    elif isinstance(hashes, dict):
         said["mesh files"] = f"{len(hashes)} (their content hashes are checked when the report reads them)"
     said.update({k: str(v) for k, v in sorted(p.items())})
     return said
