@@ -216,3 +216,14 @@ def test_a_changed_point_file_is_named_by_export_and_drawn_from_the_samples_by_r
     assert run.exit_code == 0, run.output
     assert (out / "report" / "outlines.png").is_file()
     assert "sampled points drawn" in (out / "report" / "index.html").read_text()
+
+
+def test_one_tps_file_is_a_study_and_its_folder_is_no_output_folder(tmp_path):
+    folder = write_plane_study(tmp_path / "leaves", plane_collection(3, 10, seed=9), csv_last=False)
+    out = tmp_path / "out"
+    run = _invoke("align", folder / "leaves.tps", "--out", out, "--points", 10, "--workers", 1, "--no-report")
+    assert run.exit_code == 0, run.output
+    assert read_results(out).specimens == ["leaf0", "leaf1", "leaf2"]
+    assert _invoke("export", out, "--format", "aligned").exit_code == 0  # the file is found again
+    run = _invoke("align", folder, "--out", folder, "--points", 10, "--no-report")
+    assert run.exit_code == 2 and "is the folder whose point files are read" in run.output

@@ -94,7 +94,8 @@ def load_study(path: str | Path, *, points: int, sampling: str, recursive: bool 
     MorphoalignError
         As :func:`morphoalign.io.load_specimens` and
         :func:`morphoalign.pointfiles.load_point_specimens` (mixed 2D and 3D
-        specimens among them), and :func:`study_kind`.
+        specimens among them), :func:`study_kind`, and a point file of one
+        specimen.
     """
     kind = study_kind(path, recursive=recursive)
     with warnings.catch_warnings():
@@ -105,6 +106,9 @@ def load_study(path: str | Path, *, points: int, sampling: str, recursive: bool 
                                     min_vertices=required_vertices(points, sampling))
             return StudyInput(list(report.specimens), list(report.problems))
         report = load_point_specimens(path, recursive=recursive, strict=strict, min_points=points)
+    if len(report.specimens) < 2:
+        # A folder of fewer is refused by the loader; a single file is checked here.
+        raise MorphoalignError(f"{path}: holds {len(report.specimens)} specimen; a study needs at least two")
     return StudyInput(list(report.specimens), list(report.problems), kind="points", dimension=report.dimension or 2,
                       notes=list(report.notes))
 

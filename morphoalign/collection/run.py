@@ -54,7 +54,7 @@ class AlignSummary:
     ----------
     out : Path
     specimens : list of str
-    skipped : list of MeshError
+    skipped : list of MeshError or PointFileError
         Files in the folder that could not be used, with the reason.
     pairs_total, pairs_computed, pairs_resumed : int
         All pairs; pairs solved by this run (new or solved again); pairs
@@ -276,6 +276,9 @@ def align_collection(
         raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
                                     "choose a folder outside it")
     report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
+    if report.kind == "points" and out.resolve() == directory.resolve():
+        # The landmark and aligned TPS files written into OUT would be read back as specimens.
+        raise ParameterError("out", f"{out} is the folder whose point files are read; choose another folder")
     specimens = report.specimens
     ids = [s.id for s in specimens]
     if reference is not None and reference not in ids:
