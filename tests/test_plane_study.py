@@ -227,3 +227,25 @@ def test_one_tps_file_is_a_study_and_its_folder_is_no_output_folder(tmp_path):
     assert _invoke("export", out, "--format", "aligned").exit_code == 0  # the file is found again
     run = _invoke("align", folder, "--out", folder, "--points", 10, "--no-report")
     assert run.exit_code == 2 and "is the folder whose point files are read" in run.output
+
+
+def test_the_fish_outline_placed_four_ways_is_put_back_exactly(shared_data, tmp_path):
+    from scipy.io import loadmat
+
+    model = np.asarray(loadmat(shared_data / "rpm2d_prgls" / "save_fish_rot_1_1.mat")["x1"], dtype=float)
+    rng = np.random.default_rng(10)
+    placements = {"fish_a": orthogonal(0.0, False), "fish_b": orthogonal(np.radians(30), True),
+                  "fish_c": orthogonal(np.radians(120), False), "fish_d": orthogonal(np.radians(200), True)}
+    points = {sid: (model @ q.T * (1 + k) + [k, -k])[rng.permutation(len(model))]
+              for k, (sid, q) in enumerate(placements.items())}
+    write_tps(tmp_path / "fish.tps", list(points), list(points.values()))
+    out = tmp_path / "out"
+    run = _invoke("align", tmp_path / "fish.tps", "--out", out, "--points", len(model), "--workers", 1, "--no-report")
+    assert run.exit_code == 0, run.output
+    result = read_results(out)
+    reference = result.sync.reference
+    assert result.energies.max() < 1e-12
+    for sid, q in placements.items():
+        np.testing.assert_allclose(result.sync.transforms[sid], placements[reference] @ q.T, atol=1e-9)
+        # Every pseudo-landmark sits on the reference's, exactly.
+        np.testing.assert_allclose(result.landmarks[sid], result.landmarks[reference], atol=1e-9)
