@@ -33,6 +33,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from morphoalign.collection.inputs import INPUT_KINDS
 from morphoalign.collection.result import CollectionResult
 from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
@@ -61,7 +62,7 @@ SPATIAL_FOLDERS = ("landmarks",)
 
 def is_point_study(result: CollectionResult) -> bool:
     """Whether the study's specimens came from point files (TPS, CSV, text) rather than meshes."""
-    return result.parameters.get("inputs") == "points"
+    return result.parameters.get("inputs") == INPUT_KINDS[1]
 
 
 def study_outputs(result: CollectionResult) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, str]]]:

@@ -46,7 +46,7 @@ class StudyInput:
 
     specimens: list[StudySpecimen]
     problems: list[MorphoalignError] = field(default_factory=list)
-    kind: str = "meshes"
+    kind: str = INPUT_KINDS[0]
     dimension: int = 3
     notes: list[str] = field(default_factory=list)
 

@@ -25,7 +25,7 @@ from morphoalign.collection.export import (
     remove_specimen_files,
     write_exports,
 )
-from morphoalign.collection.inputs import is_point_file, load_study
+from morphoalign.collection.inputs import INPUT_KINDS, is_point_file, load_study
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.result import CollectionResult
@@ -276,7 +276,7 @@ def align_collection(
         raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
                                     "choose a folder outside it")
     report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
-    if report.kind == "points" and out.resolve() == directory.resolve():
+    if report.kind == INPUT_KINDS[1] and out.resolve() == directory.resolve():
         # The landmark and aligned TPS files written into OUT would be read back as specimens.
         raise ParameterError("out", f"{out} is the folder whose point files are read; choose another folder")
     specimens = report.specimens
@@ -287,7 +287,7 @@ def align_collection(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
         time_limit=time_limit, bound=bound, atol=atol,
     )
-    if report.kind != "meshes":
+    if report.kind != INPUT_KINDS[0]:
         # Only point-set studies say so, so that a mesh study's store stays as it was.
         parameters["inputs"] = report.kind
     if out.exists() and not out.is_dir():
@@ -384,7 +384,7 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
                          _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed))
         return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
     stored_parameters = store.parameters()
-    kinds = (stored_parameters.get("inputs", "meshes"), parameters.get("inputs", "meshes"))
+    kinds = (stored_parameters.get("inputs", INPUT_KINDS[0]), parameters.get("inputs", INPUT_KINDS[0]))
     if kinds[0] != kinds[1]:
         raise StoredResultsMismatch(out, f"the existing results are of {kinds[0]}, {directory} holds {kinds[1]}")
     changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
