@@ -143,7 +143,8 @@ strict_option = click.option("--strict", is_flag=True, help="Stop at the first b
 method_option = click.option(
     "--method", type=click.Choice(METHODS), default=METHODS[0], show_default=True,
     help="qbnb: certified global optimum (quasi branch and bound); local: auto3dgm's principal-axis starts "
-         "(fast, no certificate).")
+         "(fast, no certificate); rpm-htb: Lian and Zuo's branch and bound over rotation and translation, "
+         "stopped by depth.")
 bound_option = click.option("--bound", type=click.Choice(BOUND_NAMES), default=BOUND_NAMES[0], show_default=True,
                             help="Cube bound of the qBnB search.")
 rtol_option = click.option("--rtol", type=click.FloatRange(min=0.0), default=1e-4, show_default=True,
@@ -154,6 +155,14 @@ atol_option = click.option(
          "kernel's resolution, 1e-8 (|P|^2 + |Q|^2)].")
 no_reflection_option = click.option("--no-reflection", "no_reflection", is_flag=True,
                                     help="Rotations only (det +1); by default mirror images are allowed (O(3)).")
+
+
+overlap_option = click.option(
+    "--overlap", type=click.FloatRange(min=0.0, max=1.0, min_open=True), default=1.0, show_default=True,
+    metavar="F",
+    help="Fraction of the points matched one to one in each pair (n_p = round(F n)), for damaged or partial "
+         "specimens; the rest is left unmatched and each pair gets a translation. 1: every point (bijective). "
+         "Below 1 the distances sqrt(E n / n_p) are no longer a metric.")
 
 
 def time_limit_option(help: str):
@@ -308,7 +317,7 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
 @_options(
     click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
                  help="Output folder: results store and exports (resumed when it exists)."),
-    points_option(), method_option, bound_option, rtol_option, atol_option, no_reflection_option,
+    points_option(), method_option, bound_option, rtol_option, atol_option, no_reflection_option, overlap_option,
     click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid]."),
     seed_option, sampling_option, recursive_option, strict_option,
     workers_option(None, "Local worker processes [default: all cores]."),
@@ -332,9 +341,9 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     quiet_option("No progress or summary; only errors and warnings."),
 )
 @click.pass_context
-def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
-                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks, certify_landmarks,
-                  overwrite, with_report, quiet):
+def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, overlap, reference, seed,
+                  sampling, recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks,
+                  certify_landmarks, overwrite, with_report, quiet):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -357,7 +366,7 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
         reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
         strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
         time_limit=time_limit, landmark_frame=landmark_frame, landmarks=landmarks,
-        certify_landmarks=certify_landmarks,
+        certify_landmarks=certify_landmarks, overlap=overlap,
     )
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)
@@ -384,11 +393,11 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
     if summary.pairs_resolved:
         click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
     certified = summary.pairs_total - len(summary.uncertified)
-    if method == "qbnb":
+    if method != "local":
         click.echo(f"{certified} of {summary.pairs_total} pairs certified to rtol {rtol:g}")
     else:
         click.echo(f"{summary.pairs_total} pairs aligned by the local method (no certificate; --method qbnb certifies)")
-    if method == "qbnb" and summary.uncertified:
+    if method != "local" and summary.uncertified:
         advice = ("run the same command without --time-limit (or with a longer one) to finish them"
                   if time_limit is not None else "their stop_reason is in pairs.csv")
         click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
@@ -517,7 +526,7 @@ def make_samples_command(out, seed, per_species, quiet):
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
 @_options(
     points_option("Points sampled from each surface."), method_option, bound_option, rtol_option, atol_option,
-    no_reflection_option,
+    no_reflection_option, overlap_option,
     click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
                  help="Also write the full result (rotation, permutation, bounds, history) to this file."),
     seed_option,
@@ -525,7 +534,7 @@ def make_samples_command(out, seed, per_species, quiet):
     sampling_option,
     workers_option(2, "Threads sharing the cubes of each depth of the search."),
 )
-def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
+def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, overlap, json_path, seed,
                  time_limit, sampling, workers):
     """Align two meshes A and B and print the certified Procrustes distance.
 
@@ -540,6 +549,9 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     are found by quasi branch and bound over all rotations, which also proves
     a lower bound: the result is certified when energy - lower bound is
     within the tolerance. distance = sqrt(energy) is the Procrustes distance.
+    With --overlap F below 1 only n_p = round(F POINTS) pairs are matched
+    (the rest of each cloud is left unmatched: damage, missing parts), the
+    motion includes a translation, and distance = sqrt(energy n / n_p).
 
     The summary lists energy, distance, gap, certified, reflection,
     evaluations (assignment problems solved) and seconds; --json writes the
@@ -562,7 +574,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     specimens = [load_mesh(path, min_vertices=required_vertices(points, sampling)) for path in (mesh_a, mesh_b)]
     clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
-                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers)
+                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers,
+                        overlap=overlap)
     summary = {
         "a": str(mesh_a),
         "b": str(mesh_b),
@@ -584,6 +597,9 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.echo(f"  energy      {result.energy:.6g}")
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
+    if result.matches < points:
+        summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist())
+        click.echo(f"  matched     {result.matches} of {points} points (overlap {overlap:g})")
     click.echo(f"  certified   {'yes' if result.certified else 'no'}")
     click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
     click.echo(f"  evaluations {result.evaluations}")

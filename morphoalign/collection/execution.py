@@ -38,6 +38,8 @@ class PairOptions:
     atol: float | None = None
     reflection: bool = True
     time_limit: float | None = None
+    #: Fraction of the points matched (``align_pair``'s ``overlap``); 1 is the bijective problem.
+    overlap: float = 1.0
 
     def kwargs(self) -> dict[str, Any]:
         return asdict(self)
@@ -46,9 +48,11 @@ class PairOptions:
 def solve_pair(clouds: Mapping[str, np.ndarray], a: str, b: str, options: PairOptions,
                seed: np.ndarray | None = None) -> PairAlignment:
     """Align ``clouds[a]`` onto ``clouds[b]`` single-threaded, from the rotation ``seed`` when given (a stored
-    result being continued under a tighter request)."""
+    result being continued under a tighter request; the partial searches start afresh)."""
     from morphoalign.registration.pair import align_pair
 
+    if options.overlap < 1.0 or options.method == "rpm-htb":
+        seed = None
     return align_pair(clouds[a], clouds[b], workers=1, initial_rotation=seed, **options.kwargs())
 
 

@@ -12,6 +12,10 @@ the common (reference) frame at unit centroid size by
 files use the same frame at the specimen's original size,
 ``R (x - centroid)``, so that centroid size stays available to
 geometric-morphometrics software and the landmarks lie on the aligned meshes.
+A run whose pairs match only some of their points (``overlap < 1``) adds the
+synchronised translation ``u`` (``x_common = R (x - centroid) / scale + u``,
+``R (x - centroid) + scale u`` at original size), and ``transforms.json``
+then gives ``translation`` and the homogeneous ``matrix`` of each specimen.
 """
 
 from __future__ import annotations
@@ -135,6 +139,14 @@ TRANSFORM_CONVENTION = (
 )
 
 
+TRANSLATION_CONVENTION = (
+    " The pairs matched only some of their points (overlap below 1), so each specimen also has a translation u "
+    "in the common frame: x_common = R @ (x - centroid) / scale + translation, and matrix is the 4x4 "
+    "homogeneous matrix [[R, translation], [0, 1]] applied to (x - centroid) / scale; the aligned meshes and "
+    "landmark files hold R @ (x - centroid) + scale * translation."
+)
+
+
 def fmt(value: float) -> str:
     """Shortest exact decimal text of a double (``repr``)."""
     return repr(float(value))
@@ -250,8 +262,11 @@ def transforms_document(result: CollectionResult, landmark_frame: str = "common"
             "outlier": i in sync.outliers,
             "mesh": result.mesh_paths[i],
         }
+        if sync.translations is not None:
+            specimens[i]["translation"] = sync.translation(i).tolist()
+            specimens[i]["matrix"] = sync.matrix(i).tolist()
     return {
-        "convention": TRANSFORM_CONVENTION,
+        "convention": TRANSFORM_CONVENTION + ("" if sync.translations is None else TRANSLATION_CONVENTION),
         "reference": sync.reference,
         "sync": sync.method,
         "outlier_threshold_degrees": float(sync.threshold),
@@ -266,12 +281,16 @@ def write_transforms_json(path: str | Path, result: CollectionResult, landmark_f
 
 
 def read_transforms_json(path: str | Path) -> dict:
-    """``transforms.json`` with ``rotation`` and ``centroid`` as arrays."""
+    """``transforms.json`` with ``rotation``, ``centroid`` (and ``translation``, ``matrix`` when present) as
+    arrays."""
     with open(path, encoding="utf-8") as fh:
         doc = json.load(fh)
     for entry in doc["specimens"].values():
         entry["rotation"] = np.asarray(entry["rotation"], dtype=float).reshape(3, 3)
         entry["centroid"] = np.asarray(entry["centroid"], dtype=float).reshape(3)
+        if "translation" in entry:
+            entry["translation"] = np.asarray(entry["translation"], dtype=float).reshape(3)
+            entry["matrix"] = np.asarray(entry["matrix"], dtype=float).reshape(4, 4)
     return doc
 
 
@@ -279,7 +298,8 @@ def read_transforms_json(path: str | Path) -> dict:
 
 
 def write_aligned_meshes(folder: str | Path, result: CollectionResult) -> None:
-    """``folder/ID.ply``: each mesh as ``R (x - centroid)`` (common frame, original size).
+    """``folder/ID.ply``: each mesh as ``R (x - centroid)`` (``+ scale u`` with translations; common frame,
+    original size).
 
     A mirrored specimen's triangles are wound the other way, so its normals
     point outwards after the reflection.
@@ -328,8 +348,9 @@ def landmark_coordinates(result: CollectionResult, frame: str = "common") -> dic
     ----------
     result : CollectionResult
     frame : {"common", "original"}
-        ``"common"``: ``R (x - centroid)``, the reference's frame at the
-        specimen's original size (they lie on ``aligned/ID.ply``);
+        ``"common"``: ``R (x - centroid)`` (``+ scale u`` with
+        translations), the reference's frame at the specimen's original size
+        (they lie on ``aligned/ID.ply``);
         ``"original"``: the sampled points ``x`` themselves, in the mesh
         file's coordinates (they lie on the input mesh).
     """
@@ -339,6 +360,9 @@ def landmark_coordinates(result: CollectionResult, frame: str = "common") -> dic
     if frame == "common":
         return common
     # x = R^T y + centroid for y = R (x - centroid), R orthogonal; in rows: y @ R.
+    if result.sync.translations is not None:
+        # y = R (x - centroid) + scale u
+        common = {i: common[i] - result.scales[i] * result.sync.translation(i) for i in result.specimens}
     return {i: common[i] @ np.asarray(result.sync.transforms[i]) + result.centroids[i] for i in result.specimens}
 
 

@@ -7,6 +7,11 @@ cloud, and for a tree edge from parent ``p`` to child ``c``
 ``p``'s points to ``c``'s. Composition along the tree (rather than a direct
 pair to the reference) follows each specimen's chain of nearest neighbours,
 where bijections are most reliable.
+
+Pairs that match only ``n_p`` of their points leave the others unmatched
+(``-1``); a landmark then follows the pair's rigid motion to the nearest
+point of the child (:func:`complete_matching`), so that every specimen
+still has every landmark.
 """
 
 from __future__ import annotations
@@ -17,7 +22,13 @@ from typing import Mapping
 import networkx as nx
 import numpy as np
 
-from morphoalign.collection.sync import edge_permutation, minimum_spanning_tree, tree_parents
+from morphoalign.collection.sync import (
+    edge_permutation,
+    edge_rotation,
+    edge_translation,
+    minimum_spanning_tree,
+    tree_parents,
+)
 from morphoalign.errors import MorphoalignError
 
 
@@ -38,13 +49,33 @@ class Correspondences:
     tree_edges: list[tuple[str, str]]
 
 
-def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None = None) -> Correspondences:
+def complete_matching(permutation, source, target, rotation, translation) -> np.ndarray:
+    """A partial matching from ``source`` to ``target`` with every unmatched point sent to its nearest target.
+
+    ``permutation[i] = -1`` becomes the index of the point of ``target``
+    nearest to ``R source[i] + t``; matched entries are kept.  The result is
+    a map, not necessarily one to one.  ``O(k log k)`` (a k-d tree).
+    """
+    permutation = np.array(permutation, dtype=np.int64)
+    unmatched = permutation < 0
+    if unmatched.any():
+        from scipy.spatial import cKDTree
+
+        moved = np.asarray(source, dtype=float)[unmatched] @ np.asarray(rotation, dtype=float).T + translation
+        permutation[unmatched] = cKDTree(np.asarray(target, dtype=float)).query(moved)[1]
+    return permutation
+
+
+def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None = None,
+                         clouds: Mapping[str, np.ndarray] | None = None) -> Correspondences:
     """Compose pairwise bijections along the minimum spanning tree from ``reference``.
 
     The tree is that of ``graph`` (the certified pairs); the bijections
     composed along it are ``graph``'s, or those of ``dense`` (the same
     specimens' dense pseudo-landmark correspondences, one edge per tree edge
-    at least) when given.  Cost ``O(N k)`` after the tree.
+    at least) when given.  Partial matchings are completed by
+    :func:`complete_matching` on ``clouds`` (required for them).  Cost
+    ``O(N k)`` after the tree (``O(N k log k)`` for partial matchings).
 
     Raises
     ------
@@ -60,7 +91,11 @@ def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None
     k = len(next(iter(source.edges(data="permutation")))[2]) if source.number_of_edges() else 0
     order = {reference: np.arange(k, dtype=np.int64)}
     for child, parent in tree_parents(tree, reference):
-        order[child] = edge_permutation(source, parent, child)[order[parent]]
+        step = edge_permutation(source, parent, child)
+        if clouds is not None and np.any(step < 0):
+            step = complete_matching(step, clouds[parent], clouds[child], edge_rotation(source, parent, child),
+                                     edge_translation(source, parent, child))
+        order[child] = step[order[parent]]
     edges = sorted(tuple(sorted(e)) for e in tree.edges)
     return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges)
 
@@ -69,6 +104,10 @@ def landmarks_in_common_frame(
     clouds: Mapping[str, np.ndarray],
     transforms: Mapping[str, np.ndarray],
     order: Mapping[str, np.ndarray],
+    translations: Mapping[str, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
-    """``T_i @ cloud_i[order_i]`` for every specimen: shape (k, 3), normalised units."""
-    return {i: clouds[i][order[i]] @ np.asarray(transforms[i]).T for i in sorted(order)}
+    """``T_i @ cloud_i[order_i] (+ u_i)`` for every specimen: shape (k, 3), normalised units."""
+    placed = {i: clouds[i][order[i]] @ np.asarray(transforms[i]).T for i in sorted(order)}
+    if translations is not None:
+        placed = {i: x + np.asarray(translations[i], dtype=float) for i, x in placed.items()}
+    return placed

@@ -44,7 +44,9 @@ class PairMatrices:
     energies : ndarray, shape (N, N)
         Optimal energies ``E`` (unit centroid size; in [0, 4]); zero diagonal.
     distances : ndarray, shape (N, N)
-        Procrustes distances ``sqrt(E)``.
+        Procrustes distances ``sqrt(E)``; for pairs matching ``n_p`` of ``n``
+        points, ``sqrt(E n / n_p)``
+        (:func:`morphoalign.registration.result.matched_distance`).
     """
 
     ids: list[str]
@@ -62,12 +64,14 @@ def pair_matrices(ids: list[str], pairs: Mapping[tuple[str, str], PairAlignment]
     """
     n = len(ids)
     energies = np.zeros((n, n))
+    distances = np.zeros((n, n))
     for (i, a), (j, b) in combinations(enumerate(ids), 2):
         key = (a, b) if (a, b) in pairs else (b, a)
         if key not in pairs:
             raise MorphoalignError(f"pair {a}-{b} has no stored alignment")
         energies[i, j] = energies[j, i] = max(float(pairs[key].energy), 0.0)
-    return PairMatrices(ids=list(ids), energies=energies, distances=np.sqrt(energies))
+        distances[i, j] = distances[j, i] = pairs[key].distance
+    return PairMatrices(ids=list(ids), energies=energies, distances=distances)
 
 
 def medoid(ids: list[str], distances: np.ndarray) -> str:
@@ -106,7 +110,8 @@ def needs_solving(stored: "StoredPair", request: "PairOptions") -> bool:
     change, and a local (uncertified) method's pair, would come back the same.
     """
     p = stored.alignment
-    if request.method == "local" or restate(p, request.rtol, request.atol).certified:
+    # (RPM-HTB stops at its depth limit: solved again, it comes back the same)
+    if request.method in ("local", "rpm-htb") or restate(p, request.rtol, request.atol).certified:
         return False
     looser = (stored.rtol is None or stored.rtol > request.rtol
               or effective_atol(stored.atol) > effective_atol(request.atol))

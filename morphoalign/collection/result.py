@@ -2,8 +2,10 @@
 
 The common frame: a specimen's original mesh coordinates ``x`` map into the
 reference's frame at unit centroid size by ``x_common = R (x - centroid) /
-scale`` (:func:`to_common_frame`), with ``R`` its synchronised orthogonal
-transform and ``centroid``, ``scale`` those of its sample.
+scale + u`` (:func:`to_common_frame`), with ``R`` its synchronised orthogonal
+transform, ``u`` its synchronised translation (zero, and left out, unless the
+pairs match only some of their points) and ``centroid``, ``scale`` those of
+its sample.
 """
 
 from __future__ import annotations
@@ -13,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, homogeneous_matrix
 
 
-def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarray:
-    """``R (x - centroid) / scale`` for each row ``x`` of ``points``, shape (m, 3).
+def to_common_frame(points, rotation, centroid, scale: float = 1.0, translation=None) -> np.ndarray:
+    """``R (x - centroid) / scale + translation`` for each row ``x`` of ``points``, shape (m, 3).
 
     Parameters
     ----------
@@ -30,11 +32,15 @@ def to_common_frame(points, rotation, centroid, scale: float = 1.0) -> np.ndarra
     scale : float
         Its centroid size; 1 keeps the original size (the aligned meshes and
         landmark files).
+    translation : array_like, shape (3,), optional
+        Its synchronised translation in the units of the result (times the
+        centroid size at original size); None adds nothing.
 
     Cost ``O(m)``.
     """
     centred = np.asarray(points, dtype=float) - np.asarray(centroid, dtype=float)
-    return centred @ np.asarray(rotation, dtype=float).T / float(scale)
+    moved = centred @ np.asarray(rotation, dtype=float).T / float(scale)
+    return moved if translation is None else moved + np.asarray(translation, dtype=float)
 
 
 def orient_faces(faces, rotation) -> np.ndarray:
@@ -61,7 +67,8 @@ class SyncResult:
         Specimen whose frame everything is expressed in.
     transforms : dict of str -> ndarray, shape (3, 3)
         Orthogonal matrix taking specimen ``i``'s normalised cloud into the
-        reference frame: ``x_ref = transforms[i] @ x_i``.
+        reference frame: ``x_ref = transforms[i] @ x_i`` (``+
+        translations[i]`` when set).
     mirrored : dict of str -> bool
         True when ``det(transforms[i]) < 0`` (mirrored relative to the reference).
     residuals : dict of str -> float
@@ -81,6 +88,10 @@ class SyncResult:
         (NaN for ``"mst"``).
     warnings : list of str
         One line per problem found (weak connectivity, outliers).
+    translations : dict of str -> ndarray, shape (3,), optional
+        Translation after ``transforms[i]`` (normalised units), for pairs that
+        match only some of their points; None when the frames have none
+        (bijective pairs of centred clouds).
     """
 
     method: str
@@ -93,6 +104,22 @@ class SyncResult:
     threshold: float = float("nan")
     connectivity: float = float("nan")
     warnings: list[str] = field(default_factory=list)
+    translations: dict[str, np.ndarray] | None = None
+
+    def translation(self, specimen: str) -> np.ndarray | None:
+        """``translations[specimen]``, or None when the frames have no translations."""
+        return None if self.translations is None else np.asarray(self.translations[specimen], dtype=float)
+
+    def place(self, specimen: str, points) -> np.ndarray:
+        """``T_i x + u_i`` for each row ``x`` of ``points`` (normalised units of ``specimen``), shape (m, 3)."""
+        moved = np.asarray(points, dtype=float) @ np.asarray(self.transforms[specimen], dtype=float).T
+        u = self.translation(specimen)
+        return moved if u is None else moved + u
+
+    def matrix(self, specimen: str) -> np.ndarray:
+        """The homogeneous 4x4 matrix of :meth:`place`."""
+        u = self.translation(specimen)
+        return homogeneous_matrix(self.transforms[specimen], np.zeros(3) if u is None else u)
 
 
 @dataclass
@@ -155,4 +182,7 @@ class CollectionResult:
         """:func:`to_common_frame` of ``points`` (original coordinates of ``specimen``), at unit centroid
         size, or at the specimen's own size with ``original_size``."""
         scale = 1.0 if original_size else self.scales[specimen]
-        return to_common_frame(points, self.sync.transforms[specimen], self.centroids[specimen], scale)
+        u = self.sync.translation(specimen)
+        if u is not None and original_size:
+            u = u * self.scales[specimen]
+        return to_common_frame(points, self.sync.transforms[specimen], self.centroids[specimen], scale, u)

@@ -107,9 +107,11 @@ def result_parameters(
     time_limit: float | None,
     bound: str = "tight",
     atol: float | None = None,
+    overlap: float = 1.0,
 ) -> dict[str, Any]:
     """The parameters that determine the pairwise results (see ``store.RESULT_PARAMETERS``)."""
     return {
+        "overlap": float(overlap),
         "points": int(points),
         "method": method,
         "bound": bound,
@@ -123,7 +125,8 @@ def result_parameters(
 
 
 def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
-              time_limit: float | None, landmark_frame: str | None = None) -> None:
+              time_limit: float | None, landmark_frame: str | None = None, overlap: float = 1.0,
+              landmarks: int | None = None) -> None:
     """Refuse bad values before anything is read or written (each error names its parameter)."""
     choices = (("sampling", sampling, SAMPLING_MODES), ("method", method, METHODS), ("bound", bound, BOUND_NAMES),
                ("sync", sync, SYNC_METHODS), ("landmark_frame", landmark_frame or "common", LANDMARK_FRAMES))
@@ -137,6 +140,17 @@ def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float 
         raise ParameterError("atol", f"must be non-negative, not {atol}")
     if time_limit is not None and not time_limit > 0:
         raise ParameterError("time_limit", f"must be positive, not {time_limit}")
+    if isinstance(overlap, bool) or not isinstance(overlap, (int, float)) or not 0.0 < overlap <= 1.0:
+        raise ParameterError("overlap", f"must be a fraction in (0, 1], not {overlap!r}")
+    if overlap < 1.0 and method == "local":
+        raise ParameterError("method", "'local' matches every point; with overlap below 1 use 'qbnb' or 'rpm-htb'")
+    if (overlap < 1.0 or method == "rpm-htb") and bound != BOUND_NAMES[0]:
+        raise ParameterError("bound", f"applies to the bijective qbnb search only; the partial searches use their "
+                                      f"own bound, not {bound!r}")
+    if overlap < 1.0:
+        if landmarks is not None and landmarks > points:
+            raise ParameterError("landmarks", f"dense pseudo-landmarks (more than points, {points}) need overlap 1, "
+                                              f"not {overlap:g}")
 
 
 def _clear_outputs(out: Path) -> None:
@@ -175,6 +189,7 @@ def align_collection(
     landmarks: int | None = None,
     certify_landmarks: bool = False,
     progress_stream: TextIO | None = None,
+    overlap: float = 1.0,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
 
@@ -235,6 +250,17 @@ def align_collection(
         ``landmarks`` points seeded with the refinement; much slower).
     progress_stream : text stream, optional
         Where progress goes (default: standard error).
+    overlap : float
+        Fraction ``F`` in ``(0, 1]`` of each specimen's points matched in
+        every pair: ``n_p = round(F points)`` one-to-one matches, the rest of
+        both clouds left unmatched (damaged or partially preserved
+        specimens; :func:`morphoalign.registration.pair.align_pair`).  The
+        pairwise alignments then carry translations, synchronised with the
+        rotations (:func:`morphoalign.collection.sync.synchronise`) and
+        applied by every export, and the distances are ``sqrt(E n / n_p)``
+        at unit centroid size, which for ``F < 1`` is no longer a metric.
+        ``F = 1`` (the default) is the bijective problem.  Fixed for the
+        life of a study.
 
     Returns
     -------
@@ -258,7 +284,7 @@ def align_collection(
     """
     started = time.monotonic()
     _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
-              time_limit=time_limit, landmark_frame=landmark_frame)
+              time_limit=time_limit, landmark_frame=landmark_frame, overlap=overlap, landmarks=landmarks)
     landmarks = _landmark_count(points, landmarks, sampling)
     directory = Path(directory)
     out = Path(out)
@@ -279,7 +305,7 @@ def align_collection(
         raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
     parameters = result_parameters(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
-        time_limit=time_limit, bound=bound, atol=atol,
+        time_limit=time_limit, bound=bound, atol=atol, overlap=overlap,
     )
     if out.exists() and not out.is_dir():
         raise MorphoalignError(f"{out}: exists and is not a folder")
@@ -288,7 +314,7 @@ def align_collection(
         _clear_outputs(out)
 
     options = PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
-                          time_limit=time_limit)
+                          time_limit=time_limit, overlap=float(overlap))
     request = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
     with ResultsStore(store_path(out), create=True) as store:
         changes, dropped = _prepare_store(
@@ -421,7 +447,8 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     sync_method = sync or parameters.get("sync") or "spectral"
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
-    sync_result = synchronise(graph, chosen, sync_method)
+    partial = float(parameters.get("overlap", 1.0)) < 1.0
+    sync_result = synchronise(graph, chosen, sync_method, translations=partial)
     clouds = {s.id: s.cloud for s in specimens}
     count = landmark_count(parameters)
     if count > int(parameters["points"]):
@@ -434,7 +461,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         correspondences = tree_correspondences(graph, chosen, dense)
     else:
         landmark_clouds = clouds
-        correspondences = tree_correspondences(graph, chosen)
+        correspondences = tree_correspondences(graph, chosen, clouds=clouds if partial else None)
     return CollectionResult(
         specimens=ids,
         parameters=parameters,
@@ -446,7 +473,8 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         energies=matrices.energies,
         distances=matrices.distances,
         sync=sync_result,
-        landmarks=landmarks_in_common_frame(landmark_clouds, sync_result.transforms, correspondences.order),
+        landmarks=landmarks_in_common_frame(landmark_clouds, sync_result.transforms, correspondences.order,
+                                            sync_result.translations),
         mst_edges=correspondences.tree_edges,
         correspondences=correspondences.order,
         landmark_clouds=landmark_clouds,

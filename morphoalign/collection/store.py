@@ -41,11 +41,13 @@ from morphoalign.registration.result import PairAlignment
 STORE_NAME = "results.sqlite"
 #: Version of the tables below; a store of an older version is migrated when
 #: opened for writing (see ``MIGRATIONS``) and read as it is when opened read-only.
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 
 #: Parameters fixed for the life of a study: a change changes every pair, so
 #: a store made with other values cannot be continued.
-FIXED_PARAMETERS = ("points", "method", "bound", "reflection", "seed", "sampling")
+FIXED_PARAMETERS = ("points", "method", "bound", "reflection", "seed", "sampling", "overlap")
+#: Values of fixed parameters that stores older than the parameter hold implicitly.
+IMPLIED_PARAMETERS = {"overlap": 1.0}
 #: Parameters of the request each pair is solved under; a run may change
 #: them (a tighter tolerance, no time limit) and the pairs follow.
 REQUEST_PARAMETERS = ("rtol", "atol", "time_limit")
@@ -198,8 +200,20 @@ def _migrate_2_to_3(db: sqlite3.Connection) -> None:
     """Version 2 -> 3: dense pseudo-landmarks (their tables are created with the schema; nothing to move)."""
 
 
+def _migrate_3_to_4(db: sqlite3.Connection) -> None:
+    """Version 3 -> 4: the matched fraction ``overlap`` joins the fixed parameters; older runs matched every
+    point (``overlap = 1``).  A version-3 reader would continue a partial study as a bijective one, hence the
+    new version."""
+    row = db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()
+    if row is not None:
+        parameters = json.loads(row[0])
+        for key, value in IMPLIED_PARAMETERS.items():
+            parameters.setdefault(key, value)
+        db.execute("UPDATE meta SET value = ? WHERE key = 'parameters'", (json.dumps(parameters, sort_keys=True),))
+
+
 #: ``MIGRATIONS[v]`` takes a store of schema version ``v`` to ``v + 1``.
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3}
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}
 
 
 class ResultsStore:
@@ -373,7 +387,8 @@ class ResultsStore:
         row = self._db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()
         if row is None:
             raise MorphoalignError(f"{self.path}: the results store is empty; run 'morphoalign align' first")
-        return json.loads(row[0])
+        # an older store opened read-only holds the implied values only implicitly
+        return {**IMPLIED_PARAMETERS, **json.loads(row[0])}
 
     def update_parameters(self, changes: dict[str, Any]) -> None:
         """Change parameters that the stored pairs survive (reference, sync, the request, the input folder).
@@ -598,7 +613,7 @@ def check_compatible(
         specimen with the store (another study, not a grown one).
     """
     for key in FIXED_PARAMETERS:
-        old, new = stored_parameters.get(key), parameters.get(key)
+        old, new = stored_parameters.get(key, IMPLIED_PARAMETERS.get(key)), parameters.get(key)
         if old != new:
             raise StoredResultsMismatch(out, parameter=key, stored=old, requested=new)
     stored = {s.id: s.sha256 for s in stored_specimens}

@@ -47,6 +47,18 @@ relative frames of weakly linked parts down. Below
 recorded and the refinement starts from the composition along the minimum
 spanning tree instead.
 
+Translations
+------------
+Pairs that match only some of their points (``overlap < 1``) carry a
+translation too: ``x_j ~ R_ij x_i + t_ij``.  The frames then are rigid
+motions ``x_ref = T_i x_i + u_i``, and ``T_i x + u_i = T_j (R_ij x + t_ij) +
+u_j`` asks, once the ``T`` are fixed, for ``u_i - u_j = T_j t_ij`` on every
+edge.  :func:`synchronise_translations` solves that in least squares with
+the distance weights (``u_ref = 0``): a linear system in the weighted graph
+Laplacian, ``O(N^3)``; on a tree it is the composition along the tree, which
+the ``mst`` method uses.  Bijective pairs of centred clouds have no
+translation to synchronise.
+
 Residuals
 ---------
 Each edge's disagreement with the frames is the geodesic angle, in degrees,
@@ -96,8 +108,10 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
 
     Edge attributes: ``source`` (the specimen the stored alignment starts
     from), ``rotation`` (3x3, taking ``source`` onto the other end),
-    ``permutation`` (same direction), ``energy``, ``distance`` (``sqrt``
-    of the energy) and ``certified``. Nodes and edges are inserted in sorted order so that
+    ``translation`` (3,) applied after it, ``permutation`` (same direction;
+    ``-1`` for unmatched points), ``energy``, ``distance``
+    (:attr:`PairAlignment.distance`: ``sqrt`` of the energy when every point
+    is matched) and ``certified``. Nodes and edges are inserted in sorted order so that
     tree algorithms break ties the same way every time.
     """
     graph = nx.Graph()
@@ -110,9 +124,10 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
             b,
             source=a,
             rotation=np.asarray(alignment.rotation, dtype=float),
+            translation=np.asarray(alignment.translation, dtype=float),
             permutation=np.asarray(alignment.permutation, dtype=np.int64),
             energy=energy,
-            distance=float(np.sqrt(energy)),
+            distance=alignment.distance,
             certified=bool(alignment.certified),
         )
     return graph
@@ -122,6 +137,12 @@ def edge_rotation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
     """``R_ij``: the orthogonal matrix of edge ``{i, j}`` taking ``i`` onto ``j``."""
     data = graph.edges[i, j]
     return data["rotation"] if data["source"] == i else data["rotation"].T
+
+
+def edge_translation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
+    """``t_ij``: the translation of edge ``{i, j}`` from ``i`` to ``j`` (``x_j = R_ij x_i + t_ij``)."""
+    data = graph.edges[i, j]
+    return data["translation"] if data["source"] == i else -data["rotation"].T @ data["translation"]
 
 
 def edge_permutation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
@@ -408,6 +429,43 @@ def _gauge(frames: Mapping[str, np.ndarray], reference: str) -> dict[str, np.nda
     return transforms
 
 
+def synchronise_translations(graph: nx.Graph, transforms: Mapping[str, np.ndarray], reference: str,
+                             method: str = "spectral") -> dict[str, np.ndarray]:
+    """Translations ``u_i`` of the frames ``x_ref = T_i x_i + u_i``, given the orthogonal ``T_i``.
+
+    ``"mst"``: composed along the minimum spanning tree, ``u_c = T_p t_cp +
+    u_p``.  ``"spectral"``: the weighted least-squares solution of
+    ``u_i - u_j = T_j t_ij`` over every edge (weights of
+    :func:`edge_weights`), ``u_ref = 0``: the normal equations are the
+    weighted graph Laplacian with the reference's row and column removed,
+    positive definite for a connected graph.  Cost ``O(E + N^3)``.
+    """
+    if method == "mst":
+        tree = minimum_spanning_tree(graph)
+        out = {reference: np.zeros(3)}
+        for child, parent in tree_parents(tree, reference):
+            out[child] = np.asarray(transforms[parent]) @ edge_translation(graph, child, parent) + out[parent]
+        return {v: out[v] for v in sorted(out)}
+    nodes = sorted(graph.nodes)
+    position = {v: k for k, v in enumerate(nodes)}
+    laplacian = np.zeros((len(nodes), len(nodes)))
+    rhs = np.zeros((len(nodes), 3))
+    for (i, j), w in edge_weights(graph).items():
+        a, b = position[i], position[j]
+        target = np.asarray(transforms[j]) @ edge_translation(graph, i, j)  # u_i - u_j
+        laplacian[a, a] += w
+        laplacian[b, b] += w
+        laplacian[a, b] -= w
+        laplacian[b, a] -= w
+        rhs[a] += w * target
+        rhs[b] -= w * target
+    keep = np.array([v != reference for v in nodes])
+    solved = np.zeros((len(nodes), 3))
+    if keep.any():
+        solved[keep] = np.linalg.solve(laplacian[np.ix_(keep, keep)], rhs[keep])
+    return {v: (np.zeros(3) if v == reference else solved[position[v]]) for v in nodes}
+
+
 def rotation_angle(matrix: np.ndarray) -> float:
     """Geodesic angle in degrees of an orthogonal 3x3 ``matrix`` from the identity.
 
@@ -497,7 +555,8 @@ def flag_outliers(residuals: Mapping[str, float], *, mads: float = 3.0, floor: f
 
 
 def synchronise(
-    graph: nx.Graph, reference: str, method: str = "spectral", *, min_connectivity: float | None = None
+    graph: nx.Graph, reference: str, method: str = "spectral", *, min_connectivity: float | None = None,
+    translations: bool = False,
 ) -> SyncResult:
     """Synchronise the graph into ``reference``'s frame and report per specimen.
 
@@ -512,11 +571,16 @@ def synchronise(
         Algebraic connectivity of the weighted graph below which the spectral
         start is replaced by the tree composition (default
         :data:`MIN_CONNECTIVITY`).
+    translations : bool
+        Also synchronise the pairs' translations
+        (:func:`synchronise_translations`, after the rotations), for pairs
+        that match only some of their points; otherwise the frames have none.
 
     Returns
     -------
     SyncResult
-        Transforms ``T_i`` (3x3 orthogonal, ``x_ref = T_i x_i``), whether each
+        Transforms ``T_i`` (3x3 orthogonal, ``x_ref = T_i x_i``, plus
+        ``translations[i]`` when asked for), whether each
         is mirrored (``det T_i < 0``), residuals in degrees (per edge and per
         specimen), the outlier threshold and outliers, the algebraic
         connectivity and any warning.
@@ -554,6 +618,7 @@ def synchronise(
         method=method,
         reference=reference,
         transforms=transforms,
+        translations=synchronise_translations(graph, transforms, reference, method) if translations else None,
         mirrored={v: bool(np.linalg.det(t) < 0) for v, t in transforms.items()},
         residuals=residuals,
         outliers=outliers,

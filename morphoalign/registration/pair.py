@@ -7,14 +7,18 @@ import time
 
 import numpy as np
 
+from morphoalign.errors import ParameterError
 from morphoalign.registration.bounds import BOUND_NAMES, singular_values
 from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.local import align_local, refine
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
 
-#: Pairwise methods of :func:`align_pair`.
-METHODS = ("qbnb", "local")
+#: Pairwise methods of :func:`align_pair` (the first is the default).
+METHODS = ("qbnb", "local", "rpm-htb")
+#: Transformation families of :func:`align_pair` (the first is the default).  ``"rigid"``: orthogonal
+#: ``R`` and ``t``; ``"similarity"`` and ``"affine"``: 2-D, by RPM-HTB only.
+TRANSFORMS = ("rigid", "similarity", "affine")
 
 #: Unit roundoff of float64.
 _U = 2.0**-53
@@ -88,8 +92,10 @@ def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
 def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float = 1e-4,
                atol: float | None = None, reflection: bool = True, max_evaluations: int | None = None,
                time_limit: float | None = None, max_boxes: int | None = None,
-               initial_rotation=None, workers: int = 1) -> PairAlignment:
-    """Globally optimal (certified) or local orthogonal alignment of two equal-size clouds.
+               initial_rotation=None, workers: int = 1, matches: int | None = None,
+               overlap: float | None = None, transform: str = "rigid",
+               max_depth: int | None = None) -> PairAlignment:
+    """Globally optimal (certified) or local alignment of two clouds, all points or ``n_p`` of them matched.
 
     Minimises ``E(R, t, pi) = sum_i ||R p_i + t - q_pi(i)||^2`` over orthogonal
     ``R`` (``det = +1`` or, with ``reflection``, ``-1``), translations ``t``
@@ -97,21 +103,54 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     matches the centroids, so the clouds are centred first and
     ``t = mean(Q) - R mean(P)``.
 
+    With ``matches`` (or ``overlap``) below the number of points, only
+    ``n_p`` pairs are matched, one to one, and the rest of both clouds is
+    left unmatched (damaged or partially overlapping specimens):
+    ``E(R, t, M) = sum_{(i, j) in M} ||R p_i + t - q_j||^2`` over partial
+    matchings ``M`` of ``n_p`` pairs.  The centroids no longer fix ``t``,
+    which is searched with ``R``
+    (:func:`morphoalign.registration.partial.align_partial`).  With
+    ``method="rpm-htb"`` the same problem is solved by Lian and Zuo's
+    branch and bound, and in 2-D for ``transform="similarity"`` or
+    ``"affine"`` maps ``x -> A x + t``
+    (:func:`morphoalign.registration.rpm_htb_linear.rpm_htb_linear`).
+
+    Which solver runs:
+
+    ==============  =========  ==========================  ===========================
+    ``method``      ``d``      ``transform``               problem
+    ==============  =========  ==========================  ===========================
+    qbnb, local     2, 3       rigid                       bijective (``n_p = n = m``)
+    qbnb            3          rigid                       partial (``n_p < n`` or ``n != m``)
+    rpm-htb         3          rigid                       partial (any ``n_p``)
+    rpm-htb         2          similarity, affine          partial (any ``n_p``)
+    ==============  =========  ==========================  ===========================
+
+    ``overlap=1`` (or ``matches=n``) with ``qbnb`` on equal sizes is the
+    bijective problem and runs the bijective search, so it returns what the
+    call without them returns.
+
     Parameters
     ----------
-    P, Q : array_like, shape (n, d)
-        Point clouds of the same size ``n`` and dimension ``d`` = 2 or 3
-        (units of length; typically normalised to unit centroid size, so
-        that ``E`` lies in ``[0, 4]``).  Any scale is accepted: the solver
-        works on a copy rescaled by a power of two.
-    method : {"qbnb", "local"}
+    P, Q : array_like, shape (n, d), (m, d)
+        Point clouds of dimension ``d`` = 2 or 3 (units of length;
+        typically normalised to unit centroid size, so that ``E`` lies in
+        ``[0, 4]``); ``n == m`` unless ``matches`` or ``overlap`` is given.
+        Any scale is accepted: the solver works on a copy rescaled by a
+        power of two.
+    method : {"qbnb", "local", "rpm-htb"}
         ``"qbnb"``: quasi branch and bound over exponential coordinates (one
-        angle in 2-D), seeded with the local result, certified to the
-        tolerance.  ``"local"``: auto3dgm's principal-axis starts with
-        alternating assignment / Procrustes (no certificate; ``lower_bound``
-        is a cheap invariant bound).
+        angle in 2-D; with the translation for partial problems), seeded
+        with a local result, certified to the tolerance.  ``"local"``:
+        auto3dgm's principal-axis starts with alternating assignment /
+        Procrustes (bijective only; no certificate; ``lower_bound`` is a
+        cheap invariant bound).  ``"rpm-htb"``: Lian and Zuo's branch and
+        bound on convex envelopes, stopped at ``max_depth`` (certified only
+        when its gap closes).
     bound : {"tight", "paper", "lipschitz"}
-        Cube bound for qBnB (see :mod:`morphoalign.registration.bounds`).
+        Cube bound for the bijective qBnB (see
+        :mod:`morphoalign.registration.bounds`); partial searches have their
+        own bound and refuse another value than the default.
     rtol, atol : float
         The result is certified when ``energy - lower_bound <= max(atol,
         rtol * energy)`` (``atol`` in the units of ``E``).  The default
@@ -140,37 +179,74 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         ``method="local"`` this is "the exact assignment at that rotation
         followed by alternating assignment / Procrustes".
     workers : int
-        Threads for the evaluations of one depth (1 inside collection runs).
+        Threads for the evaluations of one depth of the bijective qBnB (1
+        inside collection runs).
+    matches : int, optional
+        ``n_p``, the number of matched pairs, ``1 <= n_p <= min(n, m)``.
+    overlap : float, optional
+        Instead of ``matches``: the matched fraction ``F`` in ``(0, 1]``,
+        ``n_p = round(F min(n, m))``.  At most one of the two; neither means
+        every point (``n_p = n``, or ``min(n, m)`` for ``"rpm-htb"``).
+    transform : {"rigid", "similarity", "affine"}
+        The family of maps; ``"similarity"`` (rotation and scale) and
+        ``"affine"`` are 2-D and ``method="rpm-htb"`` only.
+    max_depth : int, optional
+        ``"rpm-htb"`` only: boxes this many bisections below the root are not
+        split (the paper's stopping rule; default 10).
 
     Returns
     -------
     PairAlignment
         Every field filled; ``evaluations_per_depth`` and ``history`` list the
-        breadth-first depths (one entry for ``"local"``).  ``energy`` is
-        recomputed from the returned ``(R, t, pi)``.
+        rounds of the search (one entry for ``"local"``).  ``energy`` is
+        recomputed from the returned ``(A, t, pi)``; ``translation`` and
+        ``matrix`` (homogeneous, ``(d+1) x (d+1)``) map ``P`` into ``Q``'s
+        frame; ``permutation[i]`` is ``-1`` for a point left unmatched.
 
     Raises
     ------
     ValueError
-        Bad shapes, different sizes, non-finite coordinates or bad options,
-        each naming the parameter.
+        Bad shapes, different sizes without ``matches`` or ``overlap``,
+        non-finite coordinates or bad option values, each naming the
+        parameter.
+    ParameterError
+        Options that do not go together (``matches`` with ``overlap``,
+        ``"local"`` with a partial matching, ``"similarity"`` in 3-D, a
+        partial ``"qbnb"`` in 2-D, ``bound``, ``initial_rotation`` or
+        ``max_depth`` where the solver chosen has no use for them), naming
+        the parameter.
 
     Notes
     -----
-    One assignment per cube evaluation: an integer auction, ``O(n^2)`` per
-    scaling phase; a certified pair at ``n = 200`` takes a few thousand
-    evaluations (see ``benchmarks/results/pairs.txt``).
+    Bijective qBnB: one assignment per cube evaluation, an integer auction,
+    ``O(n^2)`` per scaling phase; a certified pair at ``n = 200`` takes a
+    few thousand evaluations (see ``benchmarks/results/pairs.txt``).  The
+    partial search evaluates boxes of rotation and translation, one
+    ``n_p``-cardinality assignment each, and needs many more of them (see
+    ``benchmarks/results/partial.txt``).
     """
     start = time.perf_counter()
     deadline = None if time_limit is None else start + time_limit
     P = _check_cloud("P", P)
     Q = _check_cloud("Q", Q)
-    if len(P) != len(Q):
-        raise ValueError(f"P and Q must have the same number of points, got {len(P)} and {len(Q)}")
     if P.shape[1] != Q.shape[1]:
         raise ValueError(f"P and Q must have the same dimension, got {P.shape[1]} and {Q.shape[1]}")
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if transform not in TRANSFORMS:
+        raise ParameterError("transform", f"must be one of {', '.join(TRANSFORMS)}, not {transform!r}")
+    k = _matched_count(matches, overlap, len(P), len(Q))
+    if method == "rpm-htb" or transform != "rigid" or (k is not None and k < len(P)) or \
+            (k is not None and len(P) != len(Q)):
+        return _align_partial(P, Q, k, start, method=method, bound=bound, rtol=rtol, atol=atol,
+                              reflection=reflection, max_evaluations=max_evaluations, time_limit=time_limit,
+                              max_boxes=max_boxes, initial_rotation=initial_rotation, transform=transform,
+                              max_depth=max_depth, given="overlap" if overlap is not None else "matches")
+    if len(P) != len(Q):
+        raise ValueError(f"P and Q must have the same number of points, got {len(P)} and {len(Q)}; "
+                         "give matches or overlap to match only some of them")
+    if max_depth is not None:
+        raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
     if bound not in BOUND_NAMES:
         raise ValueError(f"unknown bound {bound!r}; choose one of {', '.join(BOUND_NAMES)}")
     if not rtol >= 0:
@@ -272,3 +348,79 @@ def _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy, lower, 
         tolerance=float(max(atol, rtol * energy)),
         reflection_allowed=bool(reflection),
     )
+
+
+def _matched_count(matches, overlap, n: int, m: int) -> int | None:
+    """``n_p`` from ``matches`` or ``overlap`` (None when neither is given), or a ParameterError naming it."""
+    from morphoalign.registration.partial import matches_for
+
+    if matches is not None and overlap is not None:
+        raise ParameterError("overlap", "give matches or overlap, not both")
+    if overlap is not None:
+        if isinstance(overlap, bool) or not isinstance(overlap, (int, float, np.integer, np.floating)) \
+                or not 0.0 < float(overlap) <= 1.0:
+            raise ParameterError("overlap", f"must be a fraction in (0, 1], not {overlap!r}")
+        return matches_for(float(overlap), min(n, m))
+    if matches is not None:
+        if isinstance(matches, bool) or not isinstance(matches, (int, np.integer)) or not 1 <= matches <= min(n, m):
+            raise ParameterError("matches", f"must be a whole number in [1, {min(n, m)}] (the smaller cloud's size), "
+                                            f"not {matches!r}")
+        return int(matches)
+    return None
+
+
+def _align_partial(P, Q, k, start, *, method, bound, rtol, atol, reflection, max_evaluations, time_limit, max_boxes,
+                   initial_rotation, transform, max_depth, given) -> PairAlignment:
+    """The partial problems of :func:`align_pair`: refuse what does not go together, then dispatch."""
+    d = P.shape[1]
+    if method == "local":
+        raise ParameterError("method", "'local' solves the bijective problem only (every point matched); "
+                                       "use 'qbnb' or 'rpm-htb' for a partial matching")
+    if transform != "rigid" and method != "rpm-htb":
+        raise ParameterError("transform", f"{transform!r} is solved by method 'rpm-htb' only, not {method!r}")
+    if transform != "rigid" and d != 2:
+        raise ParameterError("transform", f"{transform!r} needs 2-D clouds, not {d}-D; in 3-D use 'rigid'")
+    if transform == "rigid" and d != 3:
+        if method == "rpm-htb":
+            raise ParameterError("transform", "method 'rpm-htb' with 'rigid' needs 3-D clouds; in 2-D use "
+                                              "'similarity' or 'affine'")
+        raise ParameterError(given, "a partial matching by qbnb needs 3-D clouds; in 2-D use method 'rpm-htb' "
+                                    "with transform 'similarity' or 'affine'")
+    if bound != BOUND_NAMES[0]:
+        raise ParameterError("bound", f"applies to the bijective qbnb search only; partial searches use their own "
+                                      f"bound, not {bound!r}")
+    if initial_rotation is not None:
+        raise ParameterError("initial_rotation", "is used by the bijective searches only (every point matched)")
+    if max_depth is not None and method != "rpm-htb":
+        raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
+    if transform == "rigid":
+        from morphoalign.registration.partial import align_partial
+
+        return align_partial(P, Q, matches=k if k is not None else min(len(P), len(Q)), method=method, rtol=rtol,
+                             atol=atol, reflection=reflection, max_evaluations=max_evaluations,
+                             time_limit=time_limit, max_boxes=max_boxes, max_depth=max_depth)
+    return _linear_result(P, Q, k, start, transform=transform, rtol=rtol, atol=atol, max_depth=max_depth,
+                          max_evaluations=max_evaluations, time_limit=time_limit)
+
+
+def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_evaluations, time_limit) -> PairAlignment:
+    """RPM-HTB case one (2-D similarity or affine) as a :class:`PairAlignment`; ``rotation`` is the polar factor
+    of the linear part, with its sign of the determinant."""
+    from morphoalign.registration.procrustes import procrustes_rotation
+    from morphoalign.registration.rpm_htb import MAX_DEPTH
+    from morphoalign.registration.rpm_htb_linear import rpm_htb_linear
+
+    found = rpm_htb_linear(P, Q, transform=transform, matches=k, max_depth=MAX_DEPTH if max_depth is None else max_depth,
+                           rtol=rtol, atol=0.0 if atol is None else atol, max_evaluations=max_evaluations,
+                           time_limit=time_limit)
+    linear = found.linear
+    negative = bool(np.linalg.det(linear) < 0)
+    rotation = procrustes_rotation(np.eye(2), linear.T, -1 if negative else 1)
+    lower = max(found.lower_bound, 0.0)  # E >= 0 whatever the envelopes say
+    return PairAlignment(
+        rotation=rotation, translation=found.translation, permutation=found.correspondence, energy=found.energy,
+        lower_bound=lower, gap=max(found.energy - lower, 0.0), certified=found.certified, is_reflection=negative,
+        evaluations=found.evaluations, evaluations_per_depth=[found.evaluations], seconds=time.perf_counter() - start,
+        method="rpm-htb", bound="envelopes", history=list(found.history), stop_reason=found.stop_reason,
+        tolerance=float(max(0.0 if atol is None else atol, rtol * found.energy)),
+        reflection_allowed=transform == "affine", target_size=len(Q), linear=linear, transform=transform)

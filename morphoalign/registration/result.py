@@ -2,8 +2,9 @@
 
 One place for: the stop reasons of a search (:data:`STOP_REASONS`), the
 relative gap (:func:`relative_gap`), the inverse of a (partial) permutation
-(:func:`inverse_permutation`) and the homogeneous matrix of an affine map
-(:func:`homogeneous_matrix`).
+(:func:`inverse_permutation`), the homogeneous matrix of an affine map
+(:func:`homogeneous_matrix`) and the distance of a partial matching
+(:func:`matched_distance`).
 """
 
 from __future__ import annotations
@@ -57,6 +58,22 @@ def inverse_permutation(permutation: np.ndarray, size: int | None = None) -> np.
     matched = permutation >= 0
     inverse[permutation[matched]] = np.flatnonzero(matched)
     return inverse
+
+
+def matched_distance(energy: float, size: int, matches: int) -> float:
+    """``sqrt(E n / n_p)``: the distance of an alignment matching ``n_p`` of ``n`` points with energy ``E``.
+
+    The mean squared distance of the matched pairs times ``n``, so that at
+    unit centroid size a full matching (``n_p = n``) gives the Procrustes
+    distance ``sqrt(E)`` exactly (computed as such, not as ``E n / n``).
+    For ``n_p < n`` it is no metric: the best ``n_p`` pairs of each pair of
+    specimens need not be the same points, so the triangle inequality can
+    fail.
+    """
+    energy = max(float(energy), 0.0)
+    if matches >= size or matches <= 0:
+        return float(np.sqrt(energy))
+    return float(np.sqrt(energy * size / matches))
 
 
 def homogeneous_matrix(linear: np.ndarray, translation: np.ndarray) -> np.ndarray:
@@ -161,8 +178,9 @@ class PairAlignment:
 
     @property
     def distance(self) -> float:
-        """Procrustes distance ``sqrt(energy)``."""
-        return float(np.sqrt(max(self.energy, 0.0)))
+        """:func:`matched_distance`: ``sqrt(energy)`` (the Procrustes distance) when every point is matched,
+        ``sqrt(energy n / n_p)`` for ``n_p`` matches of ``n`` points."""
+        return matched_distance(self.energy, len(self.permutation), self.matches)
 
     @property
     def relative_gap(self) -> float:

@@ -190,7 +190,6 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
     """
     from morphoalign.io import load_mesh
 
-    transform = np.asarray(result.sync.transforms[sid], dtype=float)
     scale = float(result.scales[sid])
     expected = result.parameters.get("sha256", {}) if isinstance(result.parameters.get("sha256"), dict) else {}
     problem = ""
@@ -218,7 +217,7 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
             return mesh.vertices / scale, mesh.faces, f"{problem}; drawn from {folder}/{sid}{suffix}"
         except MorphoalignError:
             pass
-    cloud = np.asarray(result.clouds[sid], dtype=float) @ transform.T
+    cloud = result.sync.place(sid, result.clouds[sid])
     return cloud, None, f"{problem}; sampled points drawn"
 
 
@@ -243,8 +242,7 @@ class _Frame:
 
 
 def _frame(result: CollectionResult, out_dir: Path) -> _Frame:
-    common = {s: np.asarray(result.clouds[s], dtype=float) @ np.asarray(result.sync.transforms[s], dtype=float).T
-              for s in result.specimens}
+    common = {s: result.sync.place(s, result.clouds[s]) for s in result.specimens}
     reference = result.sync.reference if result.sync.reference in common else result.specimens[0]
     # An open reference surface (a crown scanned without its base) is seen
     # from outside in the first view, with its outer side up in the others.
@@ -409,6 +407,8 @@ class FigureSpec:
     pattern : str
         Glob of this figure's files whatever the data (when ``filename`` is
         a function), so that a new report replaces an old one's.
+    applies : callable, optional
+        ``applies(data)``: whether the report has this figure (default: always).
     """
 
     name: str
@@ -418,6 +418,7 @@ class FigureSpec:
     draw: Callable[[ReportData, FigureStyle, Path], None]
     needs_rendering: bool = False
     pattern: str = ""
+    applies: Callable[[ReportData], bool] | None = None
 
     def text(self, attribute: str, data: ReportData) -> str:
         value = getattr(self, attribute)
@@ -449,15 +450,32 @@ def _draw_overlay(data: ReportData, style: FigureStyle, path: Path) -> None:
                        data.frame.half_extent, style, path, shown=[data.ids.index(s) for s in data.shown])
 
 
-def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
+def _pair_in_common_frame(data: ReportData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The chosen pair in the common frame: ``a``'s cloud moved onto ``b`` by the pair's motion, then both by
+    ``b``'s frame, ``b``'s cloud, and the pair's matching (``-1``: unmatched)."""
     result, chosen = data.result, data.pair
-    tb = np.asarray(result.sync.transforms[chosen.b], dtype=float)
     p = np.asarray(result.clouds[chosen.a], dtype=float)
     q = np.asarray(result.clouds[chosen.b], dtype=float)
-    moved = chosen.alignment.apply(p) @ tb.T
-    matched = q[np.asarray(chosen.alignment.permutation)] @ tb.T
-    fig.pair_figure(moved, matched, (chosen.a, chosen.b), chosen.alignment, data.frame.views[:2],
-                    data.frame.half_extent, style, path)
+    moved = result.sync.place(chosen.b, chosen.alignment.apply(p))
+    return moved, result.sync.place(chosen.b, q), np.asarray(chosen.alignment.permutation)
+
+
+def _draw_pair(data: ReportData, style: FigureStyle, path: Path) -> None:
+    chosen = data.pair
+    moved, target, permutation = _pair_in_common_frame(data)
+    rows = np.flatnonzero(permutation >= 0)
+    fig.pair_figure(moved[rows], target[permutation[rows]], (chosen.a, chosen.b), chosen.alignment,
+                    data.frame.views[:2], data.frame.half_extent, style, path)
+
+
+def _draw_unmatched(data: ReportData, style: FigureStyle, path: Path) -> None:
+    moved, target, permutation = _pair_in_common_frame(data)
+    fig.unmatched_figure(moved, target, permutation, (data.pair.a, data.pair.b), data.pair.alignment,
+                         data.frame.views[:2], data.frame.half_extent, style, path)
+
+
+def _has_unmatched(data: ReportData) -> bool:
+    return data.pair.alignment.matches < len(data.pair.alignment.permutation)
 
 
 def _draw_distances(data: ReportData, style: FigureStyle, path: Path) -> None:
@@ -520,6 +538,14 @@ FIGURES = (
                   f"{d.pair.reason}; each segment joins a point to its match, coloured by its length (viridis: dark "
                   "= short), seen along the reference's first two principal axes.",
         _draw_pair, pattern="pair_*.png"),
+    FigureSpec(
+        "unmatched", _pair_file("unmatched"), lambda d: f"Unmatched points of {d.pair.a} and {d.pair.b}",
+        lambda d: f"The same pair with the points its partial matching leaves out ({d.pair.alignment.matches} of "
+                  f"{len(d.pair.alignment.permutation)} points matched, overlap "
+                  f"{float(d.result.parameters.get('overlap', 1.0)):g}): {d.pair.a} aligned (blue) and {d.pair.b} "
+                  "(orange), matched points small and pale, unmatched ones large with a dark edge (vermillion for "
+                  f"{d.pair.b}). Damage, missing parts and debris should show up here, not in the matches.",
+        _draw_unmatched, pattern="unmatched_*.png", applies=_has_unmatched),
     FigureSpec(
         "distances", "distances.png", "Distance matrix",
         "Procrustes distances sqrt(E) between all specimens, rows and columns ordered by average-linkage "
@@ -664,13 +690,15 @@ def page_summary(data: ReportData) -> list[tuple[str, object]]:
 
 
 _METHODS = {"qbnb": "qbnb (certified global optimum)",
-            "local": "local (auto3dgm's principal-axis starts; no certificate)"}
+            "local": "local (auto3dgm's principal-axis starts; no certificate)",
+            "rpm-htb": "rpm-htb (Lian and Zuo's branch and bound, stopped by depth)"}
 
 
 def page_parameters(result: CollectionResult) -> dict[str, str]:
     """The run's parameters as a user would say them (``reference: medoid (alpha_03)``, ``time limit: none``)."""
     p = dict(result.parameters)
     said: dict[str, str] = {}
+    overlap = float(p.pop("overlap", 1.0))
     if "points" in p:
         said["points per specimen"] = f"{p.pop('points')} ({p.pop('sampling', 'surface')} sampling, seed {p.pop('seed', 0)})"
     if "method" in p:
@@ -689,6 +717,12 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
     if "time_limit" in p:
         limit = p.pop("time_limit")
         said["time limit"] = "none" if limit is None else f"{limit:g} s per pair"
+    if overlap < 1.0:
+        from morphoalign.registration.partial import matches_for
+
+        points = len(next(iter(result.clouds.values()))) if result.clouds else 0
+        said["matched fraction (overlap)"] = (f"{overlap:g}: {matches_for(overlap, points)} of {points} points matched "
+                                              "per pair; distances sqrt(E n / n_p), not a metric")
     chosen = p.pop("reference", None)
     said["reference"] = f"{result.sync.reference} (chosen)" if chosen else f"medoid ({result.sync.reference})"
     p.pop("sync", None)
@@ -848,7 +882,8 @@ def build_report(
                                      reason=f"rendering probe failed ({type(exc).__name__}: {exc})")
 
         data = report_data(result, out_dir, chosen)
-        figures, problems = _draw_figures(data, style, staging, FIGURES, backend)
+        specs = [spec for spec in FIGURES if spec.applies is None or spec.applies(data)]
+        figures, problems = _draw_figures(data, style, staging, specs, backend)
         found = backend()
     tables = _write_page(data, figures, problems, staging)
     settings = {"pair": list(chosen) if chosen else None, "dpi": style.dpi, "size": list(style.size)}

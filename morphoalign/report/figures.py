@@ -458,6 +458,58 @@ def pair_figure(moved, matched, names, alignment, views, half_extent, style, pat
     save_figure(draw_pair(moved, matched, names, alignment, views, half_extent, style), path)
 
 
+def draw_unmatched(
+    moved: np.ndarray,
+    target: np.ndarray,
+    permutation: np.ndarray,
+    names: tuple[str, str],
+    alignment: PairAlignment,
+    views: list[View],
+    half_extent: float,
+    style: FigureStyle,
+):
+    """One pair's partial matching: which points of both specimens are left unmatched; returns the Figure.
+
+    Parameters
+    ----------
+    moved : ndarray, shape (n, 3)
+        The first specimen's cloud aligned onto the second, in the common frame.
+    target : ndarray, shape (m, 3)
+        The second specimen's cloud in the common frame.
+    permutation : ndarray of int, shape (n,)
+        ``permutation[i]``: the point of ``target`` matched to ``moved[i]``, ``-1`` if none.
+    """
+    permutation = np.asarray(permutation, dtype=np.int64)
+    free_a = permutation < 0
+    free_b = np.ones(len(target), dtype=bool)
+    free_b[permutation[~free_a]] = False
+    a, b = names
+    with report_rc():
+        fig = new_figure(style)
+        axes = fig.subplots(1, len(views), squeeze=False)[0]
+        for ax, view in zip(axes, views):
+            p, q = view.project(moved), view.project(target)
+            ax.scatter(p[~free_a, 0], p[~free_a, 1], s=6, color=OKABE_ITO["sky blue"], alpha=0.5, linewidths=0,
+                       zorder=2, label=f"{a} matched")
+            ax.scatter(q[~free_b, 0], q[~free_b, 1], s=6, color=OKABE_ITO["orange"], alpha=0.5, linewidths=0,
+                       zorder=2, label=f"{b} matched")
+            ax.scatter(p[free_a, 0], p[free_a, 1], s=30, color=OKABE_ITO["blue"], edgecolors="black",
+                       linewidths=0.6, zorder=4, label=f"{a} unmatched ({int(free_a.sum())})")
+            ax.scatter(q[free_b, 0], q[free_b, 1], s=30, marker="D", color=OKABE_ITO["vermillion"],
+                       edgecolors="black", linewidths=0.6, zorder=4, label=f"{b} unmatched ({int(free_b.sum())})")
+            _view_axes(ax, view, half_extent)
+        fig.suptitle(f"{a} \u2192 {b}: {alignment.matches} of {len(permutation)} points matched, "
+                     f"distance = {alignment.distance:.4g}")
+        fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=9,
+                   markerscale=1.5, frameon=False)
+        return fig
+
+
+def unmatched_figure(moved, target, permutation, names, alignment, views, half_extent, style, path) -> None:
+    """:func:`draw_unmatched` written to ``path``."""
+    save_figure(draw_unmatched(moved, target, permutation, names, alignment, views, half_extent, style), path)
+
+
 # ---------------------------------------------------------------- distances
 
 #: Most specimen names written along one axis of the heatmap; beyond, every
