@@ -341,9 +341,9 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     quiet_option("No progress or summary; only errors and warnings."),
 )
 @click.pass_context
-def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, overlap, reference, seed,
-                  sampling, recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks,
-                  certify_landmarks, overwrite, with_report, quiet):
+def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
+                  recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks, certify_landmarks,
+                  overwrite, with_report, quiet, overlap):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -534,8 +534,8 @@ def make_samples_command(out, seed, per_species, quiet):
     sampling_option,
     workers_option(2, "Threads sharing the cubes of each depth of the search."),
 )
-def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, overlap, json_path, seed,
-                 time_limit, sampling, workers):
+def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
+                 time_limit, sampling, workers, overlap):
     """Align two meshes A and B and print the certified Procrustes distance.
 
     Each mesh is sampled into POINTS points spread evenly over its surface

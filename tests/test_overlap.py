@@ -218,6 +218,13 @@ def test_damaged_collection_is_recovered_with_overlap_and_not_without(study):
     assert _errors(partial, truth)[1] > 1e-3
 
 
+def test_tree_synchronisation_composes_the_translations_too(study):
+    _, truth, runs = study
+    tree = read_results(runs[OVERLAP], sync="mst")
+    angle, position = _errors(tree, truth)
+    assert tree.sync.method == "mst" and angle < 1e-6 and position < 1e-9
+
+
 def test_distances_are_scaled_by_the_matched_fraction(study):
     _, _, runs = study
     partial, bijective = read_results(runs[OVERLAP]), read_results(runs[1.0])
