@@ -117,9 +117,10 @@ class SyncResult:
         return moved if u is None else moved + u
 
     def matrix(self, specimen: str) -> np.ndarray:
-        """The homogeneous 4x4 matrix of :meth:`place`."""
+        """The homogeneous ``(d+1) x (d+1)`` matrix of :meth:`place`."""
         u = self.translation(specimen)
-        return homogeneous_matrix(self.transforms[specimen], np.zeros(3) if u is None else u)
+        rotation = np.asarray(self.transforms[specimen], dtype=float)
+        return homogeneous_matrix(rotation, np.zeros(len(rotation)) if u is None else u)
 
 
 @dataclass
@@ -132,8 +133,9 @@ class CollectionResult:
         Specimen IDs in a fixed (sorted) order; matrices use this order.
     parameters : dict
         The run's parameters (points, method, rtol, reflection, ...).
-    clouds : dict of str -> ndarray, shape (k, 3)
-        Normalised (centred, unit centroid size) sampled clouds.
+    clouds : dict of str -> ndarray, shape (k, d)
+        Normalised (centred, unit centroid size) sampled clouds; ``d`` = 3, or
+        2 for a study of plane point files (transforms are then d x d too).
     centroids : dict of str -> ndarray, shape (3,)
     scales : dict of str -> float
         Centroid size of the raw sample: ``raw = cloud * scale + centroid``.
@@ -173,6 +175,11 @@ class CollectionResult:
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
     landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def dimension(self) -> int:
+        """``d`` of the specimens' points: 3, or 2 for a plane study."""
+        return int(np.shape(next(iter(self.clouds.values())))[1]) if self.clouds else 3
 
     def common_frame_faces(self, specimen: str, faces) -> np.ndarray:
         """:func:`orient_faces` of ``specimen``'s mesh triangles for the common frame."""
