@@ -328,6 +328,16 @@ def test_collection_refuses_what_a_partial_run_cannot_do(tmp_path):
         assert caught.value.parameter == parameter
 
 
+def test_plane_study_refuses_partial_matching(tmp_path):
+    from plane_fixtures import plane_collection, write_plane_study
+
+    folder = write_plane_study(tmp_path / "plane", plane_collection(3, 12))
+    for kwargs, parameter in (({"overlap": 0.5}, "overlap"), ({"method": "rpm-htb"}, "method")):
+        with pytest.raises(ParameterError, match="3-D") as caught:
+            align_collection(folder, tmp_path / "out", points=12, quiet=True, workers=1, **kwargs)
+        assert caught.value.parameter == parameter
+
+
 # -- the command line and the report ------------------------------------------------------------------------
 
 

@@ -582,8 +582,10 @@ FIGURES = (
         _draw_unmatched, pattern="unmatched_*.png", applies=_has_unmatched),
     FigureSpec(
         "distances", "distances.png", "Distance matrix",
-        "Procrustes distances sqrt(E) between all specimens, rows and columns ordered by average-linkage "
-        "hierarchical clustering (dendrogram on the left).",
+        lambda d: ("Procrustes distances sqrt(E)" if float(d.result.parameters.get("overlap", 1.0)) == 1.0 else
+                   "Distances sqrt(E n / n_p) of the partial matchings (no metric)")
+        + " between all specimens, rows and columns ordered by average-linkage hierarchical clustering "
+          "(dendrogram on the left).",
         _draw_distances),
     FigureSpec(
         "mds", "mds.png", "Classical MDS",
