@@ -3,7 +3,8 @@
 The stable library API is :data:`__all__`:
 
 * :func:`align_pair` and its result :class:`PairAlignment`: the certified
-  optimal alignment of two point clouds (2-D or 3-D);
+  optimal alignment of two point clouds (2-D or 3-D), every point matched or
+  ``matches`` of them (``overlap``), rigid or (2-D, RPM-HTB) similarity and affine;
 * :func:`load_mesh` and :func:`sample_specimen`: a specimen's mesh and its
   farthest-point sample;
 * :func:`align_collection` and :func:`read_results`: the whole pipeline on a
