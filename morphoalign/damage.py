@@ -33,6 +33,7 @@ __all__ = [
     "PROTOCOL_TESTS",
     "PartialPair",
     "damaged_copy",
+    "size_preserving_damaged_copy",
     "protocol_pair",
 ]
 
@@ -162,6 +163,46 @@ def damaged_copy(points, rng: np.random.Generator, *, removed: float = 0.25, out
     scene_local[: len(kept)] = model[kept] + noise * radius * rng.normal(size=(len(kept), 3))
     scene_local[len(kept):] = _outliers(model, len(patch), outliers, rng)
     return _assemble(model, scene_local, kept, np.arange(len(kept)), rng)
+
+
+def size_preserving_damaged_copy(points, rng: np.random.Generator, *, removed: float = 0.25,
+                                 shift: float = 0.06) -> PartialPair:
+    """:func:`damaged_copy` with mixed outliers, placed so that the copy keeps the specimen's centroid size
+    about a centroid moved by ``shift`` RMS radii in a random direction.
+
+    A collection normalises every specimen to unit centroid size about its
+    own centroid; a damaged copy then still holds its kept points exactly as
+    the specimen does, under a rigid motion whose translation is the moved
+    centroid: a partial match of energy zero exists and is the truth (a
+    plain :func:`damaged_copy` changes the size, so no rigid motion fits).
+    The outliers are moved as a group and scaled about their mean until both
+    moments match; draws that cannot be matched (the kept points alone
+    already exceed the size) are drawn again from ``rng``.
+
+    Returns
+    -------
+    PartialPair
+        As :func:`damaged_copy` (``scene`` holds the placed outliers).
+    """
+    model = np.asarray(points, dtype=np.float64)
+    centred = model - model.mean(axis=0)
+    second_moment = float(np.sum(centred * centred))
+    radius = _rms_radius(model)
+    while True:
+        pair = damaged_copy(model, rng, removed=removed, outliers="mixed")
+        scene = pair.scene
+        inliers = pair.correspondence[pair.correspondence >= 0]
+        debris = np.setdiff1d(np.arange(len(scene)), inliers)
+        direction = rng.normal(size=3)
+        centre = model.mean(axis=0) @ pair.rotation.T + pair.translation + shift * radius * direction / np.linalg.norm(
+            direction)
+        mean = (len(scene) * centre - scene[inliers].sum(axis=0)) / len(debris)
+        spread = scene[debris] - scene[debris].mean(axis=0)
+        need = second_moment - float(np.sum((scene[inliers] - centre) ** 2)) - len(debris) * float(
+            np.sum((mean - centre) ** 2))
+        if need > 0 and len(debris):
+            scene[debris] = mean + spread * np.sqrt(need / float(np.sum(spread * spread)))
+            return pair
 
 
 def _smooth_field(points: np.ndarray, amplitude: float, rng: np.random.Generator) -> np.ndarray:

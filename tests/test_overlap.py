@@ -17,7 +17,7 @@ from morphoalign.collection.export import landmark_coordinates, read_landmarks_c
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.collection.store import SCHEMA_VERSION, ResultsStore, store_path
 from morphoalign.collection.sync import rotation_angle
-from morphoalign.damage import damaged_copy
+from morphoalign.damage import size_preserving_damaged_copy
 from morphoalign.errors import ParameterError, StoredResultsMismatch
 from morphoalign.io import load_mesh, write_ply
 from morphoalign.registration.pair import METHODS, TRANSFORMS
@@ -36,24 +36,20 @@ def _template() -> np.ndarray:
 
 
 def _damaged(template: np.ndarray, rng: np.random.Generator):
-    """A copy with a patch replaced by debris placed so that the copy keeps the template's centroid size about a
-    centroid shifted by a known vector: normalised, its inliers are then the template's exactly, under a rigid
-    motion with a translation (a partial match of energy zero exists, and is the truth)."""
-    radius = np.sqrt(np.mean(np.sum((template - template.mean(0)) ** 2, axis=1)))
-    second_moment = np.sum((template - template.mean(0)) ** 2)
-    while True:
-        pair = damaged_copy(template, rng, removed=REMOVED, outliers="mixed")
-        scene = pair.scene.copy()
-        inliers = pair.correspondence[pair.correspondence >= 0]
-        debris = np.setdiff1d(np.arange(len(scene)), inliers)
-        shift = rng.normal(size=3)
-        centre = template.mean(0) @ pair.rotation.T + pair.translation + 0.06 * radius * shift / np.linalg.norm(shift)
-        mean = (len(scene) * centre - scene[inliers].sum(0)) / len(debris)
-        spread = scene[debris] - scene[debris].mean(0)
-        need = second_moment - np.sum((scene[inliers] - centre) ** 2) - len(debris) * np.sum((mean - centre) ** 2)
-        if need > 0:
-            scene[debris] = mean + spread * np.sqrt(need / np.sum(spread**2))
-            return pair, scene
+    """A damaged copy that normalises to the template's own inliers under a rigid motion with a translation."""
+    pair = size_preserving_damaged_copy(template, rng, removed=REMOVED)
+    return pair, pair.scene
+
+
+def test_size_preserving_damaged_copy():
+    template = _template()
+    pair = size_preserving_damaged_copy(template, np.random.default_rng(1), removed=0.25, shift=0.1)
+    centred = template - template.mean(0)
+    radius = np.sqrt(np.mean(np.sum(centred**2, axis=1)))
+    assert np.sum((pair.scene - pair.scene.mean(0)) ** 2) == pytest.approx(np.sum(centred**2), rel=1e-12)
+    moved = pair.scene.mean(0) - (template.mean(0) @ pair.rotation.T + pair.translation)
+    assert np.linalg.norm(moved) == pytest.approx(0.1 * radius, rel=1e-9)
+    assert pair.inliers == POINTS - 5
 
 
 def _write_collection(folder: Path) -> dict:
