@@ -185,3 +185,23 @@ def test_bad_options(kwargs, word):
 def test_bad_points(bad, word):
     with pytest.raises(ValueError, match=word):
         fit_fragment(bad, np.eye(3))
+
+
+def test_trimming_ignores_outliers():
+    """Outliers added to a fragment pull the untrimmed fit away; the trimmed one puts the fragment back."""
+    rng = np.random.default_rng(11)
+    Q = _surface(rng, 150)
+    surface = Q[rng.permutation(len(Q))[:15]]
+    outliers = Q.mean(0) + np.array([[0.0, 0.0, 1.5], [0.3, 0.2, 1.8], [-0.2, 0.3, 1.6]])
+    fragment = np.vstack([surface + rng.normal(size=surface.shape) * 0.003, outliers])  # the last 3 off the model
+    R, t = random_rotation(rng), rng.normal(size=3)
+    moved = fragment @ R.T + t
+    trimmed = fit_fragment(moved, Q, rtol=1e-2, trim=3 / 18)
+    assert trimmed.certified and not trimmed.reflection
+    assert np.array_equal(trimmed.inliers, np.arange(15))
+    assert np.max(np.linalg.norm(trimmed.apply(moved[:15]) - surface, axis=1)) < 0.02
+    plain = fit_fragment(moved, Q, rtol=1e-2)
+    assert plain.certified and len(plain.inliers) == 18
+    # the certified untrimmed optimum is another transform: it moves the surface points far off their places
+    assert np.max(np.linalg.norm(plain.apply(moved[:15]) - surface, axis=1)) > 0.3
+    assert trimmed.energy < 0.01 * plain.energy
