@@ -129,8 +129,8 @@ class SizeType(click.ParamType):
 # -- options shared by several commands (declared once) ----------------------------------------------
 
 
-def points_option(help: str = "Points per specimen."):
-    return click.option("--points", "-k", "points", type=click.IntRange(min=4), default=200, show_default=True,
+def points_option(help: str = "Points per specimen.", default: int = 200):
+    return click.option("--points", "-k", "points", type=click.IntRange(min=4), default=default, show_default=True,
                         help=help)
 
 
@@ -596,6 +596,97 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
         except MorphoalignError as exc:
             raise MorphoalignError(f"--json {exc}") from None
         click.echo(f"  wrote {json_path}")
+
+
+@cli.command("fit", short_help="Fit a fragment or partial scan to a complete model (certified closest point).")
+@click.argument("fragment", type=click.Path(path_type=str))
+@click.argument("model", type=click.Path(dir_okay=False, path_type=str))
+@_options(
+    points_option("Points farthest-point sampled from the fragment.", default=500),
+    click.option("--trim", type=click.FloatRange(min=0.0, max=1.0, max_open=True), default=0.0, show_default=True,
+                 help="Fraction of fragment points allowed to be outliers (the energy sums the best rest)."),
+    rtol_option, no_reflection_option,
+    click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
+                 help="Also write the full result (inputs, options, rotation, translation, bounds) to this file."),
+    click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), default=None,
+                 help="Output folder: ID.ply (the fragment in the model's frame), ID.json and ID.png per fragment, "
+                      "and fits.csv for a folder (resumed when it exists). Needed when FRAGMENT is a folder."),
+    seed_option,
+    time_limit_option("Seconds per fragment; a fit that runs out is reported uncertified, with the gap reached."),
+    quiet_option(),
+)
+@click.pass_context
+def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_path, out, seed, time_limit, quiet):
+    """Fit FRAGMENT (a partial specimen) to the complete MODEL and print the certified fit.
+
+    FRAGMENT and MODEL are meshes (PLY, OFF, OBJ, STL) or point files (CSV,
+    TPS, or text with one x y z per line after an optional count line, as
+    Go-ICP writes them). The fragment is farthest-point sampled to POINTS
+    points; the model is used whole (all its vertices, plus a dense surface
+    sample for a coarse mesh). The rotation R (a reflection too unless
+    --no-reflection) and translation t minimising
+
+        energy = sum_i min_j |R p_i + t - q_j|^2    (over the best 1 - trim of the points)
+
+    are found by nested quasi branch and bound, with a proven lower bound on
+    exact closest-point distances. It prints energy, RMSE (model units),
+    gap, certified, reflection, evaluations and seconds. FRAGMENT may be a
+    folder: every fragment in it is fitted to MODEL and OUT/fits.csv lists
+    them all; running the command again fits only what is not yet stored.
+
+    Example:
+
+    \b
+        morphoalign fit broken_molar.ply molar.ply --points 500 --out fitted
+    """
+    from pathlib import Path
+
+    from morphoalign.collection.fragments import fit_fragments, write_document
+    from morphoalign.report.fragment import fragment_figure
+
+    def show(result):
+        if quiet or not Path(fragment).is_dir():
+            return
+        f = result.fit
+        click.echo(f"  {result.id}: rmse {f.rmse:.4g}, gap {f.gap:.3g}, {'certified' if f.certified else 'not certified'}"
+                   + (", mirrored" if f.reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
+
+    summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol,
+                            reflection=not no_reflection, time_limit=time_limit, seed=seed,
+                            figure=fragment_figure if out else None, progress=show)
+    if json_path:
+        documents = [r.document for r in summary.results]
+        try:
+            if summary.table is None:
+                write_document(json_path, documents[0])
+            else:
+                write_document(json_path, {"model": str(model), "fragments": documents})
+        except MorphoalignError as exc:
+            raise MorphoalignError(f"--json {exc}") from None
+    if quiet:
+        return
+    if summary.table is not None:
+        certified = sum(r.fit.certified for r in summary.results)
+        resumed = sum(r.resumed for r in summary.results)
+        click.echo(f"fitted {len(summary.results)} fragment(s) to {Path(model).name} ({summary.model_points} model "
+                   f"points; {resumed} already stored), {certified} certified to rtol {rtol:g}, "
+                   f"in {elapsed(ctx):.1f} s -> {summary.table}")
+    else:
+        f = summary.results[0].fit
+        click.echo(f"{Path(fragment).name} -> {Path(model).name} ({points} fragment points, "
+                   f"{summary.model_points} model points" + (f", trim {trim:g})" if trim else ")"))
+        click.echo(f"  energy      {f.energy:.6g}")
+        click.echo(f"  rmse        {f.rmse:.6g} (model units)")
+        click.echo(f"  gap         {f.gap:.3g} (lower bound {f.lower_bound:.6g})")
+        click.echo(f"  certified   {'yes' if f.certified else 'no (' + f.stop_reason + ')'}")
+        click.echo(f"  reflection  {'yes' if f.reflection else 'no'}")
+        click.echo(f"  evaluations {f.inner_evaluations} translation boxes, {f.outer_evaluations} rotation cubes")
+        click.echo(f"  seconds     {f.seconds + summary.index_seconds:.3f} "
+                   f"(model index {summary.index_seconds:.3f})")
+    if json_path:
+        click.echo(f"  wrote {json_path}")
+    if out and summary.table is None:
+        click.echo(f"  wrote {Path(out) / (summary.results[0].id + '.ply')} (+ .json, .png)")
 
 
 def main() -> None:
