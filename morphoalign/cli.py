@@ -624,9 +624,10 @@ def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_pa
     Go-ICP writes them). The fragment is farthest-point sampled to POINTS
     points; the model is used whole (all its vertices, plus a dense surface
     sample for a coarse mesh). The rotation R (a reflection too unless
-    --no-reflection) and translation t minimising
+    --no-reflection) and translation t minimising, over the best 1 - trim of
+    the points,
 
-        energy = sum_i min_j |R p_i + t - q_j|^2    (over the best 1 - trim of the points)
+        energy = sum_i min_j |R p_i + t - q_j|^2
 
     are found by nested quasi branch and bound, with a proven lower bound on
     exact closest-point distances. It prints energy, RMSE (model units),
