@@ -625,10 +625,12 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
                       "and fits.csv for a folder (resumed when it exists). Needed when FRAGMENT is a folder."),
     seed_option,
     time_limit_option("Seconds per fragment; a fit that runs out is reported uncertified, with the gap reached."),
+    workers_option(2, "Threads sharing the translation boxes of each round (the results do not depend on it)."),
     quiet_option(),
 )
 @click.pass_context
-def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_path, out, seed, time_limit, quiet):
+def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_path, out, seed, time_limit, workers,
+                quiet):
     """Fit FRAGMENT (a partial specimen) to the complete MODEL and print the certified fit.
 
     FRAGMENT and MODEL are meshes (PLY, OFF, OBJ, STL) or point files (CSV,
@@ -665,7 +667,7 @@ def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_pa
                    + (", mirrored" if f.reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
 
     summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol,
-                            reflection=not no_reflection, time_limit=time_limit, seed=seed,
+                            reflection=not no_reflection, time_limit=time_limit, seed=seed, workers=workers,
                             figure=fragment_figure if out else None, progress=show)
     if json_path:
         documents = [r.document for r in summary.results]

@@ -157,9 +157,11 @@ def test_deterministic():
     rng = np.random.default_rng(4)
     Q = _surface(rng, 120)
     P = Q[rng.permutation(120)[:10]] @ random_rotation(rng).T
-    a, b = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000) for _ in range(2))
-    assert np.array_equal(a.rotation, b.rotation) and np.array_equal(a.translation, b.translation)
-    assert a.lower_bound == b.lower_bound and a.inner_evaluations == b.inner_evaluations
+    a, b, c = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000, workers=w) for w in (1, 1, 2))
+    for other in (b, c):  # the threads share the boxes; no result depends on them
+        assert np.array_equal(a.rotation, other.rotation) and np.array_equal(a.translation, other.translation)
+        assert a.lower_bound == other.lower_bound and a.inner_evaluations == other.inner_evaluations
+        assert a.evaluations_per_depth == other.evaluations_per_depth
 
 
 def test_budget_stops_uncertified():
@@ -173,7 +175,7 @@ def test_budget_stops_uncertified():
 
 @pytest.mark.parametrize("kwargs, word", [
     ({"trim": 1.0}, "trim"), ({"rtol": -1.0}, "rtol"), ({"max_evaluations": 0}, "max_evaluations"),
-    ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"),
+    ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"), ({"workers": 0}, "workers"),
 ])
 def test_bad_options(kwargs, word):
     with pytest.raises(ValueError, match=word):

@@ -210,7 +210,7 @@ def fit_document(fragment: Shape, model: Shape, model_points: int, fit: Fragment
     }
 
 
-def _check_options(points: int, trim: float, rtol: float, time_limit: float | None) -> None:
+def _check_options(points: int, trim: float, rtol: float, time_limit: float | None, workers: int) -> None:
     from morphoalign.errors import ParameterError
 
     if points < 4:
@@ -221,6 +221,8 @@ def _check_options(points: int, trim: float, rtol: float, time_limit: float | No
         raise ParameterError("rtol", f"must be non-negative, not {rtol}")
     if time_limit is not None and not time_limit > 0:
         raise ParameterError("time_limit", f"must be positive, not {time_limit}")
+    if workers < 1:
+        raise ParameterError("workers", f"must be at least 1, not {workers}")
 
 
 def _stored(path: Path, fragment: Shape, model: Shape, options: dict) -> FragmentFit | None:
@@ -269,7 +271,7 @@ class FitSummary:
 
 
 def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0.0, rtol: float = 1e-4,
-                  reflection: bool = True, time_limit: float | None = None, seed: int = 0,
+                  reflection: bool = True, time_limit: float | None = None, seed: int = 0, workers: int = 1,
                   figure: Callable[[Shape, np.ndarray, np.ndarray, FragmentFit, Path], None] | None = None,
                   progress: Callable[[FragmentResult], None] | None = None) -> FitSummary:
     """Fit one fragment file, or every fragment file of a folder, to one model file.
@@ -289,6 +291,8 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
         As :func:`morphoalign.fit_fragment` (``time_limit`` per fragment).
     seed : int
         Seed of the dense surface samples.
+    workers : int
+        Threads of each fit (the results do not depend on it).
     figure : callable, optional
         ``figure(model, model_cloud, placed_sample, fit, path)`` draws one
         fragment's figure (for example
@@ -311,7 +315,7 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
     from morphoalign.closest import build_model_index
     from morphoalign.errors import ParameterError
 
-    _check_options(points, trim, rtol, time_limit)
+    _check_options(points, trim, rtol, time_limit, workers)
     source, out = Path(source), None if out is None else Path(out)
     options = {"points": int(points), "trim": float(trim), "rtol": float(rtol), "reflection": bool(reflection),
                "time_limit": None if time_limit is None else float(time_limit), "seed": int(seed)}
@@ -343,7 +347,7 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
                 index = build_model_index(Q)  # once per model, shared by its fragments
                 index_seconds = time.perf_counter() - started
             fit = fit_fragment(sample, Q, rtol=rtol, trim=trim, reflection=reflection, time_limit=time_limit,
-                               index=index)
+                               index=index, workers=workers)
         result = FragmentResult(id=shape.id, fit=fit, sample=sample, resumed=stored is not None,
                                 document=fit_document(shape, model_shape, len(Q), fit, options))
         if out is not None:

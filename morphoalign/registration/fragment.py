@@ -32,8 +32,13 @@ and the joint (Go-ICP) bound over the rotation cube times the box plus
   is already at most ``ub + Delta_R - tol`` is split without an inner search
   (whatever that search found, the cube would be split): its parent's bound,
   valid on it, stands in;
-* the incumbent is seeded with ICP from the principal-axis starts and
-  refined by ICP from each round's best cube (the engine's ``polish``).
+* the incumbent is seeded with ICP from the principal-axis starts and from
+  the cube centres of two coarse rotation grids (on a subsample; the best
+  few refined, :func:`seed`), and refined by ICP from each round's best cube
+  (the engine's ``polish``).  A low first incumbent pays twice: every cube
+  is tested against it, and certification needs ``lower >= ub - tol``
+  (on Go-ICP's bunny with noise 0.05 the principal-axis seed stops at three
+  times the optimum, and the search takes twice as long to get below it).
 
 Budgets (``max_evaluations``, ``time_limit``) are kept by the outer problem:
 once spent, the remaining cubes keep their parents' bounds and are not split,
@@ -47,6 +52,9 @@ wider than ``max(tol / 4, (k rho^2 + cross) / 4)``, the box is evaluated exactly
 (k-d tree seeded with the grid's candidate).  Without a grid every evaluation
 is exact.  The final incumbent is re-evaluated exactly, so ``energy`` and the
 certificate refer to exact closest-point distances.
+
+Threads (``workers``) share the translation boxes of each inner round; a
+box's results depend on that box alone, so the fit does not depend on them.
 
 Complexity.  ``O(n)`` grid look-ups per inner box (``O(n log m)`` when exact);
 the number of boxes per depth stays bounded near isolated minimisers
@@ -71,6 +79,7 @@ from morphoalign.closest import (
     nearest_nb,
 )
 from morphoalign.registration.bounds import cube_angle
+from morphoalign.registration.evaluate import _pool
 from morphoalign.registration.fragment_bounds import (
     outlier_norm_sum,
     rotation_constant,
@@ -82,6 +91,7 @@ from morphoalign.registration.local import principal_axis_starts
 from morphoalign.registration.procrustes import procrustes_rotation
 from morphoalign.registration.qbnb import rotations_from_exponential
 from morphoalign.registration.search import Boxes, Evaluation, search
+from morphoalign.sampling import farthest_point_sampling
 
 #: Rotation cubes whose inner searches run together (one engine call).
 OUTER_CHUNK = 256
@@ -94,6 +104,16 @@ ICP_RTOL = 1e-10
 #: Largest number of ICP iterations per start.
 ICP_ITERATIONS = 100
 _STACK = 128
+#: Points per axis of the rotation grids whose cube centres start the seed's ICP.
+SEED_GRIDS = (3, 4)
+#: Fragment points (a farthest-point subsample) the grid starts' ICP uses.
+SEED_POINTS = 64
+#: ICP iterations per grid start.
+SEED_ITERATIONS = 30
+#: Grid starts refined with every fragment point.
+SEED_REFINED = 3
+#: Fewest translation boxes per thread worth a thread of their own.
+PARALLEL_BOXES = 256
 
 
 # ---------------------------------------------------------------------------
@@ -282,6 +302,7 @@ class _Context:
     box_half: np.ndarray
     use_grid: bool
     norms: np.ndarray
+    workers: int = 1
     inner_evaluations: int = 0
     exact_evaluations: int = 0
     exact_queries: int = 0
@@ -335,11 +356,26 @@ class TranslationSearches:
         lower = np.empty(m)
         value = np.empty(m)
         exact = np.zeros(m, dtype=np.bool_)
-        queries = _translation_kernel(self.X, c.norms, boxes.group, np.ascontiguousarray(boxes.centres), reach,
-                                      delta, self.spread, self.rotation_delta, threshold, target,
-                                      np.broadcast_to(tolerance, (self.groups,))[boxes.group].copy(), c.inliers,
-                                      c.use_grid, c.index.points, *c.grid_arrays(), *c.index.tree.arrays,
-                                      lower, value, exact)
+        centres = np.ascontiguousarray(boxes.centres)
+        precision = np.broadcast_to(tolerance, (self.groups,))[boxes.group].copy()
+        shared = (c.inliers, c.use_grid, c.index.points, *c.grid_arrays(), *c.index.tree.arrays)
+
+        def run(block: slice) -> int:
+            # Row slices are contiguous views: the kernel writes each box's results in place.
+            return _translation_kernel(self.X, c.norms, boxes.group[block], centres[block], reach[block],
+                                       delta[block], self.spread, self.rotation_delta, threshold[block],
+                                       target[block], precision[block], *shared,
+                                       lower[block], value[block], exact[block])
+
+        workers = max(1, min(c.workers, m // PARALLEL_BOXES))
+        if workers == 1:
+            queries = run(slice(0, m))
+        else:
+            # Threads over the GIL-free kernel (as the pair solver's cubes); each box's
+            # results depend on that box alone, so they do not depend on the split.
+            edges = np.linspace(0, m, workers + 1).astype(int)
+            futures = [_pool(workers).submit(run, slice(edges[k], edges[k + 1])) for k in range(workers)]
+            queries = sum(f.result() for f in futures)
         if bounds:
             c.inner_evaluations += m
         c.exact_evaluations += int(np.count_nonzero(exact))
@@ -589,6 +625,51 @@ def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def seed_rotations(reflection: bool) -> np.ndarray:
+    """Rotation starts of the seed: the cube centres of the grids :data:`SEED_GRIDS` inside the ball of radius ``pi``.
+
+    Both components of ``O(3)`` with ``reflection`` (``-exp([r])`` for the
+    reflected one, as in the search).  Shape ``(s, 3, 3)``.
+    """
+    centres = []
+    for per in SEED_GRIDS:
+        a = (np.arange(per) + 0.5) / per * 2.0 * np.pi - np.pi
+        grid = np.stack(np.meshgrid(a, a, a, indexing="ij"), axis=-1).reshape(-1, 3)
+        centres.append(grid[np.linalg.norm(grid, axis=1) <= np.pi])
+    if not centres:
+        return np.empty((0, 3, 3))
+    R = rotations_from_exponential(np.concatenate(centres))
+    return np.concatenate([R, -R]) if reflection else R
+
+
+def seed(P: np.ndarray, Q: np.ndarray, index: ModelIndex, inliers: int, *, reflection: bool):
+    """The search's first incumbent ``(R, t, energy)``: the best of ICP from many starts.
+
+    ICP from the principal-axis starts with every point, and from
+    :func:`seed_rotations` on a farthest-point subsample of
+    :data:`SEED_POINTS` points (short runs; the best :data:`SEED_REFINED`
+    are then refined with every point), each placed on the model's centroid.
+    A good first incumbent matters: every rotation cube is tested against it.
+    """
+    centre = Q.mean(axis=0)
+    n = len(P)
+    sub = P[np.sort(farthest_point_sampling(P, min(n, SEED_POINTS)))]
+    k_sub = max(1, int(round(inliers * len(sub) / n)))
+    trials = []
+    for R0 in seed_rotations(reflection):
+        R, t, energy, _ = icp(sub, index, R0, centre, k_sub, max_iterations=SEED_ITERATIONS)
+        trials.append((energy, len(trials), R, t))
+    trials.sort(key=lambda trial: trial[:2])
+    starts = [(R0, centre) for R0 in principal_axis_starts(P, Q - centre, reflection=reflection)]
+    starts += [(R, t) for _, _, R, t in trials[:SEED_REFINED]]
+    best = None
+    for R0, t0 in starts:
+        R, t, energy, _ = icp(P, index, R0, t0, inliers)
+        if best is None or energy < best[2]:
+            best = (R, t, energy)
+    return best
+
+
 def inlier_count(n: int, trim: float) -> int:
     """``k = n - floor(trim n)``, at least 1."""
     return max(1, n - int(np.floor(trim * n + 1e-12)))
@@ -596,7 +677,7 @@ def inlier_count(n: int, trim: float) -> int:
 
 def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim: float = 0.0,
                  reflection: bool = False, max_evaluations: int | None = None, time_limit: float | None = None,
-                 grid_size: int | None = GRID_SIZE, index: ModelIndex | None = None) -> FragmentFit:
+                 grid_size: int | None = GRID_SIZE, index: ModelIndex | None = None, workers: int = 1) -> FragmentFit:
     """Globally optimal rigid closest-point fit of ``fragment`` to ``model``, with a certificate.
 
     Parameters
@@ -626,6 +707,9 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     index : ModelIndex, optional
         A prebuilt :func:`morphoalign.closest.build_model_index` of ``model``
         (reused across fragments); ``grid_size`` is then ignored.
+    workers : int
+        Threads sharing the translation boxes of each round (the results do
+        not depend on it).
 
     Returns
     -------
@@ -647,6 +731,8 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
         raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
     if time_limit is not None and not time_limit > 0:
         raise ValueError(f"time_limit must be positive, got {time_limit}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
     if grid_size is not None and grid_size < 2:
         raise ValueError(f"grid_size must be at least 2 or None, got {grid_size}")
     if index is None:
@@ -668,15 +754,9 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     box_centre, box_half = translation_box(Q, P, k)
     context = _Context(P=P, index=index, inliers=k, rotation_constant=rotation_constant(P),
                        outlier_sum=outlier_norm_sum(P, k), box_centre=box_centre, box_half=box_half,
-                       use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1))
+                       use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
 
-    # Seed: ICP from the principal-axis starts, each placed on the model's centroid.
-    best = None
-    for R0 in principal_axis_starts(P, Q - Q.mean(axis=0), reflection=reflection):
-        R, t, energy, _ = icp(P, index, R0, Q.mean(axis=0), k)
-        if best is None or energy < best[2]:
-            best = (R, t, energy)
-    R_seed, t_seed, e_seed = best
+    R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection)
 
     deadline = None if time_limit is None else start + time_limit
     outer = RotationSearch(context, reflection=reflection, max_evaluations=max_evaluations, deadline=deadline)
