@@ -157,9 +157,11 @@ def test_deterministic():
     rng = np.random.default_rng(4)
     Q = _surface(rng, 120)
     P = Q[rng.permutation(120)[:10]] @ random_rotation(rng).T
-    a, b = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000) for _ in range(2))
-    assert np.array_equal(a.rotation, b.rotation) and np.array_equal(a.translation, b.translation)
-    assert a.lower_bound == b.lower_bound and a.inner_evaluations == b.inner_evaluations
+    a, b, c = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000, workers=w) for w in (1, 1, 2))
+    for other in (b, c):  # the threads share the boxes; no result depends on them
+        assert np.array_equal(a.rotation, other.rotation) and np.array_equal(a.translation, other.translation)
+        assert a.lower_bound == other.lower_bound and a.inner_evaluations == other.inner_evaluations
+        assert a.evaluations_per_depth == other.evaluations_per_depth
 
 
 def test_budget_stops_uncertified():
@@ -173,7 +175,7 @@ def test_budget_stops_uncertified():
 
 @pytest.mark.parametrize("kwargs, word", [
     ({"trim": 1.0}, "trim"), ({"rtol": -1.0}, "rtol"), ({"max_evaluations": 0}, "max_evaluations"),
-    ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"),
+    ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"), ({"workers": 0}, "workers"),
 ])
 def test_bad_options(kwargs, word):
     with pytest.raises(ValueError, match=word):
@@ -185,3 +187,23 @@ def test_bad_options(kwargs, word):
 def test_bad_points(bad, word):
     with pytest.raises(ValueError, match=word):
         fit_fragment(bad, np.eye(3))
+
+
+def test_trimming_ignores_outliers():
+    """Outliers added to a fragment pull the untrimmed fit away; the trimmed one puts the fragment back."""
+    rng = np.random.default_rng(11)
+    Q = _surface(rng, 150)
+    surface = Q[rng.permutation(len(Q))[:15]]
+    outliers = Q.mean(0) + np.array([[0.0, 0.0, 1.5], [0.3, 0.2, 1.8], [-0.2, 0.3, 1.6]])
+    fragment = np.vstack([surface + rng.normal(size=surface.shape) * 0.003, outliers])  # the last 3 off the model
+    R, t = random_rotation(rng), rng.normal(size=3)
+    moved = fragment @ R.T + t
+    trimmed = fit_fragment(moved, Q, rtol=1e-2, trim=3 / 18)
+    assert trimmed.certified and not trimmed.reflection
+    assert np.array_equal(trimmed.inliers, np.arange(15))
+    assert np.max(np.linalg.norm(trimmed.apply(moved[:15]) - surface, axis=1)) < 0.02
+    plain = fit_fragment(moved, Q, rtol=1e-2)
+    assert plain.certified and len(plain.inliers) == 18
+    # the certified untrimmed optimum is another transform: it moves the surface points far off their places
+    assert np.max(np.linalg.norm(plain.apply(moved[:15]) - surface, axis=1)) > 0.3
+    assert trimmed.energy < 0.01 * plain.energy
