@@ -28,7 +28,7 @@ from morphoalign.errors import (
     StoredResultsMismatch,
 )
 from morphoalign.registration.bounds import BOUND_NAMES
-from morphoalign.registration.pair import METHODS
+from morphoalign.registration.pair import METHODS, TRANSFORMS
 from morphoalign.sampling import SAMPLING_MODES
 
 #: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
@@ -157,6 +157,10 @@ no_reflection_option = click.option("--no-reflection", "no_reflection", is_flag=
                                     help="Rotations only (det +1); by default mirror images are allowed (O(3)).")
 
 
+transform_option = click.option(
+    "--transform", type=click.Choice(TRANSFORMS), default=TRANSFORMS[0], show_default=True,
+    help="Family of maps from A into B: rigid (rotation or reflection; a translation too with --overlap below 1), "
+         "or, for two 2D point sets with --method rpm-htb, similarity or affine (the homogeneous matrix is printed).")
 overlap_option = click.option(
     "--overlap", type=click.FloatRange(min=0.0, max=1.0, min_open=True), default=1.0, show_default=True,
     metavar="F",
@@ -533,7 +537,7 @@ def make_samples_command(out, seed, per_species, quiet):
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
 @_options(
     points_option("Points sampled from each surface."), method_option, bound_option, rtol_option, atol_option,
-    no_reflection_option, overlap_option,
+    no_reflection_option, overlap_option, transform_option,
     click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
                  help="Also write the full result (rotation, permutation, bounds, history) to this file."),
     seed_option,
@@ -542,7 +546,7 @@ def make_samples_command(out, seed, per_species, quiet):
     workers_option(2, "Threads sharing the cubes of each depth of the search."),
 )
 def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
-                 time_limit, sampling, workers, overlap):
+                 time_limit, sampling, workers, overlap, transform):
     """Align two meshes A and B and print the certified Procrustes distance.
 
     Each mesh is sampled into POINTS points spread evenly over its surface
@@ -562,6 +566,10 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     With --overlap F below 1 only n_p = round(F POINTS) pairs are matched
     (the rest of each cloud is left unmatched: damage, missing parts), the
     motion includes a translation, and distance = sqrt(energy n / n_p).
+    Two 2D point sets may also be fitted by a similarity or an affine map
+    (--method rpm-htb --transform similarity|affine, Lian and Zuo's branch
+    and bound, stopped by depth); the homogeneous matrix of the map between
+    the centred, unit-size clouds is printed and written to --json.
 
     The summary lists energy, distance, gap, certified, reflection,
     evaluations (assignment problems solved) and seconds; --json writes the
@@ -587,7 +595,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
                         atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers,
-                        overlap=overlap)
+                        overlap=overlap, transform=transform)
     summary = {
         "a": str(mesh_a),
         "b": str(mesh_b),
@@ -612,6 +620,12 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     if result.matches < points:
         summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist())
         click.echo(f"  matched     {result.matches} of {points} points (overlap {overlap:g})")
+    if transform != TRANSFORMS[0]:
+        summary.update(transform=transform, matrix=result.matrix.tolist())
+        rows = [" ".join(f"{v: .6g}" for v in row) for row in result.matrix]
+        click.echo(f"  matrix      {rows[0]}   ({transform}, centred unit-size clouds: b = matrix [a; 1])")
+        for row in rows[1:]:
+            click.echo(f"              {row}")
     click.echo(f"  certified   {'yes' if result.certified else 'no'}")
     click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
     click.echo(f"  evaluations {result.evaluations}")

@@ -168,3 +168,27 @@ def test_cli_pair_help_reads_like_a_manual():
     for option in ("--points", "--method", "--bound", "--rtol", "--atol", "--no-reflection", "--json",
                    "--seed", "--time-limit"):
         assert option in result.output
+
+
+def test_cli_pair_similarity_of_plane_point_sets(tmp_path):
+    # B is a rotated, rescaled, shifted and reordered copy of A: after both are centred and scaled to unit
+    # size the similarity is the rotation itself, and the fit is exact.
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(12, 2))
+    angle = 0.9
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    b = (2.5 * a @ rotation.T + [4.0, -1.0])[rng.permutation(12)]
+    for name, points in (("a.csv", a), ("b.csv", b)):
+        (tmp_path / name).write_text("x,y\n" + "\n".join(f"{x:.17g},{y:.17g}" for x, y in points) + "\n")
+    out = tmp_path / "pair.json"
+    args = ["pair", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--points", "12", "--method", "rpm-htb",
+            "--transform", "similarity", "--json", str(out)]
+    result = CliRunner().invoke(cli, args)
+    assert result.exit_code == 0, result.output
+    assert "matrix" in result.output and "certified   yes" in result.output
+    document = json.loads(out.read_text())
+    matrix = np.array(document["matrix"])
+    np.testing.assert_allclose(matrix[:2, :2], rotation, atol=1e-6)
+    np.testing.assert_allclose(matrix[:2, 2], 0.0, atol=1e-6)
+    refused = CliRunner().invoke(cli, args[:5] + ["--transform", "affine"])
+    assert refused.exit_code == 2 and "--transform" in refused.output and "rpm-htb" in refused.output

@@ -410,17 +410,24 @@ def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_eval
     from morphoalign.registration.rpm_htb import MAX_DEPTH
     from morphoalign.registration.rpm_htb_linear import rpm_htb_linear
 
+    if atol is None:
+        # The resolution floor of the bijective search, in the units of E (those of Q: the map carries the scale).
+        Qc = Q - Q.mean(axis=0)
+        atol = RESOLUTION * float(np.sum(Qc * Qc))
     found = rpm_htb_linear(P, Q, transform=transform, matches=k, max_depth=MAX_DEPTH if max_depth is None else max_depth,
-                           rtol=rtol, atol=0.0 if atol is None else atol, max_evaluations=max_evaluations,
+                           rtol=rtol, atol=atol, max_evaluations=max_evaluations,
                            time_limit=time_limit)
     linear = found.linear
     negative = bool(np.linalg.det(linear) < 0)
     rotation = procrustes_rotation(np.eye(2), linear.T, -1 if negative else 1)
     lower = max(found.lower_bound, 0.0)  # E >= 0 whatever the envelopes say
+    tolerance = float(max(atol, rtol * found.energy))
+    # (the bound E >= 0 certifies a near-exact fit that the envelopes cannot)
+    certified = bool(found.certified) or found.energy - lower <= tolerance
     return PairAlignment(
         rotation=rotation, translation=found.translation, permutation=found.correspondence, energy=found.energy,
-        lower_bound=lower, gap=max(found.energy - lower, 0.0), certified=found.certified, is_reflection=negative,
+        lower_bound=lower, gap=max(found.energy - lower, 0.0), certified=certified, is_reflection=negative,
         evaluations=found.evaluations, evaluations_per_depth=[found.evaluations], seconds=time.perf_counter() - start,
-        method="rpm-htb", bound="envelopes", history=list(found.history), stop_reason=found.stop_reason,
-        tolerance=float(max(0.0 if atol is None else atol, rtol * found.energy)),
+        method="rpm-htb", bound="envelopes", history=list(found.history),
+        stop_reason="certified" if certified else found.stop_reason, tolerance=tolerance,
         reflection_allowed=transform == "affine", target_size=len(Q), linear=linear, transform=transform)

@@ -888,7 +888,8 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     correspondence[rows] = cols
     diff = Y[cols] - (X[rows] @ linear.T + translation)
     energy = float(np.sum(diff * diff))
-    lower = min(float(result.lower[0]) * energy_scale, energy)
+    # E >= 0 for every map: a bound below zero says nothing more
+    lower = min(max(float(result.lower[0]) * energy_scale, 0.0), energy)
     gap = max(energy - lower, 0.0)
     certified = bool(result.certified[0]) or gap <= max(atol, rtol * energy)
     history = [(k + 1, float(u[0]) * energy_scale, float(low[0]) * energy_scale)
