@@ -565,7 +565,10 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     within the tolerance. distance = sqrt(energy) is the Procrustes distance.
     With --overlap F below 1 only n_p = round(F POINTS) pairs are matched
     (the rest of each cloud is left unmatched: damage, missing parts), the
-    motion includes a translation, and distance = sqrt(energy n / n_p).
+    clouds are centred but keep their size (a damaged specimen's centroid
+    size is not its size), the motion includes a translation
+    (b - centroid_b = R (a - centroid_a) + translation, in the input's
+    units), and distance = sqrt(energy n / n_p) in those units.
     Two 2D point sets may also be fitted by a similarity or an affine map
     (--method rpm-htb --transform similarity|affine, Lian and Zuo's branch
     and bound, stopped by depth); the homogeneous matrix of the map between
@@ -592,7 +595,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     check_sample_size(points, sampling)
     specimens = [load_one(path, points=points, sampling=sampling) for path in (mesh_a, mesh_b)]
     check_same_dimension(specimens)
-    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
+    # A partial matching keeps the specimens' sizes (a damaged specimen's centroid size is not its size).
+    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=overlap < 1.0)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
                         atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers,
                         overlap=overlap, transform=transform)
@@ -618,7 +622,9 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
     if result.matches < points:
-        summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist())
+        # the motion acts on the centred clouds: b - centroid_b = R (a - centroid_a) + translation
+        summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist(),
+                       centroid_a=clouds[0].centroid.tolist(), centroid_b=clouds[1].centroid.tolist())
         click.echo(f"  matched     {result.matches} of {points} points (overlap {overlap:g})")
     if transform != TRANSFORMS[0]:
         summary.update(transform=transform, matrix=result.matrix.tolist())
@@ -651,7 +657,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
                  help="Also write the full result (inputs, options, rotation, translation, bounds) to this file."),
     click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), default=None,
-                 help="Output folder: ID.ply (the fragment in the model's frame), ID.json and ID.png per fragment, "
+                 help="Output folder: ID.ply (the fragment's sample of --points points, moved into the model's "
+                      "frame), ID.json and ID.png per fragment, "
                       "and fits.csv for a folder (resumed when it exists). Needed when FRAGMENT is a folder."),
     seed_option,
     time_limit_option("Seconds per fragment; a fit that runs out is reported uncertified, with the gap reached."),

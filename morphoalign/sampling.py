@@ -334,9 +334,25 @@ def sample_specimen(specimen: Specimen, k: int, *, mode: str = "surface", seed: 
         raise MorphoalignError(f"{specimen.path}: cannot sample {k} points ({exc})") from None
 
 
-def sample_specimens(specimens, k: int, *, mode: str = "surface", seed: int = 0) -> list[SampledCloud]:
+def sample_specimens(specimens, k: int, *, mode: str = "surface", seed: int = 0,
+                     keep_size: bool = False) -> list[SampledCloud]:
     """:func:`sample_specimen` for every specimen, in order (the one loop every command uses).
 
-    Cost ``O(N (F + DENSE_SURFACE_POINTS k))`` for surface sampling.
+    With ``keep_size`` each cloud is centred but keeps the specimen's units
+    (``scale = 1``; :func:`in_own_units`).  Cost ``O(N (F + DENSE_SURFACE_POINTS k))``
+    for surface sampling.
     """
-    return [sample_specimen(s, k, mode=mode, seed=seed) for s in specimens]
+    clouds = [sample_specimen(s, k, mode=mode, seed=seed) for s in specimens]
+    return [in_own_units(c) for c in clouds] if keep_size else clouds
+
+
+def in_own_units(cloud: SampledCloud) -> SampledCloud:
+    """The same sample centred, in the specimen's own units (``scale = 1``).
+
+    Partial matching compares specimens of which a part is missing or is
+    debris: their centroid size is not their size, so scaling each to unit
+    centroid size would change their sizes relative to each other and no
+    rigid motion would fit the part they share.  Distances between such
+    clouds are in the specimens' units (form, not shape).
+    """
+    return SampledCloud(points=cloud.points * cloud.scale, centroid=cloud.centroid, scale=1.0)

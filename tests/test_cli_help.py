@@ -55,3 +55,14 @@ def test_readme_states_the_exit_codes_the_commands_use(tmp_path):
     bad_value = CliRunner().invoke(cli, ["align", str(tmp_path), "--out", str(tmp_path / "o"), "--points", "2"])
     assert bad_value.exit_code == 2
     assert "Two files with\nthe same ID" in README or "Two files with the same ID" in README.replace("\n", " ")
+
+
+def test_python_dash_m_runs_the_command_line():
+    import subprocess
+    import sys
+
+    from morphoalign import __version__
+
+    done = subprocess.run([sys.executable, "-m", "morphoalign", "--version"], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0 and __version__ in done.stdout

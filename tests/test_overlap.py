@@ -243,12 +243,14 @@ def test_exports_carry_the_translations(study):
     for sid in result.specimens:
         entry = doc["specimens"][sid]
         assert np.array_equal(entry["translation"], result.sync.translation(sid))
+        # partial studies keep the specimens' sizes
+        assert entry["scale"] == 1.0
         assert np.array_equal(entry["matrix"][:3, :3], entry["rotation"])
-        assert np.array_equal(entry["matrix"][:3, 3], entry["translation"])
-        # transforms.json maps the mesh file's points into the common frame
+        # transforms.json maps the mesh file's own points into the common frame, as in a 2D study
         mesh = load_mesh(root / "in" / f"{sid}.ply")
-        x = (mesh.vertices - entry["centroid"]) / entry["scale"]
-        common = np.c_[x, np.ones(len(x))] @ entry["matrix"].T
+        common = np.c_[mesh.vertices, np.ones(len(mesh.vertices))] @ entry["matrix"].T
+        by_parts = (mesh.vertices - entry["centroid"]) @ entry["rotation"].T / entry["scale"] + entry["translation"]
+        assert np.allclose(common[:, :3], by_parts, atol=1e-12)
         assert np.allclose(common[:, :3], result.common_frame(sid, mesh.vertices), atol=1e-15)
         aligned = load_mesh(out / "aligned" / f"{sid}.ply")
         assert np.allclose(aligned.vertices, common[:, :3] * entry["scale"], atol=1e-12)
@@ -366,3 +368,29 @@ def test_report_shows_the_unmatched_points_only_below_full_overlap(study):
     assert name in (runs[OVERLAP] / "report" / "index.html").read_text()
     spec = next(s for s in FIGURES if s.name == "unmatched")
     assert not spec.applies(report_data(read_results(runs[1.0]), runs[1.0]))
+
+
+def test_pair_overlap_keeps_the_sizes_of_a_damaged_copy(tmp_path):
+    # Debris changes a copy's centroid size (here by far): scaled to unit centroid size the part the two
+    # share would no longer fit rigidly. Kept at their sizes, the shared part fits exactly.
+    from morphoalign.damage import damaged_copy
+
+    template = _template()
+    pair = damaged_copy(template, np.random.default_rng(2), removed=REMOVED)
+    sizes = [np.linalg.norm(x - x.mean(0)) for x in (template, pair.scene)]
+    assert abs(sizes[1] / sizes[0] - 1.0) > 0.1
+    for name, points in (("a.csv", template), ("b.csv", pair.scene)):
+        (tmp_path / name).write_text("x,y,z\n" + "\n".join(",".join(f"{v:.17g}" for v in p) for p in points) + "\n")
+    out = tmp_path / "pair.json"
+    result = CliRunner().invoke(cli, ["pair", str(tmp_path / "a.csv"), str(tmp_path / "b.csv"), "--points",
+                                      str(POINTS), "--overlap", str(1.0 - REMOVED), "--json", str(out)])
+    assert result.exit_code == 0, result.output
+    document = json.loads(out.read_text())
+    assert document["certified"] and document["matches"] == pair.inliers
+    assert document["energy"] < 1e-12 * sizes[0] ** 2
+    rotation = np.array(document["alignment"]["rotation"])
+    np.testing.assert_allclose(rotation, pair.rotation, atol=1e-6)
+    # the documented map: b - centroid_b = R (a - centroid_a) + translation, in the files' units
+    moved = (template - document["centroid_a"]) @ rotation.T + document["translation"] + document["centroid_b"]
+    kept = pair.correspondence >= 0
+    np.testing.assert_allclose(moved[kept], pair.scene[pair.correspondence[kept]], atol=1e-9)

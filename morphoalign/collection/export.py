@@ -172,7 +172,8 @@ TRANSFORM_CONVENTION = (
 #: Added to :data:`TRANSFORM_CONVENTION` in a plane study, whose transforms also carry their matrix.
 PLANE_TRANSFORM_CONVENTION = (
     " In this 2D study matrix is the same map as one homogeneous 3x3 matrix: [x_common, 1] = matrix @ [x, 1], "
-    "matrix = [[R / scale, -R @ centroid / scale], [0, 0, 1]]."
+    "matrix = [[R / scale, -R @ centroid / scale], [0, 0, 1]]; x is in the specimen's units: a TPS file's "
+    "coordinates multiplied by its SCALE= where it gives one."
 )
 
 
@@ -188,9 +189,11 @@ def homogeneous_matrix(rotation, centroid, scale: float) -> np.ndarray:
 
 TRANSLATION_CONVENTION = (
     " The pairs matched only some of their points (overlap below 1), so each specimen also has a translation u "
-    "in the common frame: x_common = R @ (x - centroid) / scale + translation, and matrix is the 4x4 "
-    "homogeneous matrix [[R, translation], [0, 1]] applied to (x - centroid) / scale; the aligned meshes and "
-    "landmark files hold R @ (x - centroid) + scale * translation."
+    "in the common frame: x_common = R @ (x - centroid) / scale + translation, and matrix is the same map as "
+    "one 4x4 homogeneous matrix acting on the mesh's own coordinates: [x_common, 1] = matrix @ [x, 1], "
+    "matrix = [[R / scale, translation - R @ centroid / scale], [0, 0, 0, 1]]; scale is 1 (the specimens keep "
+    "their size: a damaged specimen's centroid size is not its size); the aligned meshes and landmark files "
+    "hold R @ (x - centroid) + scale * translation."
 )
 
 
@@ -311,7 +314,10 @@ def transforms_document(result: CollectionResult, landmark_frame: str = "common"
         }
         if sync.translations is not None:
             specimens[i]["translation"] = sync.translation(i).tolist()
-            specimens[i]["matrix"] = sync.matrix(i).tolist()
+            # one convention for every study: matrix acts on the input's own coordinates [x, 1]
+            matrix = homogeneous_matrix(r, result.centroids[i], result.scales[i])
+            matrix[:-1, -1] += sync.translation(i)
+            specimens[i]["matrix"] = matrix.tolist()
         elif result.dimension == 2:
             specimens[i]["matrix"] = homogeneous_matrix(r, result.centroids[i], result.scales[i]).tolist()
     return {

@@ -390,8 +390,9 @@ def align_collection(
     )
 
 
-def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int) -> list[StoredSpecimen]:
-    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed)
+def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int,
+                      keep_size: bool = False) -> list[StoredSpecimen]:
+    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=keep_size)
     return [StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
                            centroid=cloud.centroid, scale=cloud.scale,
                            relative_path=relative_mesh_path(s.path, directory))
@@ -403,6 +404,8 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
     """Initialise the store, or bring it to the folder's specimens: sample the added ones, drop the removed
     ones with their pairs, record where every mesh is now and the run's request and choices."""
     hashes = {s.id: s.sha256 for s in specimens}
+    # A partial matching keeps each specimen's size (a damaged specimen's centroid size is not its size).
+    partial = float(parameters.get("overlap", 1.0)) < 1.0
     where = {
         "input": str(directory.resolve()),
         # The input folder seen from OUT: a study folder moved or copied as a whole still finds its meshes.
@@ -411,7 +414,8 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
     }
     if not store.is_initialised():
         store.initialise({**parameters, **choices, **where},
-                         _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed))
+                         _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed,
+                                           keep_size=partial))
         return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
     stored_parameters = store.parameters()
     kinds = (stored_parameters.get("inputs", INPUT_KINDS[0]), parameters.get("inputs", INPUT_KINDS[0]))
@@ -419,7 +423,7 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
         raise StoredResultsMismatch(out, f"the existing results are of {kinds[0]}, {directory} holds {kinds[1]}")
     changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
     added = [s for s in specimens if s.id in set(changes.added)]
-    store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed))
+    store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed, keep_size=partial))
     dropped = store.remove_specimens(changes.removed)
     remove_specimen_files(out, changes.removed)
     store.update_locations({s.id: (str(Path(s.path).resolve()), relative_mesh_path(s.path, directory))
