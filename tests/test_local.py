@@ -1,9 +1,11 @@
+import functools
+
 import numpy as np
 import pytest
 from registration_oracles import brute_force_minimum, normalised, random_rotation
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.registration.local import align_local, principal_axes, principal_axis_starts, refine
+from morphoalign.registration.local import align_local, principal_axes, principal_axis_starts, refine, seed_alignment
 from morphoalign.registration.procrustes import alignment_energy
 
 
@@ -33,15 +35,17 @@ def test_principal_axes_diagonalise_scatter():
     assert D[0, 0] >= D[1, 1] >= D[2, 2]
 
 
+@pytest.mark.parametrize("align", [align_local, functools.partial(seed_alignment, subsample=15)],
+                         ids=["align_local", "seed_alignment"])
 @pytest.mark.parametrize("reflect", [False, True])
-def test_recovers_known_transform_and_permutation(reflect):
+def test_recovers_known_transform_and_permutation(reflect, align):
     rng = np.random.default_rng(7)
     P = _anisotropic_cloud(rng, 40)
     R = random_rotation(rng) * (-1.0 if reflect else 1.0)
     perm = rng.permutation(40)
     Q = np.empty_like(P)
     Q[perm] = P @ R.T
-    result = align_local(P, Q)
+    result = align(P, Q)
     assert result.energy < 1e-12
     np.testing.assert_allclose(result.rotation, R, atol=1e-8)
     np.testing.assert_array_equal(result.permutation, perm)
@@ -73,3 +77,25 @@ def test_deterministic():
     assert a.energy == b.energy
     np.testing.assert_array_equal(a.rotation, b.rotation)
     np.testing.assert_array_equal(a.permutation, b.permutation)
+
+
+def test_subsample_seed_is_a_full_size_local_result():
+    rng = np.random.default_rng(12)
+    P, Q = _anisotropic_cloud(rng, 50), _anisotropic_cloud(rng, 50)
+    for reflection in (True, False):
+        result = seed_alignment(P, Q, subsample=12, full_starts=2, reflection=reflection)
+        # Energy and permutation are those of the full problem, the permutation optimal for the rotation.
+        assert result.energy == pytest.approx(alignment_energy(P, Q, result.rotation, result.permutation))
+        rows, cols = linear_sum_assignment(-(P @ result.rotation.T) @ Q.T)
+        assert result.energy <= alignment_energy(P, Q, result.rotation, cols) + 1e-9
+        assert reflection or np.linalg.det(result.rotation) > 0
+
+
+def test_subsample_seed_at_full_size_is_align_local():
+    rng = np.random.default_rng(13)
+    P, Q = _anisotropic_cloud(rng, 30), _anisotropic_cloud(rng, 30)
+    a, b = seed_alignment(P, Q, subsample=30), align_local(P, Q)
+    assert a.energy == b.energy and a.evaluations == b.evaluations
+    np.testing.assert_array_equal(a.rotation, b.rotation)
+    with pytest.raises(ValueError, match="full_starts"):
+        seed_alignment(P, Q, subsample=10, full_starts=0)

@@ -75,6 +75,25 @@ def test_against_brute_force(case, bound):
 
 
 @pytest.mark.parametrize("reflection", [True, False])
+def test_subsample_seed_against_brute_force(monkeypatch, reflection):
+    """The search seeded on subsamples (the path large clouds take) still certifies the brute-force optimum."""
+    from morphoalign.registration import pair
+    from morphoalign.registration.local import seed_alignment
+
+    calls = []
+
+    def seed(P, Q, **kwargs):
+        calls.append(len(P))
+        return seed_alignment(P, Q, subsample=3, **kwargs)
+
+    monkeypatch.setattr(pair, "seed_alignment", seed)
+    for name, P, Q in CASES:
+        if len(P) > 3 and "_" not in name:
+            _check(P, Q, "tight", reflection=reflection)
+    assert calls and min(calls) > 3
+
+
+@pytest.mark.parametrize("reflection", [True, False])
 @pytest.mark.parametrize("bound", list(OPTIONS))
 def test_unseeded_search_against_brute_force(bound, reflection):
     """The search alone, with no local-method incumbent to fall back on.

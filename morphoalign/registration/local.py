@@ -29,6 +29,12 @@ import numpy as np
 from morphoalign.registration.evaluate import max_inner_assignment
 from morphoalign.registration.geometry import embed_3d
 from morphoalign.registration.procrustes import procrustes_rotation
+from morphoalign.sampling import farthest_point_sampling
+
+#: Points per cloud on which :func:`seed_alignment` refines the starts.
+SEED_SUBSAMPLE = 200
+#: Best subsample starts that :func:`seed_alignment` refines again at full size.
+SEED_FULL_STARTS = 1
 
 
 @dataclass
@@ -171,6 +177,76 @@ def align_local(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True,
         result = refine(P, Q, start, deadline=deadline)
         evaluations += result.evaluations
         energies.append(result.energy)
+        timed_out |= result.timed_out
+        if best is None or result.energy < best.energy:
+            best = result
+    return LocalAlignment(rotation=best.rotation, permutation=best.permutation, energy=best.energy,
+                          evaluations=evaluations, start_energies=energies, timed_out=timed_out)
+
+
+def seed_alignment(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True, deadline: float | None = None,
+                   subsample: int | None = SEED_SUBSAMPLE, full_starts: int = SEED_FULL_STARTS) -> LocalAlignment:
+    """A cheap local alignment to seed the certified search: the starts refined on subsamples.
+
+    The principal-axis starts of :func:`align_local` are refined by
+    :func:`refine` on farthest-point subsamples of ``subsample`` points of
+    each cloud (the starts themselves come from the full clouds), and only
+    the ``full_starts`` best of them (by subsample energy) are refined again
+    on all ``n`` points.  The result is a local optimum of the full problem
+    like :func:`align_local`'s, though not necessarily the same one; the
+    search only takes it as its first incumbent (whose energy it recomputes
+    exactly), so the certified optimum does not depend on it.
+
+    Parameters
+    ----------
+    P, Q : ndarray, shape (n, d)
+        Centred point clouds, ``d`` = 2 or 3.
+    reflection : bool
+        Also try the starts with ``det = -1``.
+    deadline : float, optional
+        As in :func:`align_local`.
+    subsample : int or None
+        Points per subsample; ``None`` or ``>= n``: this is :func:`align_local`.
+    full_starts : int
+        Subsample results refined at full size (at least 1).
+
+    Returns
+    -------
+    LocalAlignment
+        ``energy`` and ``permutation`` are those of the full problem;
+        ``evaluations`` counts the assignments at both sizes, and
+        ``start_energies`` the subsample energies of the starts.
+
+    Notes
+    -----
+    Cost: ``2^d`` refinements at ``O(subsample^2)`` per assignment phase,
+    an ``O(n subsample)`` farthest-point sample of each cloud, plus
+    ``full_starts`` refinements at ``O(n^2)``, which start close to their
+    local optimum (a few warm-started iterations).  At ``n = 1,000`` this
+    is about 15x cheaper than :func:`align_local` on the molars
+    (``benchmarks/results/seed.txt``).
+    """
+    n = len(P)
+    if subsample is None or subsample >= n:
+        return align_local(P, Q, reflection=reflection, deadline=deadline)
+    if full_starts < 1:
+        raise ValueError(f"full_starts must be at least 1, got {full_starts}")
+    # FPS on each cloud separately: the subsamples cover both shapes evenly
+    # whatever the order of the rows.
+    Ps = P[farthest_point_sampling(embed_3d(P), subsample)]
+    Qs = Q[farthest_point_sampling(embed_3d(Q), subsample)]
+    coarse = [refine(Ps, Qs, start, deadline=deadline) for start in principal_axis_starts(P, Q, reflection=reflection)]
+    evaluations = sum(result.evaluations for result in coarse)
+    timed_out = any(result.timed_out for result in coarse)
+    energies = [result.energy for result in coarse]
+    best = None
+    # Stable order: ties go to the earlier start, as in align_local.
+    for index in np.argsort(energies, kind="stable")[:full_starts]:
+        if best is not None and deadline is not None and time.perf_counter() > deadline:
+            timed_out = True
+            break
+        result = refine(P, Q, coarse[index].rotation, deadline=deadline)
+        evaluations += result.evaluations
         timed_out |= result.timed_out
         if best is None or result.energy < best.energy:
             best = result

@@ -10,7 +10,7 @@ import numpy as np
 from morphoalign.errors import ParameterError
 from morphoalign.registration.bounds import BOUND_NAMES, singular_values
 from morphoalign.registration.geometry import matched_energy
-from morphoalign.registration.local import align_local, refine
+from morphoalign.registration.local import align_local, refine, seed_alignment
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
 
@@ -141,7 +141,10 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     method : {"qbnb", "local", "rpm-htb"}
         ``"qbnb"``: quasi branch and bound over exponential coordinates (one
         angle in 2-D; with the translation for partial problems), seeded
-        with a local result, certified to the tolerance.  ``"local"``:
+        with a local result (the bijective search: the principal-axis
+        starts refined on ``SEED_SUBSAMPLE``-point subsamples, see
+        :func:`morphoalign.registration.local.seed_alignment`), certified
+        to the tolerance.  ``"local"``:
         auto3dgm's principal-axis starts with alternating assignment /
         Procrustes (bijective only; no certificate; ``lower_bound`` is a
         cheap invariant bound).  ``"rpm-htb"``: Lian and Zuo's branch and
@@ -286,8 +289,11 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
     atol_n = floor if atol is None else atol / energy_unit
 
-    if initial_rotation is None:
+    if initial_rotation is None and method == "local":
         local = align_local(Pn, Qn, reflection=reflection, deadline=deadline)
+    elif initial_rotation is None:
+        # The search only needs a first incumbent: the cheaper seed.
+        local = seed_alignment(Pn, Qn, reflection=reflection, deadline=deadline)
     else:
         local = refine(Pn, Qn, initial_rotation, deadline=deadline)
     invariant = invariant_lower_bound(Pn, Qn)
