@@ -117,11 +117,11 @@ class Probe:
         self.depths: dict[float, DepthRecord] = {}
         self.local = 0.0
         self.kernel = 0.0
-        self.original = (qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.align_local)
+        self.original = (qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.seed_alignment)
 
     def __enter__(self):
         evaluate, pair, qbnb = self.modules
-        evaluate_cubes, serial, align_local = self.original
+        evaluate_cubes, serial, seed_alignment = self.original
 
         def timed_serial(*args):
             t0 = time.perf_counter()
@@ -147,18 +147,18 @@ class Probe:
 
         def timed_local(*args, **kwargs):
             t0 = time.perf_counter()
-            result = align_local(*args, **kwargs)
+            result = seed_alignment(*args, **kwargs)
             self.local += time.perf_counter() - t0
             return result
 
         qbnb.evaluate_cubes = timed_evaluate
         evaluate._evaluate_cubes_serial = timed_serial
-        pair.align_local = timed_local
+        pair.seed_alignment = timed_local
         return self
 
     def __exit__(self, *exc):
         evaluate, pair, qbnb = self.modules
-        qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.align_local = self.original
+        qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.seed_alignment = self.original
 
 
 def screening_seconds(record: DepthRecord) -> float:
@@ -447,7 +447,7 @@ def main(argv=None) -> int:
     lines = ["Profile of certified pairs (benchmarks/bench_profile.py): 55-molar collection (teeth15 + pnas40),",
              "surface FPS seed 0, align_pair tight bound rtol 1e-4, one thread, local seeding included.",
              "kernel = jitted _evaluate_cubes_serial; wrapper = rest of evaluate_cubes (allocation, checks);",
-             "local = align_local seeding; loop = the Python search loop of qbnb_search and align_pair.",
+             "local = seed_alignment seeding (the search's seed); loop = the Python search loop of qbnb_search and align_pair.",
              "", describe(), ""]
     if args.title:
         lines[:0] = [f"=== {args.title} ==="]
