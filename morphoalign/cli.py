@@ -661,7 +661,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
                       "frame), ID.json and ID.png per fragment, "
                       "and fits.csv for a folder (resumed when it exists). Needed when FRAGMENT is a folder."),
     seed_option,
-    time_limit_option("Seconds per fragment; a fit that runs out is reported uncertified, with the gap reached."),
+    time_limit_option("Seconds per fragment search (the model's index, built once for all fragments, is not "
+                      "counted); a fit that runs out is reported uncertified, with the gap reached."),
     workers_option(2, "Threads sharing the translation boxes of each round (the results do not depend on it)."),
     quiet_option(),
 )

@@ -201,6 +201,17 @@ def test_a_study_of_3d_point_files_is_aligned_over_o3(tmp_path):
     assert sorted(p.name for p in (out / "landmarks").iterdir()) == ["s0.mrk.json", "s1.mrk.json", "s2.mrk.json"]
     assert "matrix" not in read_transforms_json(out / "transforms.json")["specimens"]["s0"]
     assert read_results(out).energies.max() < 1e-3
+    # the OUT of a point study is not resumed from meshes
+    from morphoalign.io import write_ply
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for k in range(3):
+        write_ply(meshes / f"s{k}.ply", base @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T, np.arange(12).reshape(4, 3))
+    again = _invoke("align", meshes, "--out", out, "--points", 12, "--sampling", "vertices", "--workers", 1,
+                    "--no-report")
+    assert again.exit_code == 1 and "Traceback" not in again.output
+    assert "point" in again.output and str(out) in again.output and len(again.output.strip().splitlines()) == 1
 
 
 def test_a_changed_point_file_is_named_by_export_and_drawn_from_the_samples_by_report(tmp_path):
