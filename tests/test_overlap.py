@@ -394,3 +394,23 @@ def test_pair_overlap_keeps_the_sizes_of_a_damaged_copy(tmp_path):
     moved = (template - document["centroid_a"]) @ rotation.T + document["translation"] + document["centroid_b"]
     kept = pair.correspondence >= 0
     np.testing.assert_allclose(moved[kept], pair.scene[pair.correspondence[kept]], atol=1e-9)
+
+
+def test_filled_in_landmarks_are_flagged(study):
+    from morphoalign.collection.export import OUTPUT_FILES
+
+    _, _, runs = study
+    name = OUTPUT_FILES["landmarks"][-1]
+    assert not (runs[1.0] / name).exists()
+    result = read_results(runs[OVERLAP])
+    rows = (runs[OVERLAP] / name).read_text().splitlines()
+    assert rows[0] == "id," + ",".join(f"l{n}" for n in range(1, POINTS + 1))
+    table = {r.split(",")[0]: np.array([v == "TRUE" for v in r.split(",")[1:]]) for r in rows[1:]}
+    assert sorted(table) == result.specimens
+    reference = result.sync.reference
+    assert not table[reference].any() and any(t.any() for t in table.values())
+    for sid, filled in table.items():
+        np.testing.assert_array_equal(filled, result.filled_landmarks[sid])
+        # a landmark matched all along the tree is a true correspondence: it sits on the reference's landmark
+        kept = ~filled
+        assert np.allclose(result.landmarks[sid][kept], result.landmarks[reference][kept], atol=1e-9)

@@ -51,7 +51,7 @@ OUTPUT_FILES = {
     "csv": ("distances.csv", "energies.csv", "distances.npy", "specimens.txt", "pairs.csv"),
     "transforms": ("transforms.json",),
     "aligned": ("aligned.tps",),
-    "landmarks": ("landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv"),
+    "landmarks": ("landmarks.morphologika.txt", "landmarks.tps", "landmarks.csv", "landmarks_filled.csv"),
 }
 #: Folders of one file per specimen, by export group: ``(folder, suffix)``.
 OUTPUT_FOLDERS = {"aligned": ("aligned", ".ply"), "landmarks": ("landmarks", ".mrk.json")}
@@ -60,6 +60,8 @@ FORMATS = tuple(OUTPUT_FILES)
 #: Outputs of one kind of study only: the aligned point files of a point-set study (its specimens have no mesh),
 #: the aligned meshes of a mesh study, and the Slicer markups, which hold 3D points.
 POINT_STUDY_FILES = ("aligned.tps",)
+#: Outputs of a study whose pairs matched only some of their points (overlap below 1): which landmarks were filled in.
+PARTIAL_STUDY_FILES = ("landmarks_filled.csv",)
 MESH_STUDY_FOLDERS = ("aligned",)
 SPATIAL_FOLDERS = ("landmarks",)
 
@@ -72,7 +74,9 @@ def is_point_study(result: CollectionResult) -> bool:
 def study_outputs(result: CollectionResult) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, str]]]:
     """The entries of :data:`OUTPUT_FILES` and :data:`OUTPUT_FOLDERS` that ``result``'s study writes."""
     points = is_point_study(result)
-    files = {group: tuple(n for n in names if points or n not in POINT_STUDY_FILES)
+    partial = float(result.parameters.get("overlap", 1.0)) < 1.0
+    files = {group: tuple(n for n in names if (points or n not in POINT_STUDY_FILES)
+                          and (partial or n not in PARTIAL_STUDY_FILES))
              for group, names in OUTPUT_FILES.items()}
     folders = {group: entry for group, entry in OUTPUT_FOLDERS.items()
                if not (points and entry[0] in MESH_STUDY_FOLDERS)
@@ -600,6 +604,19 @@ def write_landmarks_csv(path: str | Path, ids: Sequence[str], landmarks: dict[st
     atomic_write_text(path, _csv_text(rows))
 
 
+def write_filled_csv(path: str | Path, ids: Sequence[str], filled: dict[str, np.ndarray]) -> None:
+    """Wide CSV ``id,l1,...,lk`` of ``TRUE``/``FALSE``: which landmarks of each specimen were filled in.
+
+    A landmark is filled in when a pair on the tree path from the reference
+    left it unmatched (overlap below 1): it is then the nearest point of the
+    specimen, not a correspondence, and a Procrustes analysis may leave it out.
+    """
+    k = len(filled[ids[0]])
+    rows = [["id"] + [f"l{n}" for n in range(1, k + 1)]]
+    rows += [[i] + [_bool(bool(v)) for v in filled[i]] for i in ids]
+    atomic_write_text(path, _csv_text(rows))
+
+
 def read_landmarks_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
     """``(ids, landmarks)``, ``landmarks`` shape (N, k, d), ``d`` from the header (3 when it names ``z1``)."""
     with open(path, newline="", encoding="utf-8") as fh:
@@ -636,7 +653,7 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     specimens.txt, pairs.csv), ``transforms`` (transforms.json), ``aligned``
     (aligned/ID.ply; aligned.tps for a study of point files), ``landmarks``
     (landmarks.morphologika.txt, landmarks.tps, landmarks.csv,
-    landmarks/ID.mrk.json for 3D studies, in ``landmark_frame``, see
+    landmarks_filled.csv with overlap below 1, landmarks/ID.mrk.json for 3D studies, in ``landmark_frame``, see
     :func:`landmark_coordinates`); :func:`study_outputs` says which files a
     study writes.
     """
@@ -663,10 +680,12 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
     if "landmarks" in formats:
         coords = landmark_coordinates(result, landmark_frame)
         description = landmark_frame_description(result, landmark_frame)
-        morphologika, tps, wide = (out / n for n in OUTPUT_FILES["landmarks"])
+        morphologika, tps, wide, filled = (out / n for n in OUTPUT_FILES["landmarks"])
         write_morphologika(morphologika, ids, coords)
         write_tps(tps, ids, coords, description)
         write_landmarks_csv(wide, ids, coords)
+        if filled.name in files["landmarks"]:
+            write_filled_csv(filled, ids, result.filled_landmarks)
         if "landmarks" in folders:
             write_markups(out / folders["landmarks"][0], ids, coords, description)
     if "aligned" in formats:
@@ -690,7 +709,7 @@ def output_paths(out: str | Path, ids: Sequence[str], formats: Iterable[str] = F
     """Every path the export groups ``formats`` write in ``out`` for specimens ``ids``, for the files and folders
     ``layout`` (:func:`study_outputs`; default: those of a mesh study)."""
     out = Path(out)
-    files, folders = layout or ({g: tuple(n for n in names if n not in POINT_STUDY_FILES)
+    files, folders = layout or ({g: tuple(n for n in names if n not in POINT_STUDY_FILES + PARTIAL_STUDY_FILES)
                                  for g, names in OUTPUT_FILES.items()}, OUTPUT_FOLDERS)
     paths: list[Path] = []
     for group in formats:

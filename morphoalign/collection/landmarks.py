@@ -16,7 +16,7 @@ still has every landmark.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Mapping
 
 import networkx as nx
@@ -43,10 +43,16 @@ class Correspondences:
         that is landmark ``l`` (identity for the reference).
     tree_edges : list of (str, str)
         Edges of the minimum spanning tree, each sorted, in sorted order.
+    filled : dict of str -> ndarray of bool, shape (k,)
+        ``filled[i][l]``: some pair on the tree path from the reference to
+        ``i`` left landmark ``l`` unmatched, and it was filled in by
+        :func:`complete_matching` (a nearest point, not a correspondence).
+        All false for bijections.
     """
 
     order: dict[str, np.ndarray]
     tree_edges: list[tuple[str, str]]
+    filled: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def complete_matching(permutation, source, target, rotation, translation) -> np.ndarray:
@@ -90,14 +96,18 @@ def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None
         raise MorphoalignError(f"the dense correspondence of {a} and {b} is not computed; run 'morphoalign align' again")
     k = len(next(iter(source.edges(data="permutation")))[2]) if source.number_of_edges() else 0
     order = {reference: np.arange(k, dtype=np.int64)}
+    filled = {reference: np.zeros(k, dtype=bool)}
     for child, parent in tree_parents(tree, reference):
         step = edge_permutation(source, parent, child)
-        if clouds is not None and np.any(step < 0):
+        unmatched = step < 0
+        if clouds is not None and np.any(unmatched):
             step = complete_matching(step, clouds[parent], clouds[child], edge_rotation(source, parent, child),
                                      edge_translation(source, parent, child))
         order[child] = step[order[parent]]
+        filled[child] = filled[parent] | unmatched[order[parent]]
     edges = sorted(tuple(sorted(e)) for e in tree.edges)
-    return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges)
+    return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges,
+                           filled={v: filled[v] for v in sorted(filled)})
 
 
 def landmarks_in_common_frame(

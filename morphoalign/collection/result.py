@@ -159,6 +159,11 @@ class CollectionResult:
         frame of ``clouds`` (``clouds`` themselves unless dense landmarks
         were asked for: then a larger nested sample whose first points are
         ``clouds``).
+    filled_landmarks : dict of str -> ndarray of bool, shape (k,)
+        With overlap below 1: the landmarks of each specimen that a pair on
+        its tree path left unmatched and that were filled in with a nearest
+        point (:class:`morphoalign.collection.landmarks.Correspondences`);
+        empty for bijective studies.
     """
 
     specimens: list[str]
@@ -175,6 +180,7 @@ class CollectionResult:
     mst_edges: list[tuple[str, str]]
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
     landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
+    filled_landmarks: dict[str, np.ndarray] = field(default_factory=dict)
 
     @property
     def dimension(self) -> int:

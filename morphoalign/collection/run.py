@@ -499,6 +499,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         mst_edges=correspondences.tree_edges,
         correspondences=correspondences.order,
         landmark_clouds=landmark_clouds,
+        filled_landmarks=correspondences.filled if partial else {},
     )
 
 
