@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from machine import describe  # noqa: E402
 
 from morphoalign.collection.run import align_collection, read_results  # noqa: E402
-from morphoalign.collection.sync import rotation_angle  # noqa: E402
+from morphoalign.collection.sync import errors_against_truth  # noqa: E402
 from morphoalign.damage import size_preserving_damaged_copy  # noqa: E402
 from morphoalign.io import write_ply  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
@@ -80,20 +80,6 @@ def write_collection(folder: Path, n: int, count: int, removed: float) -> dict:
     return truth
 
 
-def errors(result, truth) -> tuple[float, float]:
-    ids = result.specimens
-    frames = {i: np.asarray(result.sync.transforms[i]) @ truth[i][0] for i in ids}
-    angle = max(rotation_angle(frames[a] @ frames[b].T) for a in ids for b in ids)
-    worst = 0.0
-    for a in ids:
-        for b in ids:
-            shared = sorted(set(truth[a][1]) & set(truth[b][1]))
-            pa = result.common_frame(a, np.array([truth[a][1][j] for j in shared]))
-            pb = result.common_frame(b, np.array([truth[b][1][j] for j in shared]))
-            worst = max(worst, float(np.sqrt(np.mean(np.sum((pa - pb) ** 2, axis=1)))))
-    return angle, worst
-
-
 def collection_rows(plan) -> list[str]:
     rows = ["points specimens removed overlap  seconds certified  max_angle_deg  max_rms_position"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -108,7 +94,7 @@ def collection_rows(plan) -> list[str]:
                 seconds = time.perf_counter() - start
                 result = read_results(out)
                 certified = sum(p.certified for p in result.pairs.values())
-                angle, position = errors(result, truth)
+                angle, position = errors_against_truth(result, truth)
                 rows.append(f"{n:6d} {count:9d} {removed:7.2f} {overlap:7.2f} {seconds:8.2f} {certified:4d}/"
                             f"{len(result.pairs):<4d} {angle:14.3g} {position:17.3g}")
                 print(rows[-1], flush=True)

@@ -16,7 +16,7 @@ from morphoalign.cli import cli
 from morphoalign.collection.export import landmark_coordinates, read_landmarks_csv, read_transforms_json
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.collection.store import SCHEMA_VERSION, ResultsStore, store_path
-from morphoalign.collection.sync import rotation_angle
+from morphoalign.collection.sync import errors_against_truth
 from morphoalign.damage import size_preserving_damaged_copy
 from morphoalign.errors import ParameterError, StoredResultsMismatch
 from morphoalign.io import load_mesh, write_ply
@@ -66,22 +66,6 @@ def _write_collection(folder: Path) -> dict:
         kept = {j: scene[c] for j, c in enumerate(pair.correspondence) if c >= 0}
         truth[f"s{k}"] = (pair.rotation, kept)
     return truth
-
-
-def _errors(result, truth) -> tuple[float, float]:
-    """Largest disagreement of the synchronised frames with the truth: degrees between the frames' rotations,
-    and the RMS distance (unit centroid size) between two specimens' images of the template points both kept."""
-    ids = result.specimens
-    frames = {i: np.asarray(result.sync.transforms[i]) @ truth[i][0] for i in ids}
-    angle = max(rotation_angle(frames[a] @ frames[b].T) for a in ids for b in ids)
-    worst = 0.0
-    for a in ids:
-        for b in ids:
-            shared = sorted(set(truth[a][1]) & set(truth[b][1]))
-            pa = result.common_frame(a, np.array([truth[a][1][j] for j in shared]))
-            pb = result.common_frame(b, np.array([truth[b][1][j] for j in shared]))
-            worst = max(worst, float(np.sqrt(np.mean(np.sum((pa - pb) ** 2, axis=1)))))
-    return angle, worst
 
 
 @pytest.fixture(scope="module")
@@ -202,8 +186,8 @@ def test_damaged_collection_is_recovered_with_overlap_and_not_without(study):
     _, truth, runs = study
     partial, bijective = read_results(runs[OVERLAP]), read_results(runs[1.0])
     assert all(p.certified and p.matches == 12 for p in partial.pairs.values())
-    angle, position = _errors(partial, truth)
-    angle_full, position_full = _errors(bijective, truth)
+    angle, position = errors_against_truth(partial, truth)
+    angle_full, position_full = errors_against_truth(bijective, truth)
     # the partial run puts every kept template point where every other specimen puts it
     assert angle < 1e-6 and position < 1e-9
     # the bijective run is pulled towards the debris: degrees off, and points a good fraction of the
@@ -211,13 +195,13 @@ def test_damaged_collection_is_recovered_with_overlap_and_not_without(study):
     assert angle_full > 1.0 and position_full > 0.02
     # the translations carry part of it: without them the partial frames are off as well
     partial.sync.translations = {i: np.zeros(3) for i in partial.specimens}
-    assert _errors(partial, truth)[1] > 1e-3
+    assert errors_against_truth(partial, truth)[1] > 1e-3
 
 
 def test_tree_synchronisation_composes_the_translations_too(study):
     _, truth, runs = study
     tree = read_results(runs[OVERLAP], sync="mst")
-    angle, position = _errors(tree, truth)
+    angle, position = errors_against_truth(tree, truth)
     assert tree.sync.method == "mst" and angle < 1e-6 and position < 1e-9
 
 

@@ -673,3 +673,28 @@ def _dimension(graph: nx.Graph) -> int:
 def _check_reference(graph: nx.Graph, reference: str) -> None:
     if reference not in graph:
         raise ParameterError("reference", f"{reference!r} is not a specimen (have: {', '.join(sorted(map(str, graph.nodes)))})")
+
+
+def errors_against_truth(result, truth: Mapping[str, tuple[np.ndarray, Mapping[int, np.ndarray]]]) -> tuple[float, float]:
+    """How far a synchronised collection is from a known truth: ``(degrees, rms)``.
+
+    ``truth[i] = (Q_i, points_i)``: specimen ``i`` is the template under the
+    orthogonal ``Q_i``, and ``points_i`` maps a template point's index to its
+    position in the specimen's file (only the points the specimen kept).
+    ``degrees`` is the largest :func:`rotation_angle` between two specimens'
+    frames composed with their truth (0 when the frames agree up to one
+    common rotation); ``rms`` the largest RMS distance, in the common frame
+    of ``result`` (a :class:`CollectionResult`), between two specimens'
+    images of the template points both kept.  ``O(N^2 k)``.
+    """
+    ids = result.specimens
+    frames = {i: np.asarray(result.sync.transforms[i]) @ truth[i][0] for i in ids}
+    angle = max(rotation_angle(frames[a] @ frames[b].T) for a in ids for b in ids)
+    worst = 0.0
+    for a in ids:
+        for b in ids:
+            shared = sorted(set(truth[a][1]) & set(truth[b][1]))
+            pa = result.common_frame(a, np.array([truth[a][1][j] for j in shared]))
+            pb = result.common_frame(b, np.array([truth[b][1][j] for j in shared]))
+            worst = max(worst, float(np.sqrt(np.mean(np.sum((pa - pb) ** 2, axis=1)))))
+    return angle, worst
