@@ -128,3 +128,35 @@ def test_protocol_pairs_know_their_truth():
     assert protocol_pair(points, rng, "mixed", 1.0).inliers == 20
     with pytest.raises(ValueError, match="unknown test"):
         protocol_pair(points, rng, "shear", 0.1)
+
+
+@pytest.mark.parametrize(("test", "level"), [("separate", 0.5), ("occlusion", 0.1), ("separate", 0.2)])
+def test_translation_votes_find_an_exact_partial_match_among_outliers(test, level):
+    """Half the true overlap among outlier clusters: principal axes mislead the start, the votes do not.
+
+    The protocol's inliers match exactly, so the minimum is 0 and the search
+    certifies at once when, and only when, its first incumbent is exact.
+    """
+    from morphoalign.registration.partial import local_partial, seed_partial, vote_partial
+    from morphoalign.sampling import normalise, sample_surface
+    from morphoalign.synthetic import species_template
+
+    crown = species_template("alpha")
+    points = normalise(sample_surface(crown.vertices, crown.faces, 50)).points
+    axes_misled = 0
+    for seed in range(4):
+        pair = protocol_pair(points, np.random.default_rng(seed), test, level)
+        k = pair.inliers // 2
+        X, Y = pair.model - pair.model.mean(0), pair.scene - pair.scene.mean(0)
+        scale = float(np.sum(X * X))
+        votes = vote_partial(X, Y, k, reflection=False)
+        assert votes.energy <= 1e-20 * scale
+        assert seed_partial(X, Y, k, reflection=False).energy <= votes.energy
+        axes_misled += local_partial(X, Y, k, reflection=False).energy > 1e-6 * scale
+        result = align_partial(pair.model, pair.scene, matches=k, reflection=False, max_evaluations=5000)
+        assert result.certified
+        assert pair.registration_error(result.rotation, result.translation) < 1e-9
+    assert axes_misled >= 3  # the instances are ones where the principal-axis starts alone fail
+    # deterministic
+    again = vote_partial(X, Y, k, reflection=False)
+    assert np.array_equal(again.row_to_col, votes.row_to_col) and again.energy == votes.energy

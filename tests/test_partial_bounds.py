@@ -10,11 +10,13 @@ from scipy.spatial.transform import Rotation
 from morphoalign.partial_assignment import scipy_partial_assignment
 from morphoalign.registration.partial import (
     fit_matched,
+    largest_squares,
     make_partial_bound,
     partial_energy,
     subset_mean_bound,
     translation_box,
 )
+from morphoalign.registration.procrustes import procrustes_rotation
 
 
 def expm(r):
@@ -189,3 +191,30 @@ def test_joint_bound_is_quadratic_and_reduces_to_the_bijective_one():
     assert b.joint(0.2, 0.1) == pytest.approx(4 * np.sin(0.1) ** 2 * b.constant + 10 * 0.01)
     partial = make_partial_bound(X, Y, 6)
     assert partial.joint(1e-4, 1e-4) / partial.joint(2e-4, 2e-4) == pytest.approx(0.25, rel=1e-3)
+
+
+def test_few_matches_tighten_the_constant_and_still_bound_the_worst_matching():
+    """B <= sqrt(S_k(X) S_k(Y)) with S_k the k largest squared norms, and B >= B_w for the matchings that reach S_k."""
+    rng = np.random.default_rng(11)
+    for _ in range(100):
+        nx, ny = rng.integers(6, 30, size=2)
+        X, Y = centred(rng.normal(size=(nx, 3)) * [2, 1, 0.5]), centred(rng.normal(size=(ny, 3)))
+        k = int(rng.integers(2, min(nx, ny) + 1))
+        bound = make_partial_bound(X, Y, k)
+        sk_x = np.sort(np.sum(X * X, axis=1))[::-1][:k].sum()
+        sk_y = np.sort(np.sum(Y * Y, axis=1))[::-1][:k].sum()
+        assert largest_squares(X, k) == pytest.approx(sk_x)
+        assert bound.constant <= np.sqrt(sk_x * sk_y) + 1e-12
+        # the k farthest points of each cloud, matched in every order tried: the worst case of S_k
+        far_x, far_y = np.argsort(-np.sum(X * X, 1))[:k], np.argsort(-np.sum(Y * Y, 1))[:k]
+        for _ in range(5):
+            xs, ys = X[far_x], Y[rng.permutation(far_y)]
+            xs, ys = xs - xs.mean(0), ys - ys.mean(0)
+            R = procrustes_rotation(xs, ys)
+            for w in np.eye(3):
+                remainder = float(np.sum(((xs - np.outer(xs @ w, w)) @ R.T) * ys))
+                assert remainder <= bound.constant + 1e-12
+    # points on a sphere: four matches of forty cannot use the whole cloud's scatter
+    X = rng.normal(size=(40, 3))
+    X = centred(X / np.linalg.norm(X, axis=1, keepdims=True))
+    assert make_partial_bound(X, X, 4).constant < 0.25 * make_partial_bound(X, X, 40).constant

@@ -89,7 +89,7 @@ from morphoalign.registration.fragment_bounds import (
 )
 from morphoalign.registration.local import principal_axis_starts
 from morphoalign.registration.procrustes import procrustes_rotation
-from morphoalign.registration.qbnb import rotations_from_exponential
+from morphoalign.registration.qbnb import grid_rotations, rotations_from_exponential
 from morphoalign.registration.search import Boxes, Evaluation, search
 from morphoalign.sampling import farthest_point_sampling
 
@@ -626,20 +626,8 @@ def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
 
 
 def seed_rotations(reflection: bool) -> np.ndarray:
-    """Rotation starts of the seed: the cube centres of the grids :data:`SEED_GRIDS` inside the ball of radius ``pi``.
-
-    Both components of ``O(3)`` with ``reflection`` (``-exp([r])`` for the
-    reflected one, as in the search).  Shape ``(s, 3, 3)``.
-    """
-    centres = []
-    for per in SEED_GRIDS:
-        a = (np.arange(per) + 0.5) / per * 2.0 * np.pi - np.pi
-        grid = np.stack(np.meshgrid(a, a, a, indexing="ij"), axis=-1).reshape(-1, 3)
-        centres.append(grid[np.linalg.norm(grid, axis=1) <= np.pi])
-    if not centres:
-        return np.empty((0, 3, 3))
-    R = rotations_from_exponential(np.concatenate(centres))
-    return np.concatenate([R, -R]) if reflection else R
+    """Rotation starts of the seed: :func:`~morphoalign.registration.qbnb.grid_rotations` of :data:`SEED_GRIDS`."""
+    return grid_rotations(SEED_GRIDS, reflection=reflection)
 
 
 def seed(P: np.ndarray, Q: np.ndarray, index: ModelIndex, inliers: int, *, reflection: bool):

@@ -58,9 +58,14 @@ for the ``k x 3`` matrices of centred matched points; centring is an
 orthogonal projection and a subset of rows has no larger singular values
 than all rows (``X_M^T X_M <= X^T X``), so
 
-.. math:: B_w \le B := s_1(X) s_1(Y) + s_2(X) s_2(Y)
+.. math:: B_w \le s_1(X) s_1(Y) + s_2(X) s_2(Y)
 
-for every matching.  For the second term ``||(S - I) xbar|| = 2 sin(theta/2)
+for every matching.  With few matches a tighter constant holds: by
+Cauchy-Schwarz the right side for the matched points is at most
+``sqrt((s_1^2 + s_2^2)(X~) (s_1^2 + s_2^2)(Y~))``, and ``s_1^2 + s_2^2`` of
+``k`` centred rows is at most ``S_k``, the sum of the ``k`` largest squared
+norms of the cloud (:func:`largest_squares`), so ``B_w <= B``, the smaller
+of the two (:func:`make_partial_bound`).  For the second term ``||(S - I) xbar|| = 2 sin(theta/2)
 ||xbar_perp|| <= 2 sin(theta/2) m`` with ``m`` a bound on the norm of the
 mean of any ``k`` points of ``X``: ``sum_{i in S} x_i = X^T (1_S - (k/n_x) 1)``
 (``X`` is centred) and ``||1_S - (k/n_x) 1||^2 = k (n_x - k) / n_x``, so
@@ -110,7 +115,8 @@ centre (:func:`evaluate_boxes`): children are first screened with the dual
 bound of their parent's prices, solves stop once they certify a discard,
 and a solved box offers its matching's own best motion as an incumbent.
 The incumbent is seeded by alternating matching and fit from 24 (48) starts
-(:func:`local_partial`) and polished from each round's best box.  The
+(:func:`seed_partial`: principal-axis starts and translation votes over a
+rotation grid) and polished from each round's best box.  The
 search stops when ``upper - lower <= max(atol, rtol * upper)``.
 
 Complexity and what it costs
@@ -156,6 +162,7 @@ __all__ = [
     "fit_matched",
     "partial_energy",
     "make_partial_bound",
+    "largest_squares",
     "subset_mean_bound",
     "translation_box",
 ]
@@ -325,13 +332,14 @@ class PartialBound:
     Attributes
     ----------
     constant : float
-        ``B = s_1(X) s_1(Y) + s_2(X) s_2(Y)``.
+        ``B``, at most ``s_1(X) s_1(Y) + s_2(X) s_2(Y)`` (:func:`make_partial_bound`).
     mean_bound : float
         ``m``, bound on the norm of the mean of ``k`` points of ``X``.
     matches : int
         ``k``.
     planar_x, planar_y : float
-        ``s_1^2 + s_2^2`` of ``X`` and of ``Y`` (see :meth:`with_incumbent`).
+        ``L_X``, ``L_Y``: bounds on ``s_1^2 + s_2^2`` of the centred matched
+        points of ``X`` and of ``Y`` (:func:`make_partial_bound`, :meth:`with_incumbent`).
     """
 
     constant: float
@@ -345,8 +353,8 @@ class PartialBound:
 
         At the minimiser ``y~_j = R* x~_i - e_ij`` with ``sum ||e||^2 = F*``, so
         ``B_w = sum <Pi_w x~_i, x~_i> - sum <Pi_w x~_i, R*^T e_ij> <= L + sqrt(L F*)``
-        with ``L = s_1(X)^2 + s_2(X)^2 >= max_w sum ||Pi_w x~_i||^2`` (Ky Fan and
-        interlacing again); the same holds with the roles of ``X`` and ``Y``
+        with ``L = L_X >= max_w sum ||Pi_w x~_i||^2`` (Ky Fan and interlacing
+        again, or :func:`largest_squares`); the same holds with the roles of ``X`` and ``Y``
         exchanged.  Only the scatter of one cloud enters, so outliers of the
         other do not inflate it.
         """
@@ -381,13 +389,34 @@ class PartialBound:
         return self.matches * d * d
 
 
+def largest_squares(X, k: int) -> float:
+    """``S_k(X)``: the sum of the ``k`` largest ``||x_i||^2`` (``O(n)``).
+
+    For every set ``M`` of ``k`` rows, ``s_1(X~_M)^2 + s_2(X~_M)^2 <= ||X~_M||_F^2
+    = sum_M ||x_i - xbar_M||^2 <= sum_M ||x_i||^2 <= S_k(X)`` (the mean minimises
+    the sum of squares): with few matches the scatter a matching can use is
+    smaller than the whole cloud's.
+    """
+    squares = np.sum(np.asarray(X, dtype=np.float64) ** 2, axis=1)
+    k = min(max(int(k), 0), len(squares))
+    return float(np.sum(np.partition(squares, len(squares) - k)[len(squares) - k:])) if k else 0.0
+
+
 def make_partial_bound(X, Y, k: int) -> PartialBound:
-    """:class:`PartialBound` for centred clouds ``X``, ``Y`` and ``k`` matches (``O(n)``)."""
+    """:class:`PartialBound` for centred clouds ``X``, ``Y`` and ``k`` matches (``O(n)``).
+
+    ``B = min(s_1(X) s_1(Y) + s_2(X) s_2(Y), sqrt(L_X L_Y))`` with ``L_X =
+    min(s_1(X)^2 + s_2(X)^2, S_k(X))`` (:func:`largest_squares`): by Ky Fan
+    and Cauchy-Schwarz ``B_w <= s_1(X~_M) s_1(Y~_M) + s_2(X~_M) s_2(Y~_M) <=
+    sqrt((s_1^2 + s_2^2)(X~_M) (s_1^2 + s_2^2)(Y~_M))``, and each factor is
+    at most ``L``.  ``L_X``, ``L_Y`` are also what :meth:`PartialBound.with_incumbent` uses.
+    """
     sx = singular_values(np.asarray(X, dtype=np.float64))
     sy = singular_values(np.asarray(Y, dtype=np.float64))
-    return PartialBound(constant=float(sx[0] * sy[0] + sx[1] * sy[1]),
-                        mean_bound=subset_mean_bound(X, k), matches=int(k),
-                        planar_x=float(sx[0] ** 2 + sx[1] ** 2), planar_y=float(sy[0] ** 2 + sy[1] ** 2))
+    planar_x = min(float(sx[0] ** 2 + sx[1] ** 2), largest_squares(X, k))
+    planar_y = min(float(sy[0] ** 2 + sy[1] ** 2), largest_squares(Y, k))
+    return PartialBound(constant=min(float(sx[0] * sy[0] + sx[1] * sy[1]), float(np.sqrt(planar_x * planar_y))),
+                        mean_bound=subset_mean_bound(X, k), matches=int(k), planar_x=planar_x, planar_y=planar_y)
 
 
 # ---------------------------------------------------------------------------
@@ -747,6 +776,161 @@ def local_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     return best
 
 
+#: Rotation grids (cubes per axis of ``r``) whose centres start the translation votes of :func:`vote_partial`.
+VOTE_GRIDS = (6, 8)
+#: Points per cloud the votes use (a farthest-point subsample of larger clouds).
+VOTE_POINTS = 100
+#: Scored vote starts refined by alternation.
+VOTE_REFINED = 32
+
+
+@njit(cache=True, nogil=True)
+def _translation_votes_nb(X, Y, R, h, origin, size, counts):
+    """Mode of the translations ``y_j - R x_i`` over all pairs, on a grid of cell ``h``: ``(votes, t)``.
+
+    ``counts`` (``size^3`` zeros) is the histogram; it is left zero.  A
+    rotation near a partial match's puts that match's ``k`` pairs in one
+    cell; ``t`` is the mean of the votes of the fullest cell.  ``O(n_x n_y)``.
+    """
+    nx, ny = X.shape[0], Y.shape[0]
+    best, best_cell = 0, 0
+    for sweep in range(2):
+        t = np.zeros(3)
+        votes = 0
+        for i in range(nx):
+            m0 = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2]
+            m1 = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2]
+            m2 = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2]
+            for j in range(ny):
+                v0, v1, v2 = Y[j, 0] - m0, Y[j, 1] - m1, Y[j, 2] - m2
+                a = min(max(int((v0 - origin[0]) / h), 0), size - 1)
+                b = min(max(int((v1 - origin[1]) / h), 0), size - 1)
+                c = min(max(int((v2 - origin[2]) / h), 0), size - 1)
+                cell = (a * size + b) * size + c
+                if sweep == 0:
+                    counts[cell] += 1
+                    if counts[cell] > best:
+                        best, best_cell = counts[cell], cell
+                else:
+                    counts[cell] = 0
+                    if cell == best_cell:
+                        t[0] += v0
+                        t[1] += v1
+                        t[2] += v2
+                        votes += 1
+        if sweep == 1:
+            return best, t / max(votes, 1)
+    return best, np.zeros(3)
+
+
+#: Rotation steps (radians) of the hill climb on the votes, coarse to fine.
+VOTE_STEPS = (0.3, 0.15, 0.075, 0.04)
+_AXES = np.concatenate([np.eye(3), -np.eye(3)])
+
+
+def _climb_votes(X, Y, R, t, h, origin, size, counts):
+    """Turn ``R`` by :data:`VOTE_STEPS` about the six signed axes while the fullest vote cell grows.
+
+    A grid rotation is up to half a grid cell from the true one, which
+    scatters the true pairs' votes over several cells; climbing gathers
+    them again before the alternation, whose basin is narrow with many
+    outliers.  Deterministic (first improving step taken).
+    """
+    from morphoalign.registration.qbnb import rotations_from_exponential
+
+    votes, t = _translation_votes_nb(X, Y, R, h, origin, size, counts)
+    for step in VOTE_STEPS:
+        turns = rotations_from_exponential(step * _AXES)
+        improved = True
+        while improved:
+            improved = False
+            for turn in turns:
+                trial = turn @ R
+                v, u = _translation_votes_nb(X, Y, trial, h, origin, size, counts)
+                if v > votes:
+                    R, t, votes, improved = trial, u, v, True
+                    break
+    return R, t
+
+
+def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
+    """A start robust to outliers: translation votes over a rotation grid, scored and refined.
+
+    For every rotation of :func:`~morphoalign.registration.qbnb.grid_rotations`
+    (:data:`VOTE_GRIDS`, both components with ``reflection``) the
+    translation is the mode of ``y_j - R x_i`` over all pairs (two cell
+    sizes: the median nearest-neighbour spacing of ``Y`` and twice it),
+    counted on subsamples of at most :data:`VOTE_POINTS` points.  Every
+    motion is scored by ``F(R, t)`` on the subsamples; the
+    :data:`VOTE_REFINED` best and the :data:`VOTE_REFINED` most voted are
+    climbed to more votes (:func:`_climb_votes`) and refined with every
+    point (:func:`refine_partial`).  Unlike
+    principal axes, the mode ignores points that have no partner: a
+    rotation near the true one gathers the ``k`` matched pairs in one cell
+    whatever the outliers do.  ``O(g n^2)`` for ``g`` rotations
+    (``g = 416`` per component); deterministic.
+    """
+    from scipy.spatial import cKDTree
+
+    from morphoalign.registration.qbnb import grid_rotations
+    from morphoalign.sampling import farthest_point_sampling
+
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    Y = np.ascontiguousarray(Y, dtype=np.float64)
+    Xv = X if len(X) <= VOTE_POINTS else np.ascontiguousarray(X[np.sort(farthest_point_sampling(X, VOTE_POINTS))])
+    Yv = Y if len(Y) <= VOTE_POINTS else np.ascontiguousarray(Y[np.sort(farthest_point_sampling(Y, VOTE_POINTS))])
+    spacing = float(np.median(cKDTree(Yv).query(Yv, k=2)[0][:, 1])) if len(Yv) > 1 else 0.0
+    reach = float(np.max(np.linalg.norm(Xv, axis=1)))
+    low, high = Yv.min(axis=0) - reach, Yv.max(axis=0) + reach
+    # At most 128 cells per axis (duplicate or very unevenly spread points).
+    spacing = max(spacing, float(np.max(high - low)) / 128.0)
+    rotations = grid_rotations(VOTE_GRIDS, reflection=reflection)
+    candidates = []
+    if spacing > 0:
+        for h in (spacing, 2.0 * spacing):
+            size = int(np.max((high - low) / h)) + 1
+            counts = np.zeros(size**3, dtype=np.int32)
+            for index, R in enumerate(rotations):
+                votes, t = _translation_votes_nb(Xv, Yv, R, h, low, size, counts)
+                candidates.append((-votes, index, len(candidates), t))
+    # Scored on the subsamples too, with the matches in proportion.
+    k_votes = max(1, min(int(round(k * min(len(Xv), len(Yv)) / min(len(X), len(Y)))), len(Xv), len(Yv)))
+    C = np.empty((len(Xv), len(Yv)))
+    scored = []
+    for votes, index, order, t in candidates:
+        _cost_matrix_nb(Xv, Yv, rotations[index], t, C)
+        scored.append((partial_assignment_nb(C, k_votes, np.inf).lower, votes, order))
+    # The best by energy and the most voted (a cell of many votes may still
+    # be a grid cell away from the true rotation), each climbed and refined.
+    by_energy = sorted(scored, key=lambda c: (c[0], c[2]))[:VOTE_REFINED]
+    by_votes = sorted(scored, key=lambda c: (c[1], c[2]))[:VOTE_REFINED]
+    chosen = sorted({c[2] for c in by_energy + by_votes})
+    evaluations = len(scored)
+    best = None
+    size = int(np.max((high - low) / spacing)) + 1
+    counts = np.zeros(size**3, dtype=np.int32)
+    for order in chosen:
+        _, index, _, t = candidates[order]
+        R, t = _climb_votes(Xv, Yv, rotations[index], t, spacing, low, size, counts)
+        local = refine_partial(X, Y, k, R, t)
+        evaluations += local.evaluations
+        if best is None or local.energy < best.energy:
+            best = local
+    if best is None:
+        best = LocalPartial(np.eye(3), np.zeros(3), np.full(len(X), -1, np.int64), np.inf, 0)
+    best.evaluations = evaluations
+    return best
+
+
+def seed_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
+    """The search's first incumbent: the better of :func:`local_partial` and :func:`vote_partial`."""
+    axes = local_partial(X, Y, k, reflection=reflection)
+    votes = vote_partial(X, Y, k, reflection=reflection)
+    best = votes if votes.energy < axes.energy else axes
+    best.evaluations = axes.evaluations + votes.evaluations
+    return best
+
+
 @dataclass
 class PartialSearch:
     """Result of :func:`partial_search` and of RPM-HTB's search (units of their input).
@@ -793,7 +977,7 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
                    max_boxes: int | None = None, polish_iterations: int = 20) -> PartialSearch:
     """Certified minimum of the partial energy by qBnB over ``(r, t)`` (module docstring).
 
-    Seeded with :func:`local_partial`; the search is
+    Seeded with :func:`seed_partial`; the search is
     :func:`morphoalign.registration.search.search` over
     :class:`PartialProblem`, breadth first, splitting the longest edge of
     each box (in coordinates where rotation and translation weigh alike in
@@ -822,7 +1006,7 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     Y = np.ascontiguousarray(Y, dtype=np.float64)
-    seed = local_partial(X, Y, k, reflection=reflection)
+    seed = seed_partial(X, Y, k, reflection=reflection)
     problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations)
     if max_boxes is None:
         max_boxes = max(1024, FRONTIER_MEMORY // (8 * (len(X) + len(Y)) + 256))

@@ -211,6 +211,25 @@ def rotations_from_exponential(r: np.ndarray) -> np.ndarray:
     return np.eye(3)[None] + s * K + c * (K @ K)
 
 
+def grid_rotations(per_axis, *, reflection: bool = False) -> np.ndarray:
+    """Rotations at the cube centres of regular grids of ``r`` in ``[-pi, pi]^3`` inside the ball of radius ``pi``.
+
+    ``per_axis`` lists the grids' cubes per axis (e.g. ``(3, 4)``: 51
+    rotations, spacing ``2 pi / 3`` and ``pi / 2`` radians).  With
+    ``reflection`` the reflected component follows as ``-exp([r])``, the
+    search's convention.  Deterministic; shape ``(s, 3, 3)``.
+    """
+    centres = []
+    for per in per_axis:
+        a = (np.arange(per) + 0.5) / per * 2.0 * np.pi - np.pi
+        grid = np.stack(np.meshgrid(a, a, a, indexing="ij"), axis=-1).reshape(-1, 3)
+        centres.append(grid[np.linalg.norm(grid, axis=1) <= np.pi])
+    if not centres:
+        return np.empty((0, 3, 3))
+    R = rotations_from_exponential(np.concatenate(centres))
+    return np.concatenate([R, -R]) if reflection else R
+
+
 def search_plane(P: np.ndarray, Q: np.ndarray) -> np.ndarray:
     """Rows spanning the exponential coordinates to search: ``I`` (3-D) or a plane (collinear clouds).
 
