@@ -15,8 +15,11 @@ class MorphoalignError(Exception):
     """A problem the user can fix; the CLI prints it as one line, no traceback."""
 
 
-class ParameterError(MorphoalignError):
+class ParameterError(MorphoalignError, ValueError):
     """A bad value of one parameter.
+
+    Also a :class:`ValueError`, what numpy and scipy raise for a bad
+    argument, so library callers can catch it as one.
 
     ``str()`` reads ``"<parameter>: <problem>"``; :meth:`render` puts another
     name (a command-line flag) in the parameter's place.

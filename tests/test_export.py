@@ -187,8 +187,10 @@ def test_landmarks_in_the_original_frame_lie_on_the_input_meshes(finished, tmp_p
     assert "original coordinates" in doc["markups"][0]["description"]
     assert "original coordinates" in read_transforms_json(tmp_path / "transforms.json")["landmark_frame"]
     assert "original coordinates" in (tmp_path / "landmarks.tps").read_text()
-    with pytest.raises(ParameterError, match="landmark_frame"):
+    with pytest.raises(ValueError, match="landmark_frame") as raised:
         write_exports(tmp_path, result, ["landmarks"], landmark_frame="mesh")
+    # a ValueError for library callers, and a one-line ParameterError for the command line
+    assert isinstance(raised.value, ParameterError) and raised.value.parameter == "landmark_frame"
 
 
 def test_landmarks_lie_on_the_aligned_samples_in_one_order(finished):
