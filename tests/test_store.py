@@ -60,6 +60,11 @@ def test_round_trip_is_exact_and_wal(tmp_path):
         back = store.specimens()
         pairs = store.pairs()
         assert store.finished_pairs() == {("sp0", "sp1"), ("sp0", "sp2")}
+    # closed, the store is one file again; a read-only open leaves nothing beside it
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.sqlite"]
+    with ResultsStore(tmp_path / "r.sqlite", read_only=True) as store:
+        assert store.finished_pairs() == {("sp0", "sp1"), ("sp0", "sp2")}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.sqlite"]
     for a, b in zip(specimens, back):
         assert (a.id, a.mesh_path, a.sha256, a.scale) == (b.id, b.mesh_path, b.sha256, b.scale)
         assert np.array_equal(a.cloud, b.cloud) and np.array_equal(a.centroid, b.centroid)

@@ -237,6 +237,7 @@ class ResultsStore:
             raise MorphoalignError(
                 f"{self.path.parent}: no results store ({STORE_NAME}); run 'morphoalign align' first"
             )
+        self.read_only = read_only
         if read_only:
             self._db = self._connect_read_only()
             self.schema_version = self._check_version(migrate=False)
@@ -308,6 +309,15 @@ class ResultsStore:
         self.close()
 
     def close(self) -> None:
+        if not self.read_only:
+            # Back to a rollback journal: the finished store is one file, and a
+            # later read-only open needs no -wal and -shm files beside it.  A
+            # store another process still has open stays in WAL mode.
+            try:
+                self._db.execute("PRAGMA busy_timeout=0")
+                self._db.execute("PRAGMA journal_mode=DELETE")
+            except sqlite3.DatabaseError:
+                pass
         self._db.close()
 
     # -- state -----------------------------------------------------------
