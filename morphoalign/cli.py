@@ -267,7 +267,7 @@ def echo_skipped(problems) -> None:
             click.echo(f"  {problem}")
 
 
-@cli.command("sample", short_help="Farthest-point sample every mesh into a normalised cloud.")
+@cli.command("sample", short_help="Farthest-point sample every mesh or point set into a normalised cloud.")
 @click.argument("source", type=click.Path(path_type=str))
 @_options(
     points_option(),
@@ -278,14 +278,16 @@ def echo_skipped(problems) -> None:
     sampling_option, seed_option, recursive_option, strict_option, quiet_option(),
 )
 def sample_command(source, points, out, csv_path, sampling, seed, recursive, strict, quiet):
-    """Farthest-point sample every mesh in SOURCE (a folder or one file).
+    """Farthest-point sample every mesh or point set in SOURCE (a folder or one file).
 
-    Each specimen (ID = file stem) is sampled into POINTS points, evenly over
-    its surface by default, then centred and scaled to unit centroid size.
-    The output .npz holds `ids`, `points` (N x K x 3, normalised),
-    `centroids` (N x 3) and `scales` (N,), so that the original coordinates
-    are `points * scale + centroid`. Bad files are skipped with a warning
-    (use --strict to stop instead).
+    Each mesh (ID = file stem) is sampled into POINTS points, evenly over its
+    surface by default; a point set (TPS, CSV or text, 2D or 3D; every
+    specimen of a TPS file) keeps its own points, farthest-point sampled
+    when it has more than POINTS. Each cloud is then centred and scaled to
+    unit centroid size. The output .npz holds `ids`, `points` (N x K x d,
+    normalised, d = 2 or 3), `centroids` (N x d) and `scales` (N,), so that
+    the original coordinates are `points * scale + centroid`. Bad files are
+    skipped with a warning (use --strict to stop instead).
 
     Example:
 
@@ -294,12 +296,19 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     """
     import numpy as np
 
+    from morphoalign.collection.inputs import INPUT_KINDS, load_study, study_kind
     from morphoalign.io import write_clouds_csv, write_clouds_npz
     from morphoalign.sampling import check_sample_size, required_vertices, sample_specimens
 
     check_sample_size(points, sampling)
-    report = load_input(source, recursive=recursive, strict=strict,
-                        min_vertices=required_vertices(points, sampling), quiet=quiet)
+    if study_kind(source, recursive=recursive) == INPUT_KINDS[0]:
+        report = load_input(source, recursive=recursive, strict=strict,
+                            min_vertices=required_vertices(points, sampling), quiet=quiet)
+    else:
+        report = load_study(source, points=points, sampling=sampling, recursive=recursive, strict=strict, minimum=1)
+        if not quiet:
+            for problem in report.problems:
+                click.echo(f"warning: skipping {problem}", err=True)
     clouds = sample_specimens(report.specimens, points, mode=sampling, seed=seed)
     ids = report.ids
     stacked = np.stack([c.points for c in clouds])

@@ -378,14 +378,16 @@ def write_clouds_csv(path, ids, points, centroids, scales) -> None:
     """Write sampled clouds as long-form CSV.
 
     Columns: ``specimen, point, x, y, z, centroid_x, centroid_y, centroid_z,
-    scale``; one row per point, coordinates normalised, floats written as
-    Python's shortest round-trip repr so that they read back exactly.
+    scale`` (without ``z`` and ``centroid_z`` for 2D clouds); one row per
+    point, coordinates normalised, floats written as Python's shortest
+    round-trip repr so that they read back exactly.
     """
-    lines = ["specimen,point,x,y,z,centroid_x,centroid_y,centroid_z,scale"]
+    axes = "xyz"[: np.asarray(points[0]).shape[1]] if len(points) else "xyz"
+    lines = [",".join(["specimen", "point", *axes, *(f"centroid_{a}" for a in axes), "scale"])]
     for sid, cloud, c, s in zip(ids, points, centroids, scales):
-        tail = f"{float(c[0])!r},{float(c[1])!r},{float(c[2])!r},{float(s)!r}"
-        for i, (x, y, z) in enumerate(np.asarray(cloud, dtype=np.float64)):
-            lines.append(f"{_csv_field(sid)},{i},{float(x)!r},{float(y)!r},{float(z)!r},{tail}")
+        tail = ",".join([*(repr(float(v)) for v in c), repr(float(s))])
+        for i, row in enumerate(np.asarray(cloud, dtype=np.float64)):
+            lines.append(f"{_csv_field(sid)},{i},{','.join(repr(float(v)) for v in row)},{tail}")
     atomic_write_text(path, "\n".join(lines) + "\n")
 
 

@@ -82,8 +82,11 @@ def study_kind(path: str | Path, *, recursive: bool = False) -> str:
 
 
 def load_study(path: str | Path, *, points: int, sampling: str, recursive: bool = False,
-               strict: bool = False) -> StudyInput:
+               strict: bool = False, minimum: int = 2) -> StudyInput:
     """Load the specimens of a folder (or a file) of meshes or point files for a ``points``-point study.
+
+    ``minimum`` is the fewest specimens a point file or folder must give (2
+    for a study; 1 to sample a single specimen).
 
     Meshes must allow the sample (:func:`morphoalign.sampling.required_vertices`);
     a point specimen with fewer than ``points`` points refuses its file (in a
@@ -106,7 +109,7 @@ def load_study(path: str | Path, *, points: int, sampling: str, recursive: bool 
                                     min_vertices=required_vertices(points, sampling))
             return StudyInput(list(report.specimens), list(report.problems))
         report = load_point_specimens(path, recursive=recursive, strict=strict, min_points=points)
-    if len(report.specimens) < 2:
+    if len(report.specimens) < minimum:
         # A folder of fewer is refused by the loader; a single file is checked here.
         raise MorphoalignError(f"{path}: holds {len(report.specimens)} specimen; a study needs at least two")
     return StudyInput(list(report.specimens), list(report.problems), kind="points", dimension=report.dimension or 2,
