@@ -9,8 +9,9 @@ inlier count.  Methods: qBnB (``align_partial(method="qbnb")``, certified to
 rtol 1e-4 unless its time limit stops it) and RPM-HTB (``method="rpm-htb"``,
 the paper's settings: depth 10, grid 150, ``r in [-pi, pi]^3``, ``t in
 [-3, 3]^3``), both over rotations only (the protocol's motions).  Go-ICP with
-trimming and probreg's CPD are left out (``py-goicp`` is not importable here;
-probreg needs Open3D).
+trimming, what a user would pick instead, runs on these instances in
+``bench_partial_goicp.py`` (it needs ``py-goicp``, a benchmark-only
+dependency, in another Python).
 
 Columns: registration error (RMS distance of the transformed model inliers to
 their true partners, in RMS radii of the molar), relative gap, evaluations,
