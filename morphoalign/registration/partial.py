@@ -823,6 +823,8 @@ def _translation_votes_nb(X, Y, R, h, origin, size, counts):
     return best, np.zeros(3)
 
 
+#: Vote starts refined with every point when the votes used subsamples (the best after refining on them).
+VOTE_FULL = 4
 #: Rotation steps (radians) of the hill climb on the votes, coarse to fine.
 VOTE_STEPS = (0.3, 0.15, 0.075, 0.04)
 _AXES = np.concatenate([np.eye(3), -np.eye(3)])
@@ -864,7 +866,8 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     motion is scored by ``F(R, t)`` on the subsamples; the
     :data:`VOTE_REFINED` best and the :data:`VOTE_REFINED` most voted are
     climbed to more votes (:func:`_climb_votes`) and refined with every
-    point (:func:`refine_partial`).  Unlike
+    point (:func:`refine_partial`); with subsamples, refined on them first
+    and only the :data:`VOTE_FULL` best then with every point.  Unlike
     principal axes, the mode ignores points that have no partner: a
     rotation near the true one gathers the ``k`` matched pairs in one cell
     whatever the outliers do.  ``O(g n^2)`` for ``g`` rotations
@@ -909,9 +912,20 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     best = None
     size = int(np.max((high - low) / spacing)) + 1
     counts = np.zeros(size**3, dtype=np.int32)
+    subsampled = Xv is not X or Yv is not Y
+    starts = []
     for order in chosen:
         _, index, _, t = candidates[order]
         R, t = _climb_votes(Xv, Yv, rotations[index], t, spacing, low, size, counts)
+        if subsampled:
+            # refined on the subsamples first; only the best few with every point
+            local = refine_partial(Xv, Yv, k_votes, R, t)
+            evaluations += local.evaluations
+            starts.append((local.energy, order, local.rotation, local.translation))
+        else:
+            starts.append((0.0, order, R, t))
+    starts.sort(key=lambda c: c[:2])
+    for _, _, R, t in starts[:VOTE_FULL] if subsampled else starts:
         local = refine_partial(X, Y, k, R, t)
         evaluations += local.evaluations
         if best is None or local.energy < best.energy:
