@@ -28,8 +28,8 @@ from morphoalign.errors import (
     StoredResultsMismatch,
 )
 from morphoalign.registration.bounds import BOUND_NAMES
-from morphoalign.registration.pair import METHODS, TRANSFORMS
-from morphoalign.sampling import SAMPLING_MODES
+from morphoalign.registration.pair import CORRESPONDENCES, METHODS, TRANSFORMS
+from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES
 
 #: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
 FLAGS = {"formats": "--format", "reflection": "--no-reflection", "mode": "--sampling", "directory": "DIR",
@@ -129,9 +129,14 @@ class SizeType(click.ParamType):
 # -- options shared by several commands (declared once) ----------------------------------------------
 
 
-def points_option(help: str = "Points per specimen.", default: int = 200):
-    return click.option("--points", "-k", "points", type=click.IntRange(min=4), default=default, show_default=True,
-                        help=help)
+def points_option(help: str = "Points per specimen.", default: int | None = DEFAULT_POINTS):
+    return click.option("--points", "-k", "points", type=click.IntRange(min=4), default=default,
+                        show_default=default is not None, help=help)
+
+
+#: ``--points`` of the commands whose point files keep their own count by default.
+STUDY_POINTS_HELP = (f"Points per specimen [default: {DEFAULT_POINTS} sampled from each mesh; a point file's own "
+                     "count, every landmark as given].")
 
 
 sampling_option = click.option(
@@ -157,6 +162,12 @@ no_reflection_option = click.option("--no-reflection", "no_reflection", is_flag=
                                     help="Rotations only (det +1); by default mirror images are allowed (O(3)).")
 
 
+correspondence_option = click.option(
+    "--correspondence", type=click.Choice(CORRESPONDENCES), default=None,
+    help="given: point i of every specimen is the same landmark (TPS/geomorph landmark sets): ordinary and "
+         "generalised Procrustes over O(d) with that order, mirror images flagged from the determinant. search: "
+         "the correspondence is searched with the rotation, certified (outlines, semilandmarks, unordered points, "
+         "meshes). [default: given for point files whose specimens all have --points points, else search]")
 transform_option = click.option(
     "--transform", type=click.Choice(TRANSFORMS), default=TRANSFORMS[0], show_default=True,
     help="Family of maps from A into B: rigid (rotation or reflection; a translation too with --overlap below 1), "
@@ -259,6 +270,27 @@ def elapsed(ctx: click.Context) -> float:
     return time.monotonic() - ctx.find_root().meta.setdefault("started", time.monotonic())
 
 
+#: What stopped an uncertified pair, and the option that lifts it (keys: ``STOP_REASONS``).
+STOP_ADVICE = {
+    "time limit": "--time-limit: run the same command without it (or with a longer one) to finish them",
+    "box limit": "the cap on live boxes (the search's memory, not a time): a larger --rtol or --atol, or fewer "
+                 "--points, lets them finish; a longer --time-limit does not",
+    "resolution": "the solver's resolution (boxes too small to split, the gap at rounding level): a larger --atol "
+                  "certifies them",
+    "max depth": "RPM-HTB's depth limit: --method qbnb certifies them",
+}
+
+
+def correspondence_note(correspondence: str, kind: str) -> str:
+    """How the points were corresponded, and how to switch, in a line for a summary."""
+    if correspondence == "given":
+        return ("given: point i of each specimen is the same landmark (Procrustes in the file's order; "
+                "--correspondence search for outlines or semilandmarks)")
+    if kind == "points":
+        return "search: the certified optimum over all correspondences (--correspondence given for landmarks in one order)"
+    return "search: the certified optimum over all correspondences"
+
+
 def echo_skipped(problems) -> None:
     """Repeat the skipped files in a command's closing summary."""
     if problems:
@@ -330,7 +362,8 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
 @_options(
     click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), required=True,
                  help="Output folder: results store and exports (resumed when it exists)."),
-    points_option(), method_option, bound_option, rtol_option, atol_option, no_reflection_option, overlap_option,
+    points_option(STUDY_POINTS_HELP, default=None), correspondence_option, method_option, bound_option, rtol_option,
+    atol_option, no_reflection_option, overlap_option,
     click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid]."),
     seed_option, sampling_option, recursive_option, strict_option,
     workers_option(None, "Local worker processes [default: all cores]."),
@@ -356,7 +389,7 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
 @click.pass_context
 def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_reflection, reference, seed, sampling,
                   recursive, strict, workers, scheduler, sync, time_limit, landmark_frame, landmarks, certify_landmarks,
-                  overwrite, with_report, quiet, overlap):
+                  overwrite, with_report, quiet, overlap, correspondence):
     """Align every pair of specimens in DIRECTORY and write the results to OUT.
 
     Each mesh (ID = file stem) is sampled into POINTS points; all N(N-1)/2
@@ -369,9 +402,13 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
 
     A folder without meshes is read for point files (TPS with one or many
     specimens, CSV, text; 2D or 3D; DIRECTORY may also be one TPS file):
-    each specimen keeps its own points (farthest-point sampled down to
-    POINTS when it has more), a 2D study is aligned over O(2), and
-    aligned.tps replaces aligned/ID.ply.
+    each specimen keeps its own points (all of them by default;
+    farthest-point sampled down to POINTS when it has more), a 2D study is
+    aligned over O(2), and aligned.tps replaces aligned/ID.ply. When every
+    specimen has the same points in one homologous order (a landmark file),
+    the correspondence is taken as given (Procrustes, as gpagen, with mirror
+    images flagged); --correspondence search searches it instead (outlines,
+    semilandmarks).
 
     Example:
 
@@ -385,7 +422,7 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
         reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
         strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
         time_limit=time_limit, landmark_frame=landmark_frame, landmarks=landmarks,
-        certify_landmarks=certify_landmarks, overlap=overlap,
+        certify_landmarks=certify_landmarks, overlap=overlap, correspondence=correspondence,
     )
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)
@@ -412,14 +449,20 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
     if summary.pairs_resolved:
         click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
     certified = summary.pairs_total - len(summary.uncertified)
-    if method != "local":
+    click.echo(f"correspondence: {correspondence_note(summary.correspondence, summary.kind)}")
+    if summary.correspondence == "given":
+        group = f"SO({summary.dimension})" if no_reflection else f"O({summary.dimension})"
+        click.echo(f"{summary.pairs_total} pairs fitted exactly by Procrustes over {group}; frames by generalised "
+                   "Procrustes")
+    elif method != "local":
         click.echo(f"{certified} of {summary.pairs_total} pairs certified to rtol {rtol:g}")
     else:
         click.echo(f"{summary.pairs_total} pairs aligned by the local method (no certificate; --method qbnb certifies)")
-    if method != "local" and summary.uncertified:
-        advice = ("run the same command without --time-limit (or with a longer one) to finish them"
-                  if time_limit is not None else "their stop_reason is in pairs.csv")
-        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g}; {advice}")
+    if method != "local" and summary.uncertified and summary.correspondence != "given":
+        click.echo(f"{len(summary.uncertified)} pair(s) not certified to --rtol {rtol:g} (each one's stop_reason "
+                   "and gap are in pairs.csv):")
+        for reason, pairs in summary.stopped_by.items():
+            click.echo(f"  {len(pairs)} stopped by {STOP_ADVICE.get(reason, reason)}")
     out_path = summary.out
     slicer = f" and {out_path / 'landmarks'}/ for 3D Slicer" if summary.dimension == 3 else ""
     click.echo(f"distance matrix: {out_path / 'distances.csv'}; landmarks: {out_path / 'landmarks.tps'} "
@@ -545,8 +588,8 @@ def make_samples_command(out, seed, per_species, quiet):
 @click.argument("mesh_a", metavar="A", type=click.Path(dir_okay=False, path_type=str))
 @click.argument("mesh_b", metavar="B", type=click.Path(dir_okay=False, path_type=str))
 @_options(
-    points_option("Points sampled from each surface."), method_option, bound_option, rtol_option, atol_option,
-    no_reflection_option, overlap_option, transform_option,
+    points_option(STUDY_POINTS_HELP, default=None), correspondence_option, method_option, bound_option, rtol_option,
+    atol_option, no_reflection_option, overlap_option, transform_option,
     click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
                  help="Also write the full result (rotation, permutation, bounds, history) to this file."),
     seed_option,
@@ -555,7 +598,7 @@ def make_samples_command(out, seed, per_species, quiet):
     workers_option(2, "Threads sharing the cubes of each depth of the search."),
 )
 def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflection, json_path, seed,
-                 time_limit, sampling, workers, overlap, transform):
+                 time_limit, sampling, workers, overlap, transform, correspondence):
     """Align two meshes A and B and print the certified Procrustes distance.
 
     Each mesh is sampled into POINTS points spread evenly over its surface
@@ -596,24 +639,30 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     import json
     from pathlib import Path
 
-    from morphoalign.collection.inputs import check_same_dimension, load_one
+    from morphoalign.collection.inputs import choose_correspondence, load_one, pair_study
     from morphoalign.io import atomic_write_text
     from morphoalign.registration.pair import align_pair
     from morphoalign.sampling import check_sample_size, sample_specimens
 
-    check_sample_size(points, sampling)
+    if points is not None:
+        check_sample_size(points, sampling)
     specimens = [load_one(path, points=points, sampling=sampling) for path in (mesh_a, mesh_b)]
-    check_same_dimension(specimens)
+    study = pair_study(specimens, points)
+    points = study.points
+    check_sample_size(points, sampling)
+    correspondence = choose_correspondence(study, correspondence,
+                                           partial=overlap < 1.0 or method == "rpm-htb" or transform != TRANSFORMS[0])
     # A partial matching keeps the specimens' sizes (a damaged specimen's centroid size is not its size).
     clouds = sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=overlap < 1.0)
     result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
                         atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers,
-                        overlap=overlap, transform=transform)
+                        overlap=overlap, transform=transform, correspondence=correspondence)
     summary = {
         "a": str(mesh_a),
         "b": str(mesh_b),
         "points": points,
         "sampling": sampling,
+        "correspondence": correspondence,
         "method": result.method,
         "bound": result.bound,
         "energy": result.energy,
@@ -630,6 +679,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.echo(f"  energy      {result.energy:.6g}")
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
+    click.echo(f"  correspondence {correspondence_note(correspondence, study.kind)}")
     if result.matches < points:
         # the motion acts on the centred clouds: b - centroid_b = R (a - centroid_a) + translation
         summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist(),

@@ -89,9 +89,52 @@ def _read_trimesh(path: Path, data: bytes):
                 trimesh.util.wrap_as_stream(data), file_type=file_type, process=False, force="mesh"
             )
         except Exception as exc:  # trimesh raises many types on corrupt input
-            message = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-            raise MeshError(path, f"unreadable or corrupt {file_type.upper()} file ({message})") from None
+            if file_type == "off":
+                _check_off_counts(path, data)
+            raise MeshError(path, f"unreadable or corrupt {file_type.upper()} file ({_plain_reason(exc)})") from None
     return loaded
+
+
+def _plain_reason(exc: Exception) -> str:
+    """The first line of a reader's error, or its type where that line is the array library's own words
+    (shapes and dtypes mean nothing to the user)."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+    if not text or any(word in text for word in ("array", "shape", "dtype", "index", "sequence")):
+        return "its contents do not follow the format"
+    return text
+
+
+def _check_off_counts(path: Path, data: bytes) -> None:
+    """Name what is wrong with an ASCII OFF file that the reader refused: a header without counts, fewer vertex
+    or face lines than the header declares (a truncated file), or a line that is not numbers."""
+    lines = [line.split("#", 1)[0].strip() for line in data.decode("latin-1").splitlines()]
+    lines = [(number, line) for number, line in enumerate(lines, start=1) if line]
+    if not lines or not lines[0][1].upper().startswith("OFF"):
+        return
+    head = lines[0][1][3:].split()
+    rest = lines[1:]
+    if not head:
+        if not rest:
+            raise MeshError(path, "corrupt OFF file (no vertex and face counts after 'OFF')")
+        head, rest = rest[0][1].split(), rest[1:]
+    try:
+        vertices, faces = int(head[0]), int(head[1])
+    except (IndexError, ValueError):
+        raise MeshError(path, "corrupt OFF file (the header's vertex and face counts are not whole numbers)") from None
+    for number, line in rest[:vertices + faces]:
+        try:
+            [float(v) for v in line.split()]
+        except ValueError:
+            raise MeshError(path, f"corrupt OFF file (line {number} is not numbers: {line[:40]!r})") from None
+    if len(rest) < vertices:
+        raise MeshError(path, f"truncated OFF file (the header declares {vertices} vertices, the file holds "
+                              f"{len(rest)} vertex lines)")
+    if len(rest) < vertices + faces:
+        raise MeshError(path, f"truncated OFF file (the header declares {faces} faces, the file holds "
+                              f"{len(rest) - vertices})")
+    short = next(((n, line) for n, line in rest[:vertices] if len(line.split()) < 3), None)
+    if short is not None:
+        raise MeshError(path, f"corrupt OFF file (line {short[0]}: a vertex needs 3 coordinates, not {short[1][:40]!r})")
 
 
 def _check_binary_stl_length(path: Path, data: bytes) -> None:

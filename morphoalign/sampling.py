@@ -32,6 +32,8 @@ DENSE_SURFACE_POINTS = 20000
 #: Sampling modes of :func:`sample_specimen`: farthest points over an
 #: area-weighted surface sample, or over the mesh vertices.
 SAMPLING_MODES = ("surface", "vertices")
+#: Points sampled from each mesh when none are asked for (point files default to their own count).
+DEFAULT_POINTS = 200
 
 
 @dataclass

@@ -143,13 +143,28 @@ def test_progress_bar_with_rate_and_eta_on_a_terminal_resumes_count():
         progress.advance()
     text = stream.getvalue()
     assert "7/10" in text and "0.50 pairs/s" in text  # three pairs in six seconds
-    assert "0:00:06" in text  # three left at half a pair a second
+    assert "ETA 00:06" in text  # three left at half a pair a second
     assert "\x1b[" in text or "\r" in text  # drawn in place
     for _ in range(3):
         clock.now += 2.0
         progress.advance()
     progress.close()
     assert "10/10" in stream.getvalue()
+
+
+def test_eta_waits_for_the_pairs_after_the_first_which_pays_for_compiling():
+    stream, clock = io.StringIO(), _Clock()
+    progress = Progress(45, 0, stream=stream, clock=clock, interval=0.0)
+    progress.start()
+    clock.now += 60.0  # the kernels compile while the first pair is solved
+    progress.advance()
+    assert progress.eta == "--:--"
+    for _ in range(4):
+        clock.now += 1.0
+        progress.advance()
+    # 4 pairs in the 4 s since the first: 40 left at a pair a second, not at 13 s per pair.
+    assert progress.eta == "00:40"
+    assert stream.getvalue().splitlines()[1].endswith("ETA --:--")
 
 
 def test_quiet_progress_writes_nothing():

@@ -32,7 +32,7 @@ def study(tmp_path_factory):
     specimens = plane_collection(5, N_POINTS, seed=3)
     folder = write_plane_study(root / "leaves", specimens)
     out = root / "out"
-    run = _invoke("align", folder, "--out", out, "--points", N_POINTS, "--workers", 1)
+    run = _invoke("align", folder, "--out", out, "--points", N_POINTS, "--workers", 1, "--correspondence", "search")
     assert run.exit_code == 0, run.output
     return specimens, folder, out, run.output
 
@@ -124,7 +124,8 @@ def test_pair_on_tps_and_csv_finds_the_mirror_image_and_the_correspondence(tmp_p
     b_points = np.roll(a.points @ q.T + [2.0, -1.0], -shift, axis=0)  # b[i] = Q a[i + shift]
     write_tps(tmp_path / "a.tps", ["a"], [a.points])
     (tmp_path / "b.csv").write_text("".join(f"{float(x)!r},{float(y)!r}\n" for x, y in b_points))
-    run = _invoke("pair", tmp_path / "a.tps", tmp_path / "b.csv", "--points", 10, "--json", tmp_path / "ab.json")
+    run = _invoke("pair", tmp_path / "a.tps", tmp_path / "b.csv", "--points", 10, "--correspondence", "search",
+                  "--json", tmp_path / "ab.json")
     assert run.exit_code == 0, run.output
     assert "certified   yes" in run.output and "reflection  yes" in run.output
     doc = json.loads((tmp_path / "ab.json").read_text())
@@ -193,7 +194,7 @@ def test_a_study_of_3d_point_files_is_aligned_over_o3(tmp_path):
         points = (base + rng.normal(0, 0.01, base.shape)) @ q.T + k
         (folder / f"s{k}.txt").write_text("".join(" ".join(repr(float(v)) for v in row) + "\n" for row in points))
     out = tmp_path / "out"
-    run = _invoke("align", folder, "--out", out, "--points", 12, "--workers", 1, "--no-report")
+    run = _invoke("align", folder, "--out", out, "--points", 12, "--workers", 1, "--correspondence", "search", "--no-report")
     assert run.exit_code == 0, run.output
     assert "3 of 3 pairs certified" in run.output
     text = (out / "aligned.tps").read_text()
@@ -251,7 +252,8 @@ def test_the_fish_outline_placed_four_ways_is_put_back_exactly(shared_data, tmp_
               for k, (sid, q) in enumerate(placements.items())}
     write_tps(tmp_path / "fish.tps", list(points), list(points.values()))
     out = tmp_path / "out"
-    run = _invoke("align", tmp_path / "fish.tps", "--out", out, "--points", len(model), "--workers", 1, "--no-report")
+    run = _invoke("align", tmp_path / "fish.tps", "--out", out, "--points", len(model), "--workers", 1,
+                  "--correspondence", "search", "--no-report")
     assert run.exit_code == 0, run.output
     result = read_results(out)
     reference = result.sync.reference

@@ -159,7 +159,7 @@ def test_each_fixed_parameter_change_is_refused(key):
     hashes = {s.id: s.sha256 for s in specimens}
     changed = dict(PARAMS)
     changed[key] = {"points": 6, "method": "local", "bound": "paper", "reflection": False, "seed": 1,
-                    "sampling": "vertices", "overlap": 0.5}[key]
+                    "sampling": "vertices", "overlap": 0.5, "correspondence": "given"}[key]
     check_compatible("OUT", PARAMS, specimens, dict(PARAMS), hashes)  # identical: accepted
     with pytest.raises(StoredResultsMismatch) as info:
         check_compatible("OUT", PARAMS, specimens, changed, hashes)

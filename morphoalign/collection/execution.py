@@ -40,6 +40,8 @@ class PairOptions:
     time_limit: float | None = None
     #: Fraction of the points matched (``align_pair``'s ``overlap``); 1 is the bijective problem.
     overlap: float = 1.0
+    #: ``align_pair``'s ``correspondence``: searched with the rotation, or given by the points' order.
+    correspondence: str = "search"
 
     def kwargs(self) -> dict[str, Any]:
         return asdict(self)
@@ -71,6 +73,10 @@ def default_workers() -> int:
 PLAIN_INTERVAL = 5.0
 
 
+#: Pairs that must finish after the first before the time left is estimated (see :attr:`Progress.eta`).
+ETA_AFTER = 2
+
+
 class Progress:
     """Pairs done, rate and ETA on a stream (standard error by default).
 
@@ -93,6 +99,8 @@ class Progress:
         self._start_done = self.done
         self._start = clock()
         self._last_line = self._start
+        # (pairs done, clock) when the first pair of this run finished: the ETA's origin
+        self._first: tuple[int, float] | None = None
         self._bar = None
         try:
             self._tty = bool(self.stream.isatty())
@@ -106,38 +114,53 @@ class Progress:
         fresh = self.done - self._start_done
         return fresh / elapsed if elapsed > 0 and fresh > 0 else 0.0
 
+    @property
+    def eta(self) -> str:
+        """Time left, ``"--:--"`` until it can be told.
+
+        The first pairs of a run pay for compiling the kernels (a minute on a
+        fresh install) and every worker's start, so the rate is measured from
+        the first pair finished on, once :data:`ETA_AFTER` more have finished.
+        """
+        if self._first is None or self.done - self._first[0] < ETA_AFTER:
+            return "--:--"
+        elapsed = self._clock() - self._first[1]
+        if elapsed <= 0:
+            return "--:--"
+        return _format_seconds((self.total - self.done) * elapsed / (self.done - self._first[0]))
+
     def _line(self) -> str:
-        rate = self.rate
-        eta = _format_seconds((self.total - self.done) / rate) if rate > 0 else "--:--"
-        return f"{self.done}/{self.total} {self.label}  {rate:.2f} {self.label}/s  ETA {eta}"
+        return f"{self.done}/{self.total} {self.label}  {self.rate:.2f} {self.label}/s  ETA {self.eta}"
 
     def start(self) -> None:
         if self.quiet:
             return
         if self._tty:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+            from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
             from rich.progress import Progress as Bar
 
             console = Console(file=self.stream, force_terminal=True)
             self._bar = Bar(TextColumn("aligning"), BarColumn(), MofNCompleteColumn(), TextColumn(self.label),
-                            TextColumn("{task.fields[rate]}"), TextColumn("ETA"), TimeRemainingColumn(),
+                            TextColumn("{task.fields[rate]}"), TextColumn("ETA {task.fields[eta]}"),
                             TextColumn("elapsed"), TimeElapsedColumn(), console=console, auto_refresh=False, transient=False,
                             get_time=self._clock)
             self._bar.start()
-            self._task = self._bar.add_task("pairs", total=self.total, completed=self.done, rate="")
+            self._task = self._bar.add_task("pairs", total=self.total, completed=self.done, rate="", eta=self.eta)
             self._bar.refresh()
             return
         self.stream.write(f"aligning {self.total - self.done} of {self.total} {self.label}\n")
         self.stream.flush()
 
     def advance(self, n: int = 1) -> None:
+        now = self._clock()
+        if self._first is None:
+            self._first = (self.done + n, now)
         self.done += n
         if self.quiet:
             return
-        now = self._clock()
         if self._bar is not None:
-            self._bar.update(self._task, advance=n, rate=f"{self.rate:.2f} {self.label}/s")
+            self._bar.update(self._task, advance=n, rate=f"{self.rate:.2f} {self.label}/s", eta=self.eta)
             if self.done >= self.total or now - self._last_line >= 0.1:
                 self._bar.refresh()
                 self._last_line = now

@@ -25,7 +25,7 @@ from morphoalign.collection.export import (
     remove_specimen_files,
     write_exports,
 )
-from morphoalign.collection.inputs import INPUT_KINDS, is_point_file, load_study
+from morphoalign.collection.inputs import INPUT_KINDS, choose_correspondence, is_point_file, load_study
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.result import CollectionResult
@@ -39,11 +39,17 @@ from morphoalign.collection.store import (
     relative_mesh_path,
     store_path,
 )
-from morphoalign.collection.sync import SYNC_METHODS, alignment_graph, minimum_spanning_tree, synchronise
+from morphoalign.collection.sync import (
+    PROCRUSTES_SYNC,
+    SYNC_METHODS,
+    alignment_graph,
+    minimum_spanning_tree,
+    synchronise,
+)
 from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
 from morphoalign.registration.bounds import BOUND_NAMES
-from morphoalign.registration.pair import METHODS
-from morphoalign.sampling import SAMPLING_MODES, check_sample_size, sample_points, sample_specimens
+from morphoalign.registration.pair import CORRESPONDENCES, METHODS
+from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES, check_sample_size, sample_points, sample_specimens
 
 
 @dataclass
@@ -74,10 +80,20 @@ class AlignSummary:
         Specimens with an unusually large synchronisation residual.
     uncertified : list of (str, str)
         Pairs whose optimality gap did not meet the tolerance.
+    stopped_by : dict of str -> list of (str, str)
+        The uncertified pairs by the reason their search stopped (one of
+        :data:`~morphoalign.registration.result.STOP_REASONS`).
     seconds : float
         Wall-clock time of the whole run.
     dimension : int
         3, or 2 for a study of plane point files.
+    points : int
+        Points per specimen (the request, or its default for the inputs).
+    correspondence : {"search", "given"}
+        How the pairs were corresponded (see
+        :func:`~morphoalign.collection.inputs.choose_correspondence`).
+    kind : {"meshes", "points"}
+        What the study is made of.
     """
 
     out: Path
@@ -94,8 +110,12 @@ class AlignSummary:
     mirrored: list[str] = field(default_factory=list)
     outliers: list[str] = field(default_factory=list)
     uncertified: list[tuple[str, str]] = field(default_factory=list)
+    stopped_by: dict[str, list[tuple[str, str]]] = field(default_factory=dict)
     seconds: float = 0.0
     dimension: int = 3
+    points: int = DEFAULT_POINTS
+    correspondence: str = CORRESPONDENCES[0]
+    kind: str = INPUT_KINDS[0]
 
 
 def result_parameters(
@@ -110,9 +130,11 @@ def result_parameters(
     bound: str = "tight",
     atol: float | None = None,
     overlap: float = 1.0,
+    correspondence: str = "search",
 ) -> dict[str, Any]:
     """The parameters that determine the pairwise results (see ``store.RESULT_PARAMETERS``)."""
     return {
+        "correspondence": correspondence,
         "overlap": float(overlap),
         "points": int(points),
         "method": method,
@@ -126,7 +148,7 @@ def result_parameters(
     }
 
 
-def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
+def _validate(*, points: int | None, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
               time_limit: float | None, landmark_frame: str | None = None, overlap: float = 1.0,
               landmarks: int | None = None) -> None:
     """Refuse bad values before anything is read or written (each error names its parameter)."""
@@ -135,7 +157,8 @@ def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float 
     for name, value, allowed in choices:
         if value not in allowed:
             raise ParameterError(name, f"must be one of {', '.join(allowed)}, not {value!r}")
-    check_sample_size(points, sampling)
+    if points is not None:
+        check_sample_size(points, sampling)
     if not rtol >= 0:
         raise ParameterError("rtol", f"must be non-negative, not {rtol}")
     if atol is not None and not atol >= 0:
@@ -150,7 +173,7 @@ def _validate(*, points: int, method: str, bound: str, rtol: float, atol: float 
         raise ParameterError("bound", f"applies to the bijective qbnb search only; the partial searches use their "
                                       f"own bound, not {bound!r}")
     if overlap < 1.0:
-        if landmarks is not None and landmarks > points:
+        if landmarks is not None and points is not None and landmarks > points:
             raise ParameterError("landmarks", f"dense pseudo-landmarks (more than points, {points}) need overlap 1, "
                                               f"not {overlap:g}")
 
@@ -170,7 +193,7 @@ def align_collection(
     directory: str | Path,
     out: str | Path,
     *,
-    points: int = 200,
+    points: int | None = None,
     method: str = "qbnb",
     bound: str = "tight",
     rtol: float = 1e-4,
@@ -192,6 +215,7 @@ def align_collection(
     certify_landmarks: bool = False,
     progress_stream: TextIO | None = None,
     overlap: float = 1.0,
+    correspondence: str | None = None,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
 
@@ -206,8 +230,10 @@ def align_collection(
         pairs of a 2D study are aligned over O(2).
     out : path-like
         Output folder; holds the results store and the exports.
-    points : int
-        Cloud size ``k`` per specimen.
+    points : int, optional
+        Cloud size ``k`` per specimen (default:
+        :data:`~morphoalign.sampling.DEFAULT_POINTS` for meshes, the
+        specimens' own count for point files).
     method : {"qbnb", "local"}
         Certified global (quasi branch and bound) or local pairwise alignment.
     bound : {"tight", "paper", "lipschitz"}
@@ -268,6 +294,17 @@ def align_collection(
         at unit centroid size, which for ``F < 1`` is no longer a metric.
         ``F = 1`` (the default) is the bijective problem.  Fixed for the
         life of a study.
+    correspondence : {"search", "given"}, optional
+        ``"search"``: each pair's permutation is part of its certified
+        optimum (meshes, outlines, semilandmarks, unordered points).
+        ``"given"``: point ``i`` of every specimen is the same landmark (TPS
+        and geomorph landmark sets); each pair is the ordinary Procrustes fit
+        over O(d) and the frames are those of generalised Procrustes
+        analysis, mirrored specimens found from the determinant.  Default:
+        ``"given"`` for point files whose specimens all have ``points``
+        points, else ``"search"``
+        (:func:`~morphoalign.collection.inputs.choose_correspondence`).
+        Fixed for the life of a study.
 
     Returns
     -------
@@ -292,7 +329,6 @@ def align_collection(
     started = time.monotonic()
     _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
               time_limit=time_limit, landmark_frame=landmark_frame, overlap=overlap, landmarks=landmarks)
-    landmarks = _landmark_count(points, landmarks, sampling)
     directory = Path(directory)
     out = Path(out)
     if directory.is_file() and not is_point_file(directory):
@@ -302,6 +338,19 @@ def align_collection(
         raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
                                     "choose a folder outside it")
     report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
+    points = report.points
+    check_sample_size(points, sampling)
+    if correspondence is None and not overwrite:
+        # A study being continued keeps its correspondence (stores older than the choice searched it).
+        correspondence = _stored_parameter(out, "correspondence")
+    correspondence = choose_correspondence(report, correspondence, partial=overlap < 1.0 or method == "rpm-htb")
+    if correspondence == "given" and overlap < 1.0:
+        raise ParameterError("overlap", "a given correspondence matches every landmark; overlap below 1 needs "
+                                        "correspondence 'search'")
+    if correspondence == "given" and landmarks not in (None, points):
+        raise ParameterError("landmarks", f"the landmarks of a given correspondence are the specimens' own "
+                                          f"{points} points; leave it unset")
+    landmarks = _landmark_count(points, landmarks, sampling)
     if report.kind == INPUT_KINDS[1] and out.resolve() == directory.resolve():
         # The landmark and aligned TPS files written into OUT would be read back as specimens.
         raise ParameterError("out", f"{out} is the folder whose point files are read; choose another folder")
@@ -315,7 +364,7 @@ def align_collection(
         raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
     parameters = result_parameters(
         points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
-        time_limit=time_limit, bound=bound, atol=atol, overlap=overlap,
+        time_limit=time_limit, bound=bound, atol=atol, overlap=overlap, correspondence=correspondence,
     )
     if report.kind != INPUT_KINDS[0]:
         # Only point-set studies say so, so that a mesh study's store stays as it was.
@@ -327,7 +376,7 @@ def align_collection(
         _clear_outputs(out)
 
     options = PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
-                          time_limit=time_limit, overlap=float(overlap))
+                          time_limit=time_limit, overlap=float(overlap), correspondence=correspondence)
     request = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
     with ResultsStore(store_path(out), create=True) as store:
         changes, dropped = _prepare_store(
@@ -385,9 +434,30 @@ def align_collection(
         mirrored=sorted(i for i, m in result.sync.mirrored.items() if m),
         outliers=list(result.sync.outliers),
         uncertified=sorted(k for k, p in result.pairs.items() if not p.certified),
+        stopped_by=_stopped_by(result.pairs),
         seconds=time.monotonic() - started,
         dimension=result.dimension,
+        points=points,
+        correspondence=correspondence,
+        kind=report.kind,
     )
+
+
+def _stopped_by(pairs) -> dict[str, list[tuple[str, str]]]:
+    """The uncertified pairs grouped by why their search stopped."""
+    grouped: dict[str, list[tuple[str, str]]] = {}
+    for key in sorted(pairs):
+        if not pairs[key].certified:
+            grouped.setdefault(pairs[key].stop_reason, []).append(key)
+    return grouped
+
+
+def _stored_parameter(out: Path, name: str) -> Any:
+    """A parameter of the study already in ``out`` (None when there is none yet)."""
+    if not store_path(out).is_file():
+        return None
+    with ResultsStore(store_path(out), read_only=True) as store:
+        return store.parameters().get(name) if store.is_initialised() else None
 
 
 def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int,
@@ -469,8 +539,13 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
     partial = float(parameters.get("overlap", 1.0)) < 1.0
-    sync_result = synchronise(graph, chosen, sync_method, translations=partial)
     clouds = {s.id: s.cloud for s in specimens}
+    if parameters.get("correspondence") == "given":
+        # Landmarks in one order: the frames are generalised Procrustes of the clouds, as gpagen's.
+        sync_result = synchronise(graph, chosen, PROCRUSTES_SYNC, clouds=clouds,
+                                  reflection=bool(parameters.get("reflection", True)))
+    else:
+        sync_result = synchronise(graph, chosen, sync_method, translations=partial)
     count = landmark_count(parameters)
     if count > int(parameters["points"]):
         with ResultsStore(store_path(out), read_only=True) as store:

@@ -41,13 +41,13 @@ from morphoalign.registration.result import PairAlignment
 STORE_NAME = "results.sqlite"
 #: Version of the tables below; a store of an older version is migrated when
 #: opened for writing (see ``MIGRATIONS``) and read as it is when opened read-only.
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 
 #: Parameters fixed for the life of a study: a change changes every pair, so
 #: a store made with other values cannot be continued.
-FIXED_PARAMETERS = ("points", "method", "bound", "reflection", "seed", "sampling", "overlap")
+FIXED_PARAMETERS = ("points", "method", "bound", "reflection", "seed", "sampling", "overlap", "correspondence")
 #: Values of fixed parameters that stores older than the parameter hold implicitly.
-IMPLIED_PARAMETERS = {"overlap": 1.0}
+IMPLIED_PARAMETERS = {"overlap": 1.0, "correspondence": "search"}
 #: Parameters of the request each pair is solved under; a run may change
 #: them (a tighter tolerance, no time limit) and the pairs follow.
 REQUEST_PARAMETERS = ("rtol", "atol", "time_limit")
@@ -205,16 +205,28 @@ def _migrate_3_to_4(db: sqlite3.Connection) -> None:
     """Version 3 -> 4: the matched fraction ``overlap`` joins the fixed parameters; older runs matched every
     point (``overlap = 1``).  A version-3 reader would continue a partial study as a bijective one, hence the
     new version."""
+    _imply_parameters(db, ("overlap",))
+
+
+def _migrate_4_to_5(db: sqlite3.Connection) -> None:
+    """Version 4 -> 5: how the correspondence is found, ``correspondence``, joins the fixed parameters; older
+    runs searched it (``"search"``).  A version-4 reader would continue a study of given landmarks by searching
+    permutations, hence the new version."""
+    _imply_parameters(db, ("correspondence",))
+
+
+def _imply_parameters(db: sqlite3.Connection, keys: Iterable[str]) -> None:
+    """Write the :data:`IMPLIED_PARAMETERS` of ``keys`` into an older store's parameters."""
     row = db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()
     if row is not None:
         parameters = json.loads(row[0])
-        for key, value in IMPLIED_PARAMETERS.items():
-            parameters.setdefault(key, value)
+        for key in keys:
+            parameters.setdefault(key, IMPLIED_PARAMETERS[key])
         db.execute("UPDATE meta SET value = ? WHERE key = 'parameters'", (json.dumps(parameters, sort_keys=True),))
 
 
 #: ``MIGRATIONS[v]`` takes a store of schema version ``v`` to ``v + 1``.
-MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4}
+MIGRATIONS = {1: _migrate_1_to_2, 2: _migrate_2_to_3, 3: _migrate_3_to_4, 4: _migrate_4_to_5}
 
 
 class ResultsStore:

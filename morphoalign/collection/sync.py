@@ -92,9 +92,13 @@ import numpy as np
 
 from morphoalign.collection.result import SyncResult
 from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError
+from morphoalign.registration.procrustes import generalised_procrustes
 from morphoalign.registration.result import PairAlignment, inverse_permutation
 
 SYNC_METHODS = ("spectral", "mst")
+#: The frames of a study whose correspondence is given (homologous landmarks in one order): generalised
+#: Procrustes of the clouds themselves, not a synchronisation of the pairs (see :func:`synchronise`).
+PROCRUSTES_SYNC = "procrustes"
 
 #: Algebraic connectivity of the weighted graph below which the eigenvector
 #: start is not trusted (the spectral gap of consistent data is this value;
@@ -590,7 +594,7 @@ def flag_outliers(residuals: Mapping[str, float], *, mads: float = 3.0, floor: f
 
 def synchronise(
     graph: nx.Graph, reference: str, method: str = "spectral", *, min_connectivity: float | None = None,
-    translations: bool = False,
+    translations: bool = False, clouds: Mapping[str, np.ndarray] | None = None, reflection: bool = True,
 ) -> SyncResult:
     """Synchronise the graph into ``reference``'s frame and report per specimen.
 
@@ -600,7 +604,14 @@ def synchronise(
         From :func:`alignment_graph`; must be connected.
     reference : str
         The specimen whose frame everything is expressed in.
-    method : {"spectral", "mst"}
+    method : {"spectral", "mst", "procrustes"}
+        ``"procrustes"`` (:data:`PROCRUSTES_SYNC`): for clouds in one
+        landmark order (a given correspondence), the frames are those of
+        generalised Procrustes analysis of ``clouds``
+        (:func:`morphoalign.registration.procrustes.generalised_procrustes`,
+        over O(d) when ``reflection``, started from the reference), as
+        geomorph's ``gpagen`` rotates them, with mirrored specimens found
+        from the determinant; the pairs then only give the residuals.
     min_connectivity : float, optional
         Algebraic connectivity of the weighted graph below which the spectral
         start is replaced by the tree composition (default
@@ -634,6 +645,8 @@ def synchronise(
         connectivity, messages = solution.connectivity, list(solution.warnings)
     elif method == "mst":
         transforms = synchronise_mst(graph, reference)
+    elif method == PROCRUSTES_SYNC and clouds is not None:
+        transforms = _procrustes_frames(clouds, reference, reflection)
     else:
         raise ParameterError("method", f"must be one of {', '.join(SYNC_METHODS)}, not {method!r}")
     transforms = {v: transforms[v] for v in sorted(transforms)}
@@ -661,6 +674,17 @@ def synchronise(
         connectivity=connectivity,
         warnings=messages,
     )
+
+
+def _procrustes_frames(clouds: Mapping[str, np.ndarray], reference: str, reflection: bool) -> dict[str, np.ndarray]:
+    """``T_i = R_ref^T R_i`` from generalised Procrustes: ``R_i`` takes specimen ``i`` onto the consensus, so
+    ``T_i`` takes it into the reference's frame and ``T_ref = I``."""
+    ids = sorted(clouds)
+    fit = generalised_procrustes([clouds[i] for i in ids], reflection=reflection, start=ids.index(reference))
+    back = fit.rotations[ids.index(reference)].T
+    frames = {i: back @ r for i, r in zip(ids, fit.rotations)}
+    frames[reference] = np.eye(len(back))
+    return frames
 
 
 def _dimension(graph: nx.Graph) -> int:

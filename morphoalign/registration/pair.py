@@ -11,11 +11,17 @@ from morphoalign.errors import ParameterError
 from morphoalign.registration.bounds import BOUND_NAMES, singular_values
 from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.local import align_local, refine, seed_alignment
+from morphoalign.registration.procrustes import best_orthogonal_fit
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
 
 #: Pairwise methods of :func:`align_pair` (the first is the default).
 METHODS = ("qbnb", "local", "rpm-htb")
+#: How the correspondence of :func:`align_pair` is found (the first is the default).  ``"search"``: the
+#: optimal permutation is searched with the rotation (outlines, semilandmarks, unordered points, meshes);
+#: ``"given"``: point ``i`` of ``P`` is point ``i`` of ``Q`` (homologous landmarks in one order, as geomorph
+#: and tpsDig keep them) and only the orthogonal map is fitted, in closed form.
+CORRESPONDENCES = ("search", "given")
 #: Transformation families of :func:`align_pair` (the first is the default).  ``"rigid"``: orthogonal
 #: ``R`` and ``t``; ``"similarity"`` and ``"affine"``: 2-D, by RPM-HTB only.
 TRANSFORMS = ("rigid", "similarity", "affine")
@@ -94,7 +100,7 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
                time_limit: float | None = None, max_boxes: int | None = None,
                initial_rotation=None, workers: int = 1, matches: int | None = None,
                overlap: float | None = None, transform: str = "rigid",
-               max_depth: int | None = None) -> PairAlignment:
+               max_depth: int | None = None, correspondence: str = "search") -> PairAlignment:
     """Globally optimal (certified) or local alignment of two clouds, all points or ``n_p`` of them matched.
 
     Minimises ``E(R, t, pi) = sum_i ||R p_i + t - q_pi(i)||^2`` over orthogonal
@@ -196,6 +202,19 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     max_depth : int, optional
         ``"rpm-htb"`` only: boxes this many bisections below the root are not
         split (the paper's stopping rule; default 10).
+    correspondence : {"search", "given"}
+        ``"search"``: the permutation is part of the optimum (the problem
+        above).  ``"given"``: ``p_i`` corresponds to ``q_i`` (homologous
+        landmarks in one order), and only ``R`` (and ``t``) are fitted: the
+        ordinary Procrustes problem ``min_R sum_i ||R p_i + t - q_i||^2``
+        over ``O(d)`` (``SO(d)`` without ``reflection``), solved in closed
+        form by the SVD of the cross-covariance
+        (:func:`morphoalign.registration.procrustes.best_orthogonal_fit`),
+        both determinants tried, so a mirrored specimen is detected from
+        ``det R = -1`` rather than absorbed by a free permutation.  Exact,
+        so ``lower_bound = energy`` and the result is certified;
+        ``method`` and ``bound`` are not used (``method`` of the result is
+        ``"procrustes"``).  Needs ``n == m`` and every point matched.
 
     Returns
     -------
@@ -238,7 +257,12 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if transform not in TRANSFORMS:
         raise ParameterError("transform", f"must be one of {', '.join(TRANSFORMS)}, not {transform!r}")
+    if correspondence not in CORRESPONDENCES:
+        raise ParameterError("correspondence", f"must be one of {', '.join(CORRESPONDENCES)}, not {correspondence!r}")
     k = _matched_count(matches, overlap, len(P), len(Q))
+    if correspondence == "given":
+        return _align_given(P, Q, k, start, method=method, rtol=rtol, atol=atol, reflection=reflection,
+                            transform=transform, max_depth=max_depth)
     if method == "rpm-htb" or transform != "rigid" or (k is not None and k < len(P)) or \
             (k is not None and len(P) != len(Q)):
         return _align_partial(P, Q, k, start, method=method, bound=bound, rtol=rtol, atol=atol,
@@ -329,6 +353,47 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     return _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy_n * energy_unit,
                    lower_n * energy_unit, atol_n * energy_unit, rtol, reflection, method, bound_name, evaluations,
                    per_depth, history, stop_reason, start, certified=gap_n <= max(atol_n, rtol * energy_n))
+
+
+def _align_given(P, Q, k, start, *, method, rtol, atol, reflection, transform, max_depth) -> PairAlignment:
+    """Ordinary Procrustes for the given correspondence ``p_i <-> q_i`` (see :func:`align_pair`).
+
+    The optimal ``t`` matches the centroids, and for the centred clouds the
+    best orthogonal ``R`` of each determinant is ``U diag(1, .., +-1) V^T``
+    from the SVD of ``Qc^T Pc`` (von Neumann's trace inequality); the better
+    of the two is returned, ties to the rotation.  ``O(n d^2)``.
+    """
+    n = len(P)
+    if len(Q) != n:
+        raise ParameterError("correspondence", f"'given' pairs point i of P with point i of Q, so both need the same "
+                                               f"number of points, not {n} and {len(Q)}")
+    if k is not None and k < n:
+        raise ParameterError("correspondence", "'given' matches every point in order; it does not go with a "
+                                               "partial matching (matches or overlap below 1)")
+    if method == "rpm-htb" or transform != TRANSFORMS[0] or max_depth is not None:
+        raise ParameterError("correspondence", "'given' fits a rigid map (method qbnb or local, transform rigid); "
+                                               "use 'search' for rpm-htb and its transforms")
+    if not rtol >= 0:
+        raise ValueError(f"rtol must be non-negative, got {rtol}")
+    if atol is not None and not atol >= 0:
+        raise ValueError(f"atol must be non-negative, got {atol}")
+    d = P.shape[1]
+    centroid_p, centroid_q = P.mean(axis=0), Q.mean(axis=0)
+    Pc, Qc = P - centroid_p, Q - centroid_q
+    identity = np.arange(n, dtype=np.int64)
+    scale = normalising_scale(Pc, Qc)
+    if scale == 0.0:
+        return _result(P, Q, centroid_p, centroid_q, np.eye(d), identity, 0.0, 0.0, atol or 0.0, rtol, reflection,
+                       "procrustes", "none", 1, [1], [(1, 0.0, 0.0)], "certified", start)
+    Pn, Qn = Pc / scale, Qc / scale
+    rotation = best_orthogonal_fit(Pn, Qn, reflection=reflection).rotation
+    energy_n = float(matched_energy(Pn, Qn, rotation[None], identity[None])[0])
+    energy_unit = scale * scale
+    atol_n = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn)) if atol is None else atol / energy_unit
+    energy = energy_n * energy_unit
+    # Closed form: the energy reached is the minimum (to rounding), so the bound is the energy itself.
+    return _result(P, Q, centroid_p, centroid_q, rotation, identity, energy, energy, atol_n * energy_unit, rtol,
+                   reflection, "procrustes", "none", 1, [1], [(1, energy, energy)], "certified", start)
 
 
 def _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy, lower, atol, rtol, reflection, method,

@@ -94,3 +94,84 @@ def best_orthogonal_fit(P: np.ndarray, Q: np.ndarray, *, reflection: bool = True
         if other.energy < best.energy:
             best = other
     return best
+
+
+@dataclass
+class GeneralisedProcrustes:
+    """Generalised Procrustes superimposition of specimens with a given correspondence.
+
+    Attributes
+    ----------
+    rotations : ndarray, shape (N, d, d)
+        Orthogonal ``R_i`` taking specimen ``i`` onto the consensus,
+        ``x_consensus = R_i x_i`` (``det R_i = -1`` for a reflection).
+    consensus : ndarray, shape (k, d)
+        The mean shape, centred, at unit centroid size.
+    energy : float
+        ``sum_i ||X_i R_i^T - consensus||^2`` at the end (squared units of
+        the clouds).
+    iterations : int
+        Sweeps done.
+    """
+
+    rotations: np.ndarray
+    consensus: np.ndarray
+    energy: float
+    iterations: int
+
+
+def generalised_procrustes(clouds, *, reflection: bool = True, start: int = 0, tolerance: float = 1e-12,
+                           max_iterations: int = 100) -> GeneralisedProcrustes:
+    """Rotate every specimen onto their common mean shape (GPA with the permutation fixed).
+
+    For centred clouds ``X_i`` (``k x d``, row ``j`` the same landmark in
+    every specimen) the rotation step of generalised Procrustes analysis
+    (Gower 1975; geomorph's ``gpagen``) minimises
+
+    .. math:: \\sum_i \\| X_i R_i^T - M \\|^2, \\qquad M = \\frac{1}{N} \\sum_i X_i R_i^T,
+
+    over orthogonal ``R_i``.  It alternates the consensus ``M`` (rescaled to
+    unit centroid size) and, for each specimen, the ordinary Procrustes fit
+    onto it (:func:`best_orthogonal_fit`: both determinants when
+    ``reflection``, so that a mirrored specimen is found as ``det R_i = -1``
+    instead of being forced into the wrong handedness).  Each sweep does
+    not increase the objective; it stops when the relative decrease is below
+    ``tolerance``.  The consensus starts as specimen ``start``, so the
+    result is deterministic and the frames need no further gauge than
+    ``R_start^T``.  Scaling is left to the caller (the clouds are expected
+    at unit centroid size).
+
+    Parameters
+    ----------
+    clouds : sequence of ndarray, each (k, d)
+        Centred clouds in one landmark order.
+    reflection : bool
+        Allow ``det R_i = -1``.
+    start : int
+        Index of the specimen whose shape starts the consensus.
+
+    Returns
+    -------
+    GeneralisedProcrustes
+
+    Notes
+    -----
+    ``O(N k d^2)`` per sweep; a handful of sweeps for real landmark data.
+    """
+    X = np.stack([np.asarray(c, dtype=np.float64) for c in clouds])
+    rotations = np.stack([np.eye(X.shape[2])] * len(X))
+    consensus = X[start].copy()
+    previous = np.inf
+    energy = np.inf
+    iterations = 0
+    for iterations in range(1, max_iterations + 1):
+        rotations = np.stack([best_orthogonal_fit(x, consensus, reflection=reflection).rotation for x in X])
+        moved = X @ np.transpose(rotations, (0, 2, 1))
+        mean = moved.mean(axis=0)
+        size = float(np.linalg.norm(mean))
+        energy = float(np.sum((moved - mean) ** 2))
+        consensus = mean / size if size > 0 else mean
+        if previous - energy <= tolerance * max(energy, 1e-300):
+            break
+        previous = energy
+    return GeneralisedProcrustes(rotations=rotations, consensus=consensus, energy=energy, iterations=iterations)

@@ -134,7 +134,8 @@ class PairAlignment:
     seconds : float
         Wall-clock time of the solve.
     method : str
-        ``"qbnb"``, ``"local"`` or ``"rpm-htb"``.
+        ``"qbnb"``, ``"local"`` or ``"rpm-htb"``; ``"procrustes"`` for a
+        given correspondence (closed form, no search).
     bound : str
         Name of the cube bound used, or ``"none"``.
     history : list of tuple

@@ -728,7 +728,9 @@ def page_tables(data: ReportData) -> list[Table]:
               f"Largest gaps first ({len(shown)} of {len(data.pairs)} pairs; all in pairs.csv)."),
         Table("Specimens", [heading for _, heading in _SPECIMEN_TABLE], _rows(data.specimens, _SPECIMEN_TABLE),
               [r.mirrored or r.outlier for r in data.specimens],
-              "Synchronisation residual (degrees): the (lower) median, over a specimen's closest certified pairs, of "
+              "Synchronisation residual (degrees): the (lower) median, over a specimen's "
+              + ("closest certified pairs" if any(r.certified for r in data.pairs) else
+                 "closest pairs (none is certified, so the residuals rest on unproven alignments)") + ", of "
               "the angle by which the pair's alignment disagrees with the synchronised frames (the angle of "
               f"T_i^T T_j R_ij); above {sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the "
               "specimen's transform to the common frame is a reflection."),
@@ -767,6 +769,15 @@ _METHODS = {"qbnb": "qbnb (certified global optimum)",
             "rpm-htb": "rpm-htb (Lian and Zuo's branch and bound, stopped by depth)"}
 
 
+_CORRESPONDENCES = {
+    "given": "given: point i of every specimen is the same landmark, in the file's order (as gpagen); mirror images "
+             "found from the determinant. For outlines or semilandmarks, run a new study with --correspondence search",
+    "search points": "search: the certified optimum over all correspondences. For homologous landmarks in one order, "
+                     "run a new study with --correspondence given",
+    "search": "search: the certified optimum over all correspondences of the sampled points",
+}
+
+
 def page_parameters(result: CollectionResult) -> dict[str, str]:
     """The run's parameters as a user would say them (``reference: medoid (alpha_03)``, ``time limit: none``)."""
     p = dict(result.parameters)
@@ -779,6 +790,14 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
         said["points per specimen"] = f"{p.pop('points')} (the given points, farthest-point sampled when more)"
     if "points" in p:
         said["points per specimen"] = f"{p.pop('points')} ({p.pop('sampling', 'surface')} sampling, seed {p.pop('seed', 0)})"
+    correspondence = p.pop("correspondence", "search")
+    said["correspondence"] = _CORRESPONDENCES[correspondence if correspondence == "given" else
+                                              "search points" if is_point_study(result) else "search"]
+    if correspondence == "given":
+        # Closed-form Procrustes: the search options played no part.
+        for key in ("method", "bound"):
+            p.pop(key, None)
+        said["method"] = "Procrustes with the points' own order (closed form, exact); frames by generalised Procrustes"
     if "method" in p:
         said["method"] = _METHODS.get(p["method"], str(p["method"]))
         p.pop("method")
