@@ -82,6 +82,9 @@ def _read_trimesh(path: Path, data: bytes):
     import trimesh
 
     file_type = path.suffix.lower().lstrip(".")
+    if file_type == "off":
+        # The reader accepts a file that ends early (fewer vertices or faces than its header declares).
+        _check_off_counts(path, data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
@@ -89,8 +92,6 @@ def _read_trimesh(path: Path, data: bytes):
                 trimesh.util.wrap_as_stream(data), file_type=file_type, process=False, force="mesh"
             )
         except Exception as exc:  # trimesh raises many types on corrupt input
-            if file_type == "off":
-                _check_off_counts(path, data)
             raise MeshError(path, f"unreadable or corrupt {file_type.upper()} file ({_plain_reason(exc)})") from None
     return loaded
 
@@ -109,7 +110,7 @@ def _check_off_counts(path: Path, data: bytes) -> None:
     or face lines than the header declares (a truncated file), or a line that is not numbers."""
     lines = [line.split("#", 1)[0].strip() for line in data.decode("latin-1").splitlines()]
     lines = [(number, line) for number, line in enumerate(lines, start=1) if line]
-    if not lines or not lines[0][1].upper().startswith("OFF"):
+    if not lines or not lines[0][1].upper().startswith("OFF") or "BINARY" in lines[0][1].upper():
         return
     head = lines[0][1][3:].split()
     rest = lines[1:]

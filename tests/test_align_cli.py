@@ -241,3 +241,23 @@ def test_a_resumed_align_keeps_the_reports_chosen_pair(folder, tmp_path, monkeyp
     assert (out / "report" / "pair_s03_s00.png").is_file()  # not replaced by the default pair
     assert "pair_s03_s00.png" in (out / "report" / "index.html").read_text()
     assert list((out / "report").glob("pair_*.png")) == [out / "report" / "pair_s03_s00.png"]
+
+
+def test_summary_names_what_stopped_each_uncertified_pair_and_how_to_lift_it(folder, tmp_path):
+    out = tmp_path / "out"
+    run = _align(folder, "--out", out, "--points", "40", "--workers", "1", "--time-limit", "1e-6", report=True)
+    assert run.exit_code == 0, run.output
+    assert "6 pair(s) not certified to --rtol 0.0001" in run.stdout
+    assert "6 stopped by --time-limit: run the same command without it" in run.stdout
+    page = (out / "report" / "index.html").read_text(encoding="utf-8")
+    # no certified pair: the residual note must not speak of certified pairs
+    assert "closest certified pairs" not in page and "none is certified" in page
+
+
+def test_stop_advice_covers_every_reason_a_collection_can_stop():
+    from morphoalign.cli import STOP_ADVICE
+    from morphoalign.registration.result import STOP_REASONS
+
+    # every reason but success, the evaluation budget (a collection sets none) and the local method (no search)
+    assert set(STOP_ADVICE) == set(STOP_REASONS) - {"certified", "evaluation budget", "local"}
+    assert "--time-limit does not" in STOP_ADVICE["box limit"]

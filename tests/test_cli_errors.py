@@ -102,3 +102,20 @@ def test_pair_json_below_a_file(tmp_path, blocker):
     assert result.exit_code == 1 and isinstance(result.exception, SystemExit)
     last = result.output.strip().splitlines()[-1]
     assert last.startswith(f"Error: --json {target}: cannot write") and f"{blocker} is a file" in last
+
+
+@pytest.mark.parametrize("keep, expected", [
+    (0.2, "truncated OFF file (the header declares 42 vertices, the file holds"),
+    (0.9, "truncated OFF file (the header declares 80 faces, the file holds"),
+])
+def test_a_truncated_off_file_is_named_in_one_plain_line(tmp_path, keep, expected):
+    mesh = trimesh.creation.icosphere(subdivisions=1)
+    text = "OFF\n" + f"{len(mesh.vertices)} {len(mesh.faces)} 0\n" + "".join(
+        f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in mesh.vertices) + "".join(f"3 {a} {b} {c}\n" for a, b, c in mesh.faces)
+    lines = text.splitlines(keepends=True)
+    (tmp_path / "broken.off").write_text("".join(lines[:int(keep * len(lines))]))
+    mesh.export(tmp_path / "whole.ply")
+    result = CliRunner().invoke(cli, ["pair", str(tmp_path / "broken.off"), str(tmp_path / "whole.ply")])
+    _assert_one_line_error(result, "broken.off", expected)
+    for word in ("array", "shape", "sequence", "dimension"):
+        assert word not in result.output

@@ -705,3 +705,53 @@ def test_large_study_report_is_complete_and_light(study_of_120, tmp_path):
     index = summary.index.read_text(encoding="utf-8")
     assert index.count("<tr") < 3 * MAX_PAIR_ROWS + 200  # tables are capped; every row is in the CSVs
     assert (summary.report_dir / "mds.csv").read_text().count("\n") == 1 + 120
+
+
+def test_a_large_gallery_is_split_into_pages_of_a_legible_size(collection, tmp_path, backend, monkeypatch):
+    from morphoalign.report import figures as figures_module
+
+    drawn = []
+    compose = figures_module.gallery_figure
+
+    def recording(rows, labels, *args):
+        drawn.append((list(labels), args[-3], args[-1].name))
+        return compose(rows, labels, *args)
+
+    monkeypatch.setattr(figures_module, "GALLERY_PAGE", 2)
+    monkeypatch.setattr(figures_module, "gallery_figure", recording)
+    n = len(collection.specimens)
+    assert n > 2
+    summary = build_report(collection, tmp_path / "out", dpi=60, size=(8.0, 6.0))
+    pages = figures_module.gallery_pages(n)
+    names = [figures_module.gallery_page_file("gallery.png", k) for k in range(1, len(pages) + 1)]
+    assert [name for _, _, name in drawn] == names
+    assert [labels for labels, _, _ in drawn] == [collection.specimens[p.start:p.stop] for p in pages]
+    first = drawn[0][1]
+    assert first.rows == -(-2 // first.columns)  # laid out for a page of two, not for all n
+    for (labels, layout, name) in drawn:
+        # every page laid out as a one-page gallery of two specimens (the last one may have fewer rows)
+        assert (layout.columns, layout.tile_widths, layout.tile_height) == (first.columns, first.tile_widths,
+                                                                           first.tile_height)
+        _assert_picture(summary.report_dir / name, (layout.width_px, layout.height_px))
+    assert set(names) <= _links(summary.index)
+    assert f"page {len(pages)} of {len(pages)}" in summary.index.read_text(encoding="utf-8")
+    # a report drawn again on one page removes the pages it no longer has
+    monkeypatch.setattr(figures_module, "GALLERY_PAGE", 24)
+    build_report(collection, tmp_path / "out", dpi=60, size=(8.0, 6.0))
+    assert [p.name for p in summary.report_dir.glob("gallery*.png")] == ["gallery.png"]
+
+
+def test_gallery_pages_of_a_116_specimen_study_stay_at_page_size():
+    from morphoalign.report.figures import GALLERY_PAGE, gallery_pages
+
+    style = FigureStyle(dpi=150, size=(8.0, 6.0))
+    pages = gallery_pages(116)
+    assert [len(p) for p in pages] == [GALLERY_PAGE] * (116 // GALLERY_PAGE) + [116 % GALLERY_PAGE]
+    assert [i for p in pages for i in p] == list(range(116))
+    layout = gallery_layout(len(pages[0]), [0.6, 0.5, 0.6], 0.5, style)
+    # a page a screen or a printed sheet holds (at most 12 x 14 inches), tiles at least an inch high, and far
+    # smaller than the one mosaic of all 116
+    assert layout.width_px <= 12 * 150 and layout.height_px <= 14 * 150
+    assert layout.tile_height >= 150
+    whole = gallery_layout(116, [0.6, 0.5, 0.6], 0.5, style)
+    assert whole.width_px * whole.height_px > 3 * layout.width_px * layout.height_px

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
+import math
 import os
 import re
 import shutil
@@ -451,7 +453,10 @@ def _draw_gallery(data: ReportData, style: FigureStyle, path: Path) -> None:
     from morphoalign.report.render import TileMesh, render_tiles
 
     frame = data.frame
-    layout = fig.gallery_layout(len(data.ids), frame.half_widths, frame.half_height, style)
+    pages = fig.gallery_pages(len(data.ids))
+    # One layout for every page (the tiles of one render stream share their sizes); the last page only has
+    # fewer rows.
+    layout = fig.gallery_layout(len(pages[0]), frame.half_widths, frame.half_height, style)
     tile_notes: list[str] = []
 
     def tiles():
@@ -463,8 +468,37 @@ def _draw_gallery(data: ReportData, style: FigureStyle, path: Path) -> None:
             yield TileMesh(vertices=vertices, faces=faces)
 
     rows = render_tiles(tiles(), frame.views, parallel_scale=frame.half_height, sizes=layout.sizes)
-    fig.gallery_figure(rows, data.ids, data.mirrored, tile_notes, [v.name for v in frame.views], data.reference,
-                       layout, style, path)
+    for number, page in enumerate(pages, start=1):
+        page_layout = dataclasses.replace(layout, rows=math.ceil(len(page) / layout.columns))
+        page_rows = list(itertools.islice(rows, len(page)))
+        fig.gallery_figure(page_rows, data.ids[page.start:page.stop], data.mirrored[page.start:page.stop],
+                           tile_notes[page.start:page.stop], [v.name for v in frame.views], data.reference,
+                           page_layout, style, path.with_name(fig.gallery_page_file(path.name, number)))
+
+
+def residual_pairs(data: ReportData) -> str:
+    """Which pairs a specimen's synchronisation residual is the median over, in words (the certified ones when
+    any is, as :func:`morphoalign.collection.sync.synchronise` chooses them)."""
+    if any(r.certified for r in data.pairs):
+        return "closest certified pairs"
+    return "closest pairs (none is certified, so the residuals rest on unproven alignments)"
+
+
+def _gallery_entries(entries: list[tuple[str, str, str]], folder: Path) -> list[tuple[str, str, str]]:
+    """The page's gallery entry, and one per further page of the gallery found in ``folder``."""
+    expanded = []
+    for name, title, caption in entries:
+        expanded.append((name, title, caption))
+        if name != GALLERY_FILE:
+            continue
+        more = []
+        while (folder / fig.gallery_page_file(name, len(more) + 2)).exists():
+            more.append(fig.gallery_page_file(name, len(more) + 2))
+        if more:
+            pages = len(more) + 1
+            expanded[-1] = (name, f"{title} (page 1 of {pages}, {fig.GALLERY_PAGE} specimens a page)", caption)
+            expanded += [(page, f"{title} (page {k} of {pages})", "") for k, page in enumerate(more, start=2)]
+    return expanded
 
 
 def _draw_overlay(data: ReportData, style: FigureStyle, path: Path) -> None:
@@ -557,14 +591,17 @@ def _overlay_caption(data: ReportData) -> str:
             "other in Procrustes distance) drawn in colour, seen along the reference's principal axes.")
 
 
+#: The gallery's (first page's) file; further pages are :func:`~morphoalign.report.figures.gallery_page_file`.
+GALLERY_FILE = "gallery.png"
+
 #: The report's figures, in page order.
 FIGURES = (
     FigureSpec(
-        "gallery", "gallery.png", "Alignment gallery",
+        "gallery", GALLERY_FILE, "Alignment gallery",
         "Every specimen's mesh in the common frame (unit centroid size), seen along the reference's three "
         "principal axes with the same scale and lighting. Mirrored specimens (reflected relative to the reference) "
         "are labelled in vermillion with a dashed frame; the reference is in bold.",
-        _draw_gallery, needs_rendering=True),
+        _draw_gallery, needs_rendering=True, pattern="gallery*.png"),
     FigureSpec("overlay", "overlay.png", "Sampled clouds in the common frame", _overlay_caption, _draw_overlay),
     FigureSpec(
         "pair", _pair_file("pair"), lambda d: f"Correspondences of {d.pair.a} and {d.pair.b}",
@@ -604,8 +641,9 @@ FIGURES = (
         _draw_landmarks),
     FigureSpec(
         "residuals", "residuals.png", "Synchronisation residuals",
-        lambda d: "Left: each specimen's synchronisation residual, the (lower) median angle by which its closest "
-                  f"certified pairs ({residual_neighbours(len(d.ids))} of them) disagree with the synchronised frames, "
+        lambda d: "Left: each specimen's synchronisation residual, the (lower) median angle by which its "
+                  f"{residual_pairs(d)} ({residual_neighbours(len(d.ids))} of them) disagree with the synchronised "
+                  "frames, "
                   f"sorted, against the outlier threshold of {d.result.sync.threshold:.3g} degrees. Right: the "
                   "disagreement of every pair (between very different shapes, optimal alignments need not agree).",
         _draw_residuals),
@@ -729,8 +767,7 @@ def page_tables(data: ReportData) -> list[Table]:
         Table("Specimens", [heading for _, heading in _SPECIMEN_TABLE], _rows(data.specimens, _SPECIMEN_TABLE),
               [r.mirrored or r.outlier for r in data.specimens],
               "Synchronisation residual (degrees): the (lower) median, over a specimen's "
-              + ("closest certified pairs" if any(r.certified for r in data.pairs) else
-                 "closest pairs (none is certified, so the residuals rest on unproven alignments)") + ", of "
+              + residual_pairs(data) + ", of "
               "the angle by which the pair's alignment disagrees with the synchronised frames (the angle of "
               f"T_i^T T_j R_ij); above {sync.threshold:.3g} degrees the specimen is an outlier. Mirrored: the "
               "specimen's transform to the common frame is a reflection."),
@@ -861,8 +898,9 @@ def _write_page(data: ReportData, figures: list[Figure], problems: list[FigurePr
                                   zip(data.ids, data.mds.coordinates[:, :2])])
     entries = [(f.path.name, f.title, f.caption) for f in figures if f.path.exists()]
     if data.notes:
-        entries = [(n, t, c + " Notes: " + "; ".join(data.notes) + ".") if n == "gallery.png" else (n, t, c)
+        entries = [(n, t, c + " Notes: " + "; ".join(data.notes) + ".") if n == GALLERY_FILE else (n, t, c)
                    for n, t, c in entries]
+    entries = _gallery_entries(entries, folder)
     write_index(
         folder / "index.html",
         title="morphoalign report",

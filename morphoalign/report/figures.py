@@ -117,10 +117,31 @@ class GalleryLayout:
         return x + sum(self.tile_widths[:view]), y + self.label_px, self.tile_widths[view], self.tile_height
 
 
+#: Specimens on one page of the gallery: beyond it the gallery is split into pages of this many, each
+#: drawn at the size of a one-page gallery of this many, so that tiles and labels stay legible however large
+#: the study (a single mosaic of 116 specimens was 3,810 x 3,828 pixels with thumbnails under an inch).
+GALLERY_PAGE = 24
+
+
+def gallery_pages(n: int, page: int | None = None) -> list[range]:
+    """The specimens (as index ranges, in order) of each page of an ``n``-specimen gallery, ``page``
+    (default :data:`GALLERY_PAGE`) a page."""
+    page = GALLERY_PAGE if page is None else page
+    return [range(start, min(start + page, n)) for start in range(0, n, page)] or [range(0)]
+
+
+def gallery_page_file(filename: str, page: int) -> str:
+    """``gallery.png`` for the first page, ``gallery_2.png``, ``gallery_3.png`` ... for the next ones."""
+    if page == 1:
+        return filename
+    stem, dot, suffix = filename.rpartition(".")
+    return f"{stem}_{page}{dot}{suffix}"
+
+
 def gallery_layout(
     n: int, half_widths: list[float], half_height: float, style: FigureStyle, min_tile_in: float = 1.0
 ) -> GalleryLayout:
-    """Layout for ``n`` specimens, one tile per view.
+    """Layout for ``n`` specimens, one tile per view (of one page: ``n`` up to :data:`GALLERY_PAGE`).
 
     Parameters
     ----------
