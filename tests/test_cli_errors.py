@@ -110,8 +110,9 @@ def test_pair_json_below_a_file(tmp_path, blocker):
 ])
 def test_a_truncated_off_file_is_named_in_one_plain_line(tmp_path, keep, expected):
     mesh = trimesh.creation.icosphere(subdivisions=1)
-    text = "OFF\n" + f"{len(mesh.vertices)} {len(mesh.faces)} 0\n" + "".join(
-        f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in mesh.vertices) + "".join(f"3 {a} {b} {c}\n" for a, b, c in mesh.faces)
+    vertices = "".join(f"{float(x)!r} {float(y)!r} {float(z)!r}\n" for x, y, z in mesh.vertices)
+    faces = "".join(f"3 {a} {b} {c}\n" for a, b, c in mesh.faces)
+    text = f"OFF\n{len(mesh.vertices)} {len(mesh.faces)} 0\n" + vertices + faces
     lines = text.splitlines(keepends=True)
     (tmp_path / "broken.off").write_text("".join(lines[:int(keep * len(lines))]))
     mesh.export(tmp_path / "whole.ply")
