@@ -642,6 +642,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     from morphoalign.collection.inputs import choose_correspondence, load_one, pair_study
     from morphoalign.io import atomic_write_text
     from morphoalign.registration.pair import align_pair
+    from morphoalign.registration.result import proof_words
     from morphoalign.sampling import check_sample_size, sample_specimens
 
     if points is not None:
@@ -670,6 +671,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
         "lower_bound": result.lower_bound,
         "gap": result.gap,
         "certified": result.certified,
+        "proof": proof_words(result.energy, result.lower_bound, result.certified, result.stop_reason),
+        "stop_reason": result.stop_reason,
         "reflection": result.is_reflection,
         "evaluations": result.evaluations,
         "seconds": result.seconds,
@@ -691,7 +694,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
         click.echo(f"  matrix      {rows[0]}   ({transform}, centred unit-size clouds: b = matrix [a; 1])")
         for row in rows[1:]:
             click.echo(f"              {row}")
-    click.echo(f"  certified   {'yes' if result.certified else 'no'}")
+    click.echo(f"  certified   {proof_words(result.energy, result.lower_bound, result.certified, result.stop_reason)}")
     click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
     click.echo(f"  evaluations {result.evaluations}")
     click.echo(f"  seconds     {result.seconds:.3f}")

@@ -192,3 +192,18 @@ def test_cli_pair_similarity_of_plane_point_sets(tmp_path):
     np.testing.assert_allclose(matrix[:2, 2], 0.0, atol=1e-6)
     refused = CliRunner().invoke(cli, args[:5] + ["--transform", "affine"])
     assert refused.exit_code == 2 and "--transform" in refused.output and "rpm-htb" in refused.output
+
+
+def test_pair_stopped_early_says_how_much_it_knows(tmp_path):
+    for i in range(2):
+        mesh = trimesh.creation.icosphere(subdivisions=2)
+        mesh.vertices *= [1.0 + 0.3 * i, 1.0, 0.6]
+        mesh.export(tmp_path / f"s{i}.ply")
+    result = CliRunner().invoke(cli, ["pair", str(tmp_path / "s0.ply"), str(tmp_path / "s1.ply"), "--points", "30",
+                                      "--time-limit", "1e-6", "--json", str(tmp_path / "p.json")])
+    assert result.exit_code == 0, result.output
+    doc = json.loads((tmp_path / "p.json").read_text())
+    assert doc["stop_reason"] == "time limit" and not doc["certified"]
+    # the invariant bound still holds: the optimum is bracketed, and the words give the bracket
+    assert f"certified   no, stopped by the time limit: the optimum lies between {doc['lower_bound']:.6g}" in result.output
+    assert doc["proof"] in result.output

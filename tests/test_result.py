@@ -107,3 +107,17 @@ def test_initial_rotation_refines_a_dense_sample_from_a_sparse_certificate():
         morphoalign.align_pair(P, Q, initial_rotation=2 * np.eye(3))
     with pytest.raises(ValueError, match="reflection=False"):
         morphoalign.align_pair(P, Q, initial_rotation=-np.eye(3), reflection=False)
+
+
+def test_proof_words_say_how_much_a_result_knows():
+    from morphoalign.registration.result import STOP_REASONS, STOPPED_BY, proof_words
+
+    assert set(STOPPED_BY) == set(STOP_REASONS) - {"certified", "local"}
+    assert proof_words(1.0, 0.9999, True, "certified") == "yes"
+    assert proof_words(2.0, 0.0, False, "time limit") == (
+        "no bound yet, stopped by the time limit: this pose is the best found, not proven")
+    # a gap above the energy bounds nothing either
+    assert proof_words(2.0, -1.0, False, "box limit").startswith("no bound yet, stopped by the cap on live boxes")
+    words = proof_words(2.0, 1.5, False, "time limit")
+    assert "between 1.5 and 2" in words and "25%" in words
+    assert "local method proves nothing" in proof_words(1.0, 0.1, False, "local")

@@ -35,6 +35,32 @@ def relative_gap(gap: float, energy: float) -> float:
     return gap / float(energy) if energy > 0 else float("inf")
 
 
+#: How a search that did not certify its result stopped, in words (keys: :data:`STOP_REASONS`).
+STOPPED_BY = {"evaluation budget": "stopped by the evaluation budget", "time limit": "stopped by the time limit",
+              "box limit": "stopped by the cap on live boxes", "resolution": "stopped at the solver's resolution",
+              "max depth": "stopped at the depth limit"}
+
+
+def proof_words(energy: float, lower_bound: float, certified: bool, stop_reason: str) -> str:
+    """What a result proves, in words: ``"yes"``; a relative gap that bounds the optimum; or nothing yet.
+
+    A search stopped by a budget still returns its best pose.  With a lower
+    bound of 0 (or one that leaves a gap at least the energy itself) nothing
+    is known about how far that pose is from the optimum, and "not
+    certified" alone would read as "nearly": this says so.
+    """
+    if certified:
+        return "yes"
+    if stop_reason == "local":
+        return "no: a local method proves nothing (this pose is the best it found)"
+    why = f", {STOPPED_BY[stop_reason]}" if stop_reason in STOPPED_BY else ""
+    gap = max(float(energy) - float(lower_bound), 0.0)
+    if lower_bound <= 0.0 or gap >= energy:
+        return f"no bound yet{why}: this pose is the best found, not proven"
+    return (f"no{why}: the optimum lies between {float(lower_bound):.6g} and {float(energy):.6g}, "
+            f"this pose within {100.0 * relative_gap(gap, energy):.3g}% of it")
+
+
 def inverse_permutation(permutation: np.ndarray, size: int | None = None) -> np.ndarray:
     """Inverse of a (partial) one-to-one map ``i -> permutation[i]``.
 
