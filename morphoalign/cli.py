@@ -449,7 +449,9 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
     if summary.pairs_resolved:
         click.echo(f"solved {summary.pairs_resolved} stored pair(s) again for the tighter tolerance or time limit")
     certified = summary.pairs_total - len(summary.uncertified)
-    click.echo(f"correspondence: {correspondence_note(summary.correspondence, summary.kind)}")
+    if summary.kind == "points":
+        # (meshes are always searched: nothing to choose)
+        click.echo(f"correspondence: {correspondence_note(summary.correspondence, summary.kind)}")
     if summary.correspondence == "given":
         group = f"SO({summary.dimension})" if no_reflection else f"O({summary.dimension})"
         click.echo(f"{summary.pairs_total} pairs fitted exactly by Procrustes over {group}; frames by generalised "
@@ -682,7 +684,8 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.echo(f"  energy      {result.energy:.6g}")
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
-    click.echo(f"  correspondence {correspondence_note(correspondence, study.kind)}")
+    if study.kind == "points":
+        click.echo(f"  correspondence {correspondence_note(correspondence, study.kind)}")
     if result.matches < points:
         # the motion acts on the centred clouds: b - centroid_b = R (a - centroid_a) + translation
         summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist(),
