@@ -1,5 +1,7 @@
 """fit_fragment: certified rigid closest-point fits against an independent oracle and known transforms."""
 
+import time
+
 import numpy as np
 import pytest
 from registration_oracles import random_rotation
@@ -7,6 +9,9 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from morphoalign import FragmentFit, fit_fragment
+from morphoalign.closest import build_model_index
+from morphoalign.errors import ParameterError
+from morphoalign.registration.fragment import DISTINCT_ANGLE, NO_BOUND, distinct_poses
 from morphoalign.io import load_mesh
 from morphoalign.sampling import farthest_point_sampling
 
@@ -116,7 +121,7 @@ def test_known_transform_is_recovered(molar, fraction):
     fragment = part[farthest_point_sampling(part, 30)] + rng.normal(size=(30, 3)) * 1e-3 * size
     R, t = random_rotation(rng), rng.normal(size=3) * size
     moved = fragment @ R.T + t
-    fit = fit_fragment(moved, molar, rtol=0.05)
+    fit = fit_fragment(moved, molar, rtol=0.05, reflection=False)
     assert fit.certified and not fit.reflection
     placed = fit.apply(moved)
     assert np.max(np.linalg.norm(placed - fragment, axis=1)) < 0.01 * size
@@ -130,7 +135,7 @@ def test_mirrored_fragment_is_found_and_flagged(molar):
     fragment = part[farthest_point_sampling(part, 30)] + rng.normal(size=(30, 3)) * 1e-3 * size
     mirror = np.diag([-1.0, 1.0, 1.0])
     moved = fragment @ (random_rotation(rng) @ mirror).T + rng.normal(size=3) * size
-    fit = fit_fragment(moved, molar, rtol=0.05, reflection=True)
+    fit = fit_fragment(moved, molar, rtol=0.05)  # reflections are allowed by default, as on the command line
     assert fit.certified and fit.reflection
     assert np.linalg.det(fit.rotation) < 0
     assert np.max(np.linalg.norm(fit.apply(moved) - fragment, axis=1)) < 0.01 * size
@@ -151,6 +156,45 @@ def test_result_round_trips_and_applies():
     assert fit.rmse == pytest.approx(np.sqrt(fit.energy / 6))
     assert fit.gap == pytest.approx(fit.energy - fit.lower_bound)
     assert 0 <= fit.lower_bound <= fit.energy
+    assert len(again.alternatives) == len(fit.alternatives)
+    for a, b in zip(again.alternatives, fit.alternatives):
+        assert np.array_equal(a.rotation, b.rotation) and a.energy == b.energy and a.angle == b.angle
+
+
+def test_alternatives_are_distinct_poses_no_better_than_the_fit():
+    """The other poses: exact energies of their transforms, at least the fit's, sorted, far enough apart."""
+    rng = np.random.default_rng(12)
+    Q = _surface(rng, 150)
+    P = Q[rng.permutation(150)[:10]] @ random_rotation(rng).T + rng.normal(size=3)
+    fit = fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000)
+    tree = cKDTree(Q)
+    assert fit.alternatives
+    energies = [a.energy for a in fit.alternatives]
+    assert energies == sorted(energies) and energies[0] >= fit.energy
+    poses = [(fit.rotation, fit.reflection)] + [(a.rotation, a.reflection) for a in fit.alternatives]
+    for i, a in enumerate(fit.alternatives, start=1):
+        assert a.energy == pytest.approx(_energy(P, tree, a.rotation, a.translation, 10), rel=1e-9, abs=1e-15)
+        assert a.rmse == pytest.approx(np.sqrt(a.energy / 10))
+        assert a.reflection == (np.linalg.det(a.rotation) < 0)
+        for j, (other, mirrored) in enumerate(poses[:i]):
+            if mirrored == a.reflection:  # same handedness: more than DISTINCT_ANGLE apart
+                M = other.T @ a.rotation
+                angle = np.degrees(Rotation.from_matrix(M).magnitude())
+                assert angle > DISTINCT_ANGLE
+                if j == 0:
+                    assert a.angle == pytest.approx(angle, abs=1e-6)
+
+
+def test_distinct_poses_drops_near_copies():
+    R = Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix()
+    near = Rotation.from_rotvec([0.0, 0.0, np.radians(DISTINCT_ANGLE) + 0.05]).as_matrix()  # 10 - 15 degrees from R
+    far = Rotation.from_rotvec([0.0, 0.0, np.radians(DISTINCT_ANGLE) + 0.2]).as_matrix()
+    mirrored = R @ np.diag([1.0, 1.0, -1.0])
+    t = np.zeros(3)
+    kept = distinct_poses((1.0, R, t), [(3.0, far, t), (2.0, near, t), (2.5, mirrored, t), (4.0, far, t)])
+    # near is within DISTINCT_ANGLE of R; the mirrored pose is distinct whatever its angle; far once
+    assert [k[0] for k in kept] == [2.5, 3.0]
+    assert kept[1][3] == pytest.approx(np.degrees(0.2 + np.radians(DISTINCT_ANGLE) - 0.1))
 
 
 def test_deterministic():
@@ -171,22 +215,52 @@ def test_budget_stops_uncertified():
     fit = fit_fragment(P, Q, rtol=1e-6, max_evaluations=50)
     assert not fit.certified and fit.stop_reason == "evaluation budget"
     assert fit.lower_bound <= fit.energy
+    assert fit.lower_bound == 0 and fit.verdict == NO_BOUND  # said in words
+    lookups = fit_fragment(P, Q, rtol=1e-6, max_lookups=500)  # 500 look-ups of 10 points: the same 50 boxes
+    assert lookups.inner_evaluations == fit.inner_evaluations and lookups.stop_reason == "evaluation budget"
+
+
+def test_time_limit_is_kept():
+    """A search that cannot certify stops at its time limit: the search, the seed's ICP and the final evaluation."""
+    rng = np.random.default_rng(6)
+    Q = _surface(rng, 3000)
+    P = rng.normal(size=(200, 3))
+    index = build_model_index(Q)  # its build is counted too but cannot be interrupted: built beforehand
+    fit_fragment(P[:10], Q, time_limit=0.5, index=index)  # compiled and cached before timing
+    for limit in (0.3, 1.5):
+        start = time.perf_counter()
+        fit = fit_fragment(P, Q, rtol=0.0, time_limit=limit, max_lookups=None, index=index)
+        elapsed = time.perf_counter() - start
+        assert not fit.certified and fit.stop_reason == "time limit"
+        # overrun: one chunk of inner boxes and one ICP iteration (milliseconds here), with slack for a busy machine
+        assert elapsed < limit + 0.25 * limit + 0.2, elapsed
 
 
 @pytest.mark.parametrize("kwargs, word", [
     ({"trim": 1.0}, "trim"), ({"rtol": -1.0}, "rtol"), ({"max_evaluations": 0}, "max_evaluations"),
+    ({"max_lookups": 0}, "max_lookups"),
     ({"time_limit": 0.0}, "time_limit"), ({"grid_size": 1}, "grid_size"), ({"workers": 0}, "workers"),
 ])
 def test_bad_options(kwargs, word):
-    with pytest.raises(ValueError, match=word):
-        fit_fragment(np.zeros((3, 3)) + np.arange(3)[:, None], np.eye(3), **kwargs)
+    with pytest.raises(ParameterError, match=word):
+        fit_fragment(np.eye(3), np.eye(3), **kwargs)
 
 
-@pytest.mark.parametrize("bad, word", [(np.zeros((0, 3)), "fragment"), (np.zeros((4, 2)), "fragment"),
-                                       (np.full((4, 3), np.nan), "fragment")])
-def test_bad_points(bad, word):
-    with pytest.raises(ValueError, match=word):
-        fit_fragment(bad, np.eye(3))
+@pytest.mark.parametrize("fragment, model, problem", [
+    (np.zeros((0, 3)), np.eye(3), "fragment: is empty"),
+    (np.zeros((4, 2)), np.eye(3), "fragment: must have shape"),
+    (np.full((4, 3), np.nan), np.eye(3), "fragment: contains NaN"),
+    (np.eye(3)[:2], np.eye(3), "fragment: needs at least 3 points, got 2"),
+    (np.outer(np.arange(5.0), [1.0, 2.0, 3.0]), np.eye(3), "fragment: its points lie on one line"),
+    (np.ones((5, 3)), np.eye(3), "fragment: its points lie on one line"),
+    (np.eye(3), np.ones((50, 3)), "model: all its points coincide"),
+    (np.eye(3), np.r_[np.eye(3), [[np.inf, 0, 0]]], "model: contains NaN"),
+])
+def test_degenerate_input_is_refused_at_once(fragment, model, problem):
+    start = time.perf_counter()
+    with pytest.raises(ParameterError, match=problem):
+        fit_fragment(fragment, model, time_limit=3)
+    assert time.perf_counter() - start < 1.0  # refused before any index or search is built
 
 
 def test_trimming_ignores_outliers():
@@ -198,11 +272,11 @@ def test_trimming_ignores_outliers():
     fragment = np.vstack([surface + rng.normal(size=surface.shape) * 0.003, outliers])  # the last 3 off the model
     R, t = random_rotation(rng), rng.normal(size=3)
     moved = fragment @ R.T + t
-    trimmed = fit_fragment(moved, Q, rtol=1e-2, trim=3 / 18)
+    trimmed = fit_fragment(moved, Q, rtol=1e-2, trim=3 / 18, reflection=False)
     assert trimmed.certified and not trimmed.reflection
     assert np.array_equal(trimmed.inliers, np.arange(15))
     assert np.max(np.linalg.norm(trimmed.apply(moved[:15]) - surface, axis=1)) < 0.02
-    plain = fit_fragment(moved, Q, rtol=1e-2)
+    plain = fit_fragment(moved, Q, rtol=1e-2, reflection=False)
     assert plain.certified and len(plain.inliers) == 18
     # the certified untrimmed optimum is another transform: it moves the surface points far off their places
     assert np.max(np.linalg.norm(plain.apply(moved[:15]) - surface, axis=1)) > 0.3

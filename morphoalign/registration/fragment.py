@@ -40,9 +40,19 @@ and the joint (Go-ICP) bound over the rotation cube times the box plus
   (on Go-ICP's bunny with noise 0.05 the principal-axis seed stops at three
   times the optimum, and the search takes twice as long to get below it).
 
-Budgets (``max_evaluations``, ``time_limit``) are kept by the outer problem:
-once spent, the remaining cubes keep their parents' bounds and are not split,
-so the returned lower bound stays certified.
+Budgets (``max_evaluations``, ``max_lookups``, by default
+:data:`MAX_LOOKUPS`, and ``time_limit``) are kept by the outer problem: once spent, the remaining
+cubes keep their parents' bounds and are not split, so the returned lower
+bound stays certified.  The deadline also reaches the seed's ICP, the inner
+searches (whose unevaluated boxes keep their parents' bounds, still valid)
+and the polishing ICP.
+
+What is not proven is said: the result's ``verdict`` states the interval
+known to hold the minimum, or that there is no bound yet (lower bound 0),
+and ``alternatives`` lists the best other poses met on the way (every ICP
+result with all points: the seed's starts and each round's polish), more
+than :data:`DISTINCT_ANGLE` degrees apart, so that a fit whose answer is one
+of several nearly equal poses shows it.
 
 Closest points (:mod:`morphoalign.closest`).  With a distance grid every
 point's distance is first bracketed ``l_i <= d_i <= u_i`` from the grid
@@ -114,6 +124,15 @@ SEED_ITERATIONS = 30
 SEED_REFINED = 3
 #: Fewest translation boxes per thread worth a thread of their own.
 PARALLEL_BOXES = 256
+#: Default budget of :func:`fit_fragment` in closest-point look-ups: translation boxes times fragment points
+#: (a box costs ``n`` grid look-ups).  About 1 to 3 minutes on two cores of a 2020s Xeon.
+MAX_LOOKUPS = 2_000_000_000
+#: Distinct poses kept besides the returned one (:attr:`FragmentFit.alternatives`).
+ALTERNATIVES = 3
+#: Two poses are distinct when their rotations are more than this many degrees apart (or of opposite handedness).
+DISTINCT_ANGLE = 15.0
+#: The verdict of a fit whose lower bound is 0: nothing is proven about its pose.
+NO_BOUND = "no bound yet: this pose is the best found, not proven"
 
 
 # ---------------------------------------------------------------------------
@@ -258,12 +277,15 @@ def trimmed_energy(index: ModelIndex, points: np.ndarray, inliers: int):
 
 
 def icp(P: np.ndarray, index: ModelIndex, rotation: np.ndarray, translation: np.ndarray, inliers: int,
-        *, max_iterations: int = ICP_ITERATIONS) -> tuple[np.ndarray, np.ndarray, float, int]:
+        *, max_iterations: int = ICP_ITERATIONS,
+        deadline: float | None = None) -> tuple[np.ndarray, np.ndarray, float, int]:
     """Trimmed ICP from ``(rotation, translation)`` with exact closest points.
 
     Alternates the closest points of the ``k`` best-fitting fragment points and
     the Procrustes fit (keeping ``det(rotation)``) of those pairs; neither step
-    raises the trimmed energy.  Returns ``(R, t, energy, iterations)``.
+    raises the trimmed energy.  No iteration starts after ``deadline`` (a
+    ``time.perf_counter()`` value); the energy of the start is always
+    evaluated.  Returns ``(R, t, energy, iterations)``.
     """
     determinant = 1 if np.linalg.det(rotation) > 0 else -1
     R = np.asarray(rotation, dtype=np.float64)
@@ -271,6 +293,9 @@ def icp(P: np.ndarray, index: ModelIndex, rotation: np.ndarray, translation: np.
     energy, rows, which = trimmed_energy(index, P @ R.T + t, inliers)
     iterations = 0
     for iterations in range(1, max_iterations + 1):
+        if deadline is not None and time.perf_counter() > deadline:
+            iterations -= 1
+            break
         A = P[rows]
         B = index.points[which[rows]]
         ca, cb = A.mean(axis=0), B.mean(axis=0)
@@ -306,6 +331,8 @@ class _Context:
     inner_evaluations: int = 0
     exact_evaluations: int = 0
     exact_queries: int = 0
+    #: ``(energy, R, t)`` of every ICP result with all points (centred fragment): the candidate poses.
+    poses: list = field(default_factory=list)
 
     def grid_arrays(self) -> tuple:
         grid = self.index.grid
@@ -471,8 +498,9 @@ class RotationSearch:
             seed = {}
             if np.isfinite(value[rows]).all():
                 seed = {"incumbent": value[rows], "incumbent_state": {"translation": translations[rows]}}
+            # The deadline reaches the inner searches: a search it stops keeps a valid bound.
             result = search(inner, rtol=0.0, atol=np.maximum(0.5 * tol, 0.25 * delta[rows]),
-                            stop_above=decided[rows], chunk=INNER_CHUNK, **seed)
+                            stop_above=decided[rows], chunk=INNER_CHUNK, deadline=self.deadline, **seed)
             evaluations += result.evaluations
             lower[rows] = result.lower - delta[rows]
             better = result.upper < value[rows]
@@ -486,13 +514,105 @@ class RotationSearch:
     def polish(self, values, state, group):
         """ICP (exact closest points) from the round's best rotation cube: an early, exact incumbent."""
         c = self.context
-        R, t, energy, iterations = icp(c.P, c.index, state["rotation"][0], state["translation"][0], c.inliers)
+        R, t, energy, iterations = icp(c.P, c.index, state["rotation"][0], state["translation"][0], c.inliers,
+                                       deadline=self.deadline)
+        c.poses.append((energy, R, t))
         return (np.array([energy]), {"rotation": R[None], "translation": t[None], "bound": state["bound"][:1]}, 0)
 
 
 # ---------------------------------------------------------------------------
 # result
 # ---------------------------------------------------------------------------
+
+def rotation_angle(A: np.ndarray, B: np.ndarray) -> float:
+    """Degrees between two orthogonal matrices (3 x 3): the angle of ``A^T B``, or of ``-A^T B`` (a rotation)
+    when their handedness differs.
+
+    ``theta = arccos((tr M - 1) / 2)`` in ``[0, 180]`` for the rotation ``M``.
+    """
+    M = np.asarray(A, dtype=np.float64).T @ np.asarray(B, dtype=np.float64)
+    if np.linalg.det(M) < 0:
+        M = -M
+    return float(np.degrees(np.arccos(np.clip(0.5 * (np.trace(M) - 1.0), -1.0, 1.0))))
+
+
+@dataclass
+class FragmentPose:
+    """Another pose found by a fit, distinct from the returned one (:attr:`FragmentFit.alternatives`).
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (3, 3)
+        Orthogonal; maps fragment coordinates as ``rotation @ p + translation``.
+    translation : ndarray, shape (3,)
+    energy : float
+        ``F`` there, with exact closest points (squared model units).
+    rmse : float
+        ``sqrt(energy / k)`` (model units).
+    angle : float
+        Degrees between this rotation and the returned fit's (:func:`rotation_angle`).
+    reflection : bool
+        ``det(rotation) < 0``.
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    energy: float
+    rmse: float
+    angle: float
+    reflection: bool
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rotation": np.asarray(self.rotation, dtype=float).tolist(),
+                "translation": np.asarray(self.translation, dtype=float).tolist(),
+                "energy": float(self.energy), "rmse": float(self.rmse), "angle": float(self.angle),
+                "reflection": bool(self.reflection)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "FragmentPose":
+        return cls(rotation=np.asarray(d["rotation"], dtype=float).reshape(3, 3),
+                   translation=np.asarray(d["translation"], dtype=float).reshape(3), energy=float(d["energy"]),
+                   rmse=float(d["rmse"]), angle=float(d["angle"]), reflection=bool(d["reflection"]))
+
+
+def verdict(energy: float, lower_bound: float, tolerance: float) -> str:
+    """What a fit proves, in words.
+
+    ``"certified ..."`` when ``energy - lower_bound <= tolerance``; :data:`NO_BOUND`
+    when ``lower_bound <= 0`` (the gap is the whole energy: any pose might be
+    better); otherwise the interval known to hold the global minimum.
+    """
+    gap = energy - lower_bound
+    if gap <= tolerance:
+        return f"certified: no pose has an energy below this one's by more than {tolerance:.3g}"
+    if lower_bound <= 0:
+        return NO_BOUND
+    return (f"not proven: the global minimum lies in [{lower_bound:.6g}, {energy:.6g}] "
+            f"(gap {100 * gap / energy:.3g}% of the energy)")
+
+
+def distinct_poses(best: tuple, poses: list, *, count: int = ALTERNATIVES,
+                   angle: float = DISTINCT_ANGLE) -> list[tuple[float, np.ndarray, np.ndarray, float]]:
+    """The lowest-energy ``poses`` more than ``angle`` degrees from ``best`` and from each other.
+
+    ``best`` and each pose are ``(energy, R, t)``; poses are taken in order of
+    energy (ties in the order given), and one is kept when its rotation is
+    more than ``angle`` degrees (:func:`rotation_angle`, opposite handedness
+    always counts as distinct) from the best's and from every pose already
+    kept.  Returns at most ``count`` tuples ``(energy, R, t, degrees to best)``.
+    """
+    kept: list[tuple[float, np.ndarray, np.ndarray, float]] = []
+    order = sorted(range(len(poses)), key=lambda i: (poses[i][0], i))
+    for i in order:
+        energy, R, t = poses[i]
+        if len(kept) >= count:
+            break
+        apart = [rotation_angle(other, R) for other in [best[1]] + [k[1] for k in kept]]
+        differs = [np.linalg.det(other) * np.linalg.det(R) < 0 for other in [best[1]] + [k[1] for k in kept]]
+        if all(a > angle or d for a, d in zip(apart, differs)):
+            kept.append((float(energy), R, t, apart[0]))
+    return kept
+
 
 @dataclass
 class FragmentFit:
@@ -537,6 +657,17 @@ class FragmentFit:
         ``"certified"`` or the budget that stopped the search.
     trim : float
         Fraction of fragment points allowed to be outliers.
+    tolerance : float
+        ``max(atol, rtol * energy)``: the gap certification asked for (squared model units).
+    verdict : str
+        What the fit proves, in words (:func:`verdict`): certified, the interval
+        holding the minimum, or :data:`NO_BOUND` when the lower bound is 0.
+    alternatives : list of FragmentPose
+        Up to :data:`ALTERNATIVES` other poses found (by the seed's ICP starts
+        and the search's incumbents), lowest energy first, each more than
+        :data:`DISTINCT_ANGLE` degrees from the returned rotation and from each
+        other.  When one's energy is close to ``energy`` and the fit is not
+        certified, the answer may be either.
     """
 
     rotation: np.ndarray
@@ -556,6 +687,17 @@ class FragmentFit:
     index_seconds: float = 0.0
     stop_reason: str = "certified"
     trim: float = 0.0
+    tolerance: float = 0.0
+    verdict: str = ""
+    alternatives: list[FragmentPose] = field(default_factory=list)
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The transform as a homogeneous 4 x 4 matrix: ``[y; 1] = matrix @ [p; 1]``."""
+        M = np.eye(4)
+        M[:3, :3] = self.rotation
+        M[:3, 3] = self.translation
+        return M
 
     def apply(self, points) -> np.ndarray:
         """``points @ rotation.T + translation``: fragment points (``n x 3``) in the model's frame."""
@@ -573,6 +715,8 @@ class FragmentFit:
             d[key] = int(d[key])
         d["certified"] = bool(self.certified)
         d["reflection"] = bool(self.reflection)
+        d["tolerance"] = float(self.tolerance)
+        d["alternatives"] = [a.to_dict() for a in self.alternatives]
         return d
 
     def to_json(self, **kwargs: Any) -> str:
@@ -586,7 +730,8 @@ class FragmentFit:
         values["translation"] = np.asarray(d["translation"], dtype=float).reshape(3)
         values["inliers"] = np.asarray(d["inliers"], dtype=np.int64)
         values["evaluations_per_depth"] = [int(x) for x in d["evaluations_per_depth"]]
-        return cls(**{key: values[key] for key in cls.__dataclass_fields__})
+        values["alternatives"] = [FragmentPose.from_dict(a) for a in d.get("alternatives", [])]
+        return cls(**{key: values[key] for key in cls.__dataclass_fields__ if key in values})
 
     @classmethod
     def from_json(cls, text: str) -> "FragmentFit":
@@ -598,15 +743,37 @@ class FragmentFit:
 # driver
 # ---------------------------------------------------------------------------
 
-def _check_points(name: str, X) -> np.ndarray:
-    X = np.asarray(X, dtype=np.float64)
-    if X.ndim != 2 or X.shape[1] != 3:
-        raise ValueError(f"{name} must have shape (n, 3), got {X.shape}")
-    if len(X) < 1:
-        raise ValueError(f"{name} is empty")
-    if not np.all(np.isfinite(X)):
-        raise ValueError(f"{name} contains NaN or infinite coordinates")
-    return np.ascontiguousarray(X)
+def check_clouds(fragment, model) -> tuple[np.ndarray, np.ndarray]:
+    """The fragment and model as float arrays (n x 3, m x 3), or a :class:`~morphoalign.errors.ParameterError`.
+
+    A fit needs a fragment of at least 3 points not all on one line (the
+    rotation about that line would be undetermined: a flat direction of
+    ``F`` that no bound closes) and a model whose points do not all coincide,
+    all coordinates finite.  A line is detected by the singular values
+    ``s_1 >= s_2`` of the centred fragment: ``s_2 <= 1e-9 s_1``.
+    """
+    from morphoalign.errors import ParameterError
+
+    clouds = []
+    for name, X in (("fragment", fragment), ("model", model)):
+        X = np.asarray(X, dtype=np.float64)
+        if X.ndim != 2 or X.shape[1] != 3:
+            raise ParameterError(name, f"must have shape (n, 3), got {X.shape}")
+        if len(X) < 1:
+            raise ParameterError(name, "is empty")
+        if not np.all(np.isfinite(X)):
+            raise ParameterError(name, "contains NaN or infinite coordinates")
+        clouds.append(np.ascontiguousarray(X))
+    P, Q = clouds
+    if len(P) < 3:
+        raise ParameterError("fragment", f"needs at least 3 points, got {len(P)}")
+    s = np.linalg.svd(P - P.mean(axis=0), compute_uv=False)
+    if s[1] <= 1e-9 * s[0] or s[0] == 0:
+        raise ParameterError("fragment", "its points lie on one line (or coincide): the rotation about it is "
+                                         "undetermined")
+    if not np.ptp(Q, axis=0).any():
+        raise ParameterError("model", "all its points coincide")
+    return P, Q
 
 
 def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
@@ -630,29 +797,46 @@ def seed_rotations(reflection: bool) -> np.ndarray:
     return grid_rotations(SEED_GRIDS, reflection=reflection)
 
 
-def seed(P: np.ndarray, Q: np.ndarray, index: ModelIndex, inliers: int, *, reflection: bool):
+def seed(P: np.ndarray, Q: np.ndarray, index: ModelIndex, inliers: int, *, reflection: bool,
+         deadline: float | None = None, poses: list | None = None):
     """The search's first incumbent ``(R, t, energy)``: the best of ICP from many starts.
 
     ICP from the principal-axis starts with every point, and from
     :func:`seed_rotations` on a farthest-point subsample of
-    :data:`SEED_POINTS` points (short runs; the best :data:`SEED_REFINED`
-    are then refined with every point), each placed on the model's centroid.
+    :data:`SEED_POINTS` points (short runs; the best :data:`SEED_REFINED` of
+    each handedness are then refined with every point), each placed on the
+    model's centroid.
     A good first incumbent matters: every rotation cube is tested against it.
+    After ``deadline`` no start is begun but the first (and no ICP iteration,
+    :func:`icp`).  Every ICP result with all points is appended to ``poses``
+    as ``(energy, R, t)``.
     """
+    def late() -> bool:
+        return deadline is not None and time.perf_counter() > deadline
+
     centre = Q.mean(axis=0)
     n = len(P)
     sub = P[np.sort(farthest_point_sampling(P, min(n, SEED_POINTS)))]
     k_sub = max(1, int(round(inliers * len(sub) / n)))
     trials = []
     for R0 in seed_rotations(reflection):
-        R, t, energy, _ = icp(sub, index, R0, centre, k_sub, max_iterations=SEED_ITERATIONS)
+        if late():
+            break
+        R, t, energy, _ = icp(sub, index, R0, centre, k_sub, max_iterations=SEED_ITERATIONS, deadline=deadline)
         trials.append((energy, len(trials), R, t))
     trials.sort(key=lambda trial: trial[:2])
     starts = [(R0, centre) for R0 in principal_axis_starts(P, Q - centre, reflection=reflection)]
-    starts += [(R, t) for _, _, R, t in trials[:SEED_REFINED]]
+    # The best few of each handedness: a mirrored fragment's reflected poses must
+    # not crowd out the rotations (nor the reverse).
+    for sign in (1.0, -1.0) if reflection else (1.0,):
+        starts += [(R, t) for _, _, R, t in [tr for tr in trials if np.linalg.det(tr[2]) * sign > 0][:SEED_REFINED]]
     best = None
     for R0, t0 in starts:
-        R, t, energy, _ = icp(P, index, R0, t0, inliers)
+        if best is not None and late():
+            break
+        R, t, energy, _ = icp(P, index, R0, t0, inliers, deadline=deadline)
+        if poses is not None:
+            poses.append((energy, R, t))
         if best is None or energy < best[2]:
             best = (R, t, energy)
     return best
@@ -664,7 +848,8 @@ def inlier_count(n: int, trim: float) -> int:
 
 
 def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim: float = 0.0,
-                 reflection: bool = False, max_evaluations: int | None = None, time_limit: float | None = None,
+                 reflection: bool = True, max_evaluations: int | None = None,
+                 max_lookups: int | None = MAX_LOOKUPS, time_limit: float | None = None,
                  grid_size: int | None = GRID_SIZE, index: ModelIndex | None = None, workers: int = 1) -> FragmentFit:
     """Globally optimal rigid closest-point fit of ``fragment`` to ``model``, with a certificate.
 
@@ -683,11 +868,27 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
         Fraction in ``[0, 1)`` of fragment points allowed to be outliers: the
         energy sums the best ``k = n - floor(trim n)`` points.
     reflection : bool
-        Also search ``det R = -1`` (a mirrored fragment).
+        Also search ``det R = -1`` (a mirrored fragment, returned with
+        ``reflection=True``); the default, as on the command line.  False
+        searches rotations only.
     max_evaluations : int, optional
-        Budget in translation-box evaluations; exceeded -> ``certified=False``.
+        Budget in translation-box evaluations; exceeded -> ``certified=False``
+        with the gap reached.
+    max_lookups : int or None
+        Budget in closest-point look-ups, ``n`` per translation box: the search
+        stops after ``floor(max_lookups / n)`` boxes (the smaller budget of the
+        two counts), ``certified=False`` with the gap reached.  The default
+        :data:`MAX_LOOKUPS` ends a 100-point half-tooth fragment of a real
+        molar in about a minute and a half on two cores; None (with
+        ``max_evaluations`` None) searches until certified.
     time_limit : float, optional
-        Budget in seconds; exceeded -> ``certified=False``.
+        Budget in seconds from the call (the seed's ICP, the final exact
+        evaluation and the model's index included; pass ``index`` to keep the
+        index build, which is not interrupted, out of it); exceeded ->
+        ``certified=False``.
+        The search checks it between chunks of at most :data:`INNER_CHUNK`
+        translation boxes and ICP between iterations, so it overruns by a
+        small fraction of a second plus one final exact evaluation.
     grid_size : int or None
         Nodes per axis of the certified distance grid
         (:func:`morphoalign.closest.build_distance_grid`); ``None`` evaluates
@@ -705,28 +906,32 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
 
     Raises
     ------
-    ValueError
-        Bad shapes, non-finite coordinates or bad options.
+    ParameterError
+        (A ``ValueError``.) Bad shapes, non-finite coordinates, a degenerate
+        fragment or model (:func:`check_clouds`) or bad options.
     """
+    from morphoalign.errors import ParameterError
+
     start = time.perf_counter()
-    P0 = _check_points("fragment", fragment)
-    Q = _check_points("model", model)
+    P0, Q = check_clouds(fragment, model)
     if not (rtol >= 0 and atol >= 0):
-        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
+        raise ParameterError("rtol" if not rtol >= 0 else "atol", f"must be non-negative, got rtol={rtol}, atol={atol}")
     if not 0 <= trim < 1:
-        raise ValueError(f"trim must be in [0, 1), got {trim}")
+        raise ParameterError("trim", f"must be in [0, 1), got {trim}")
     if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
+        raise ParameterError("max_evaluations", f"must be at least 1, got {max_evaluations}")
+    if max_lookups is not None and max_lookups < 1:
+        raise ParameterError("max_lookups", f"must be at least 1, got {max_lookups}")
     if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
+        raise ParameterError("time_limit", f"must be positive, got {time_limit}")
     if workers < 1:
-        raise ValueError(f"workers must be at least 1, got {workers}")
+        raise ParameterError("workers", f"must be at least 1, got {workers}")
     if grid_size is not None and grid_size < 2:
-        raise ValueError(f"grid_size must be at least 2 or None, got {grid_size}")
+        raise ParameterError("grid_size", f"must be at least 2 or None, got {grid_size}")
     if index is None:
         index = build_model_index(Q, grid_size=grid_size)
     elif len(index.points) != len(Q) or not np.array_equal(index.points, Q):
-        raise ValueError("index was not built from model")
+        raise ParameterError("index", "was not built from model")
     index_seconds = time.perf_counter() - start
 
     # Squared distances are computed to about 1e-16 of the squared extent each;
@@ -744,10 +949,13 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                        outlier_sum=outlier_norm_sum(P, k), box_centre=box_centre, box_half=box_half,
                        use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
 
-    R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection)
-
     deadline = None if time_limit is None else start + time_limit
-    outer = RotationSearch(context, reflection=reflection, max_evaluations=max_evaluations, deadline=deadline)
+    R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection, deadline=deadline, poses=context.poses)
+
+    budget = max_evaluations
+    if max_lookups is not None:
+        budget = min(budget or np.iinfo(np.int64).max, max(1, int(max_lookups) // n))
+    outer = RotationSearch(context, reflection=reflection, max_evaluations=budget, deadline=deadline)
     result = search(outer, rtol=rtol, atol=atol, chunk=OUTER_CHUNK * 4, incumbent=e_seed,
                     incumbent_state={"rotation": R_seed[None], "translation": t_seed[None],
                                      "bound": np.full(1, -np.inf)})
@@ -755,15 +963,20 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     R = np.asarray(result.best_state["rotation"][0], dtype=np.float64)
     t = np.asarray(result.best_state["translation"][0], dtype=np.float64)
     # The incumbent's value may come from grid upper bounds: polish and re-evaluate exactly.
-    R, t, energy, _ = icp(P, index, R, t, k)
+    R, t, energy, _ = icp(P, index, R, t, k, deadline=deadline)
     _, rows, _ = trimmed_energy(index, P @ R.T + t, k)
     lower = float(min(max(result.lower[0], 0.0), energy))
     gap = max(energy - lower, 0.0)
-    certified = bool(gap <= max(atol, rtol * energy))
+    tolerance = max(atol, rtol * energy)
+    certified = bool(gap <= tolerance)
     # The engine certified against its incumbent, which may be a grid upper bound
     # above the exact energy; the claim made here is about the exact energy.
     engine_reason = "resolution" if result.stop_reason[0] == "certified" else result.stop_reason[0]
     stop = "certified" if certified else (outer.budget_reason or engine_reason)
+    alternatives = [FragmentPose(rotation=Ra, translation=ta - Ra @ centroid, energy=ea,
+                                 rmse=float(np.sqrt(max(ea, 0.0) / k)), angle=angle,
+                                 reflection=bool(np.linalg.det(Ra) < 0))
+                    for ea, Ra, ta, angle in distinct_poses((energy, R, t), context.poses)]
     translation = t - R @ centroid
     return FragmentFit(rotation=R, translation=translation, energy=float(energy),
                        rmse=float(np.sqrt(max(energy, 0.0) / k)), inliers=np.sort(order[rows]).astype(np.int64),
@@ -772,4 +985,5 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                        inner_evaluations=context.inner_evaluations, exact_evaluations=context.exact_evaluations,
                        evaluations_per_depth=[int(x) for x in result.evaluations_per_round],
                        seconds=time.perf_counter() - start, index_seconds=index_seconds,
-                       stop_reason=stop, trim=float(trim))
+                       stop_reason=stop, trim=float(trim), tolerance=float(tolerance),
+                       verdict=verdict(energy, lower, tolerance), alternatives=alternatives)
