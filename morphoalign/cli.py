@@ -19,6 +19,7 @@ import click
 
 from morphoalign import __version__
 from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES
+from morphoalign.collection.fragments import FIT_POINTS
 from morphoalign.collection.sync import SYNC_METHODS
 from morphoalign.errors import (
     Interrupted,
@@ -28,12 +29,13 @@ from morphoalign.errors import (
     StoredResultsMismatch,
 )
 from morphoalign.registration.bounds import BOUND_NAMES
+from morphoalign.registration.fragment import MAX_LOOKUPS
 from morphoalign.registration.pair import METHODS, TRANSFORMS
 from morphoalign.sampling import SAMPLING_MODES
 
 #: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
 FLAGS = {"formats": "--format", "reflection": "--no-reflection", "mode": "--sampling", "directory": "DIR",
-         "time_limit": "--time-limit"}
+         "time_limit": "--time-limit", "mse_atol": "--atol"}
 
 
 def flag(parameter: str) -> str:
@@ -659,25 +661,35 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
 @click.argument("fragment", type=click.Path(path_type=str))
 @click.argument("model", type=click.Path(dir_okay=False, path_type=str))
 @_options(
-    points_option("Points farthest-point sampled from the fragment.", default=500),
+    points_option("Points farthest-point sampled from the fragment.", default=FIT_POINTS),
     click.option("--trim", type=click.FloatRange(min=0.0, max=1.0, max_open=True), default=0.0, show_default=True,
                  help="Fraction of fragment points allowed to be outliers (the energy sums the best rest)."),
-    rtol_option, no_reflection_option,
+    rtol_option,
+    click.option("--atol", "mse_atol", type=click.FloatRange(min=0.0), default=0.0, show_default=True,
+                 help="Absolute tolerance PER POINT (squared model units, Go-ICP's MSE threshold): certified when "
+                      "energy - lower bound <= max(atol * k, rtol * energy), k the points counted."),
+    no_reflection_option,
     click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=str), default=None,
                  help="Also write the full result (inputs, options, rotation, translation, bounds) to this file."),
     click.option("--out", "-o", "out", type=click.Path(file_okay=False, path_type=str), default=None,
-                 help="Output folder: ID.ply (the fragment's sample of --points points, moved into the model's "
-                      "frame), ID.json and ID.png per fragment, "
+                 help="Output folder, per fragment ID: ID.ply (the fragment's sample of --points points, moved into "
+                      "the model's frame), ID.aligned.ply (the fragment's own mesh moved, mesh input only), "
+                      "ID.matrix.txt (4x4 matrix), ID.tfm (3D Slicer / ITK transform, LPS), ID.json and ID.png; "
                       "and fits.csv for a folder (resumed when it exists). Needed when FRAGMENT is a folder."),
     seed_option,
     time_limit_option("Seconds per fragment search (the model's index, built once for all fragments, is not "
                       "counted); a fit that runs out is reported uncertified, with the gap reached."),
+    click.option("--max-lookups", "max_lookups", type=click.FloatRange(min=0.0), default=float(MAX_LOOKUPS),
+                 show_default=True, metavar="N",
+                 help="Budget per fragment in closest-point look-ups (translation boxes times --points; the default "
+                      "ends a half-tooth fragment of 100 points in about a minute and a half on two cores); a fit "
+                      "that runs out is reported uncertified, with the gap reached. 0: no budget."),
     workers_option(2, "Threads sharing the translation boxes of each round (the results do not depend on it)."),
     quiet_option(),
 )
 @click.pass_context
-def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_path, out, seed, time_limit, workers,
-                quiet):
+def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflection, json_path, out, seed, time_limit,
+                max_lookups, workers, quiet):
     """Fit FRAGMENT (a partial specimen) to the complete MODEL and print the certified fit.
 
     FRAGMENT and MODEL are meshes (PLY, OFF, OBJ, STL) or point files (CSV,
@@ -688,33 +700,40 @@ def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_pa
     --no-reflection) and translation t minimising, over the best 1 - trim of
     the points,
 
+    \b
         energy = sum_i min_j |R p_i + t - q_j|^2
 
     are found by nested quasi branch and bound, with a proven lower bound on
     exact closest-point distances. It prints energy, RMSE (model units),
-    gap, certified, reflection, evaluations and seconds. FRAGMENT may be a
-    folder: every fragment in it is fitted to MODEL and OUT/fits.csv lists
-    them all; running the command again fits only what is not yet stored.
+    gap, what is proven (certified, the interval holding the minimum, or "no
+    bound yet"), the best other distinct poses found, reflection,
+    evaluations and seconds. A fit stops uncertified when --max-lookups or
+    --time-limit runs out. FRAGMENT may be a folder: every fragment in it
+    is fitted to MODEL and OUT/fits.csv lists them all; running the command
+    again fits only what is not yet stored.
 
     Example:
 
     \b
-        morphoalign fit broken_molar.ply molar.ply --points 500 --out fitted
+        morphoalign fit broken_molar.ply molar.ply --out fitted
     """
     from pathlib import Path
 
     from morphoalign.collection.fragments import fit_fragments, write_document
+    from morphoalign.io import MESH_EXTENSIONS
     from morphoalign.report.fragment import fragment_figure
 
     def show(result):
         if quiet or not Path(fragment).is_dir():
             return
         f = result.fit
-        click.echo(f"  {result.id}: rmse {f.rmse:.4g}, gap {f.gap:.3g}, {'certified' if f.certified else 'not certified'}"
+        state = "certified" if f.certified else f.verdict
+        click.echo(f"  {result.id}: rmse {f.rmse:.4g}, gap {f.gap:.3g}, {state}"
                    + (", mirrored" if f.reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
 
-    summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol,
-                            reflection=not no_reflection, time_limit=time_limit, seed=seed, workers=workers,
+    summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol, mse_atol=mse_atol,
+                            reflection=not no_reflection, time_limit=time_limit,
+                            max_lookups=int(max_lookups) or None, seed=seed, workers=workers,
                             figure=fragment_figure if out else None, progress=show)
     if json_path:
         documents = [r.document for r in summary.results]
@@ -741,14 +760,20 @@ def fit_command(ctx, fragment, model, points, trim, rtol, no_reflection, json_pa
         click.echo(f"  rmse        {f.rmse:.6g} (model units)")
         click.echo(f"  gap         {f.gap:.3g} (lower bound {f.lower_bound:.6g})")
         click.echo(f"  certified   {'yes' if f.certified else 'no (' + f.stop_reason + ')'}")
+        click.echo(f"  verdict     {f.verdict}")
         click.echo(f"  reflection  {'yes' if f.reflection else 'no'}")
+        for j, pose in enumerate(f.alternatives, start=1):
+            click.echo(f"  other pose {j}: rmse {pose.rmse:.6g} (energy {pose.energy:.6g}), {pose.angle:.0f} degrees "
+                       f"from this one" + (", mirrored" if pose.reflection else ""))
         click.echo(f"  evaluations {f.inner_evaluations} translation boxes, {f.outer_evaluations} rotation cubes")
         click.echo(f"  seconds     {f.seconds + summary.index_seconds:.3f} "
                    f"(model index {summary.index_seconds:.3f})")
     if json_path:
         click.echo(f"  wrote {json_path}")
     if out and summary.table is None:
-        click.echo(f"  wrote {Path(out) / (summary.results[0].id + '.ply')} (+ .json, .png)")
+        first = summary.results[0]
+        extra = ".aligned.ply, " if first.shape is not None and first.shape.path.suffix.lower() in MESH_EXTENSIONS else ""
+        click.echo(f"  wrote {Path(out) / (first.id + '.ply')} (+ {extra}.matrix.txt, .tfm, .json, .png)")
 
 
 def main() -> None:

@@ -87,7 +87,13 @@ def test_folder_of_fragments_gets_a_table_and_resumes(scene):
     with open(out / FIT_TABLE, newline="") as fh:
         rows = list(csv.DictReader(fh))
     assert [r["fragment"] for r in rows] == ["a", "b"] and all(r["certified"] == "TRUE" for r in rows)
-    assert {p.name for p in out.iterdir()} == {FIT_TABLE} | {f"{s}.{e}" for s in "ab" for e in ("ply", "json", "png")}
+    # point-file fragments: no .aligned.ply (there is no mesh of theirs to move)
+    assert {p.name for p in out.iterdir()} == {FIT_TABLE} | {f"{s}.{e}" for s in "ab"
+                                                             for e in ("ply", "json", "png", "matrix.txt", "tfm")}
+    for row in rows:  # what is proven, and the other poses, are in the table
+        assert row["verdict"].startswith("certified") and int(row["alternatives"]) <= 3
+        if int(row["alternatives"]):
+            assert float(row["alt1_energy"]) >= float(row["energy"]) and float(row["alt1_angle"]) > 0
     table = (out / FIT_TABLE).read_bytes()
     again = CliRunner().invoke(cli, args)
     assert again.exit_code == 0 and "2 already stored" in again.output, again.output
@@ -143,3 +149,92 @@ def test_folder_needs_out(scene):
     (folder / "pieces").mkdir()
     result = CliRunner().invoke(cli, ["fit", str(folder / "pieces"), str(folder / "model.txt")])
     _one_line_error(result, "--out", code=2)
+
+
+def _read_tfm(path):
+    """The 4 x 4 matrix of an ITK ``AffineTransform_double_3_3`` text file (``x -> M (x - c) + c + t``)."""
+    lines = path.read_text().splitlines()
+    assert lines[0] == "#Insight Transform File V1.0"
+    fields = dict(line.split(": ", 1) for line in lines if not line.startswith("#"))
+    assert fields["Transform"] == "AffineTransform_double_3_3"
+    values = np.array(fields["Parameters"].split(), dtype=float)
+    centre = np.array(fields["FixedParameters"].split(), dtype=float)
+    M = np.eye(4)
+    M[:3, :3] = values[:9].reshape(3, 3)
+    M[:3, 3] = values[9:] + centre - M[:3, :3] @ centre
+    return M
+
+
+def test_mesh_fragment_gets_its_moved_mesh_matrix_and_slicer_transform(scene):
+    """ID.aligned.ply is the fragment's mesh under the fit; ID.matrix.txt and ID.tfm (read back) give the same map."""
+    folder, Q, moved, placed = scene
+    rng = np.random.default_rng(8)
+    vertices = np.vstack([moved, moved.mean(0) + rng.normal(size=(4, 3)) * 0.01])  # 4 vertices more than sampled
+    faces = np.array([[0, 1, 2], [2, 3, 4], [4, 5, 6], [6, 7, 0], [8, 9, 10], [9, 10, 11]])
+    trimesh.Trimesh(vertices, faces, process=False).export(folder / "piece.ply")
+    vertices = trimesh.load(folder / "piece.ply", process=False).vertices  # as stored (single precision)
+    out = folder / "out"
+    result = CliRunner().invoke(cli, ["fit", str(folder / "piece.ply"), str(folder / "model.txt"), "--points", "8",
+                                      "--rtol", "1e-2", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    assert "aligned.ply" in result.output and "verdict     certified" in result.output
+    fit = json.loads((out / "piece.json").read_text())["fit"]
+    A = np.eye(4)
+    A[:3, :3], A[:3, 3] = fit["rotation"], fit["translation"]
+    aligned = trimesh.load(out / "piece.aligned.ply", process=False)
+    assert np.array_equal(aligned.faces, faces)
+    assert np.allclose(aligned.vertices, vertices @ A[:3, :3].T + A[:3, 3], rtol=0, atol=1e-12)
+    assert np.allclose(np.loadtxt(out / "piece.matrix.txt"), A, rtol=0, atol=0)
+    # Slicer: the file holds LPS, model -> fragment; undo both to get the RAS fragment -> model map
+    C = np.diag([-1.0, -1.0, 1.0, 1.0])
+    itk = _read_tfm(out / "piece.tfm")
+    ras = C @ np.linalg.inv(itk) @ C
+    mapped = np.c_[vertices, np.ones(len(vertices))] @ ras.T  # the fragment's own points ...
+    assert np.max(np.abs(mapped[:, :3] - aligned.vertices)) < 1e-9  # ... onto the fitted ones
+    fitted = trimesh.load(out / "piece.ply", process=False).vertices  # and the sample, fitted, back onto the model
+    assert _energy(fitted, Q) == pytest.approx(json.loads((out / "piece.json").read_text())["energy"], rel=1e-9)
+    assert not np.allclose(ras, itk)  # the stored matrix is not the RAS one: a swap would be caught
+
+
+def test_atol_is_per_point(scene):
+    folder = scene[0]
+    report = folder / "fit.json"
+    result = CliRunner().invoke(cli, ["fit", str(folder / "piece.csv"), str(folder / "model.txt"), "--points", "8",
+                                      "--rtol", "0", "--atol", "0.5", "--no-reflection", "--json", str(report)])
+    assert result.exit_code == 0, result.output
+    document = json.loads(report.read_text())
+    assert document["options"]["mse_atol"] == 0.5
+    # the library was given the total: 0.5 per point times the 8 points counted
+    assert document["fit"]["tolerance"] == 0.5 * 8
+    assert document["certified"] and document["gap"] <= 4.0
+
+
+def test_budget_verdict_and_alternatives_are_printed(scene):
+    folder = scene[0]
+    report = folder / "fit.json"
+    result = CliRunner().invoke(cli, ["fit", str(folder / "piece.csv"), str(folder / "model.txt"), "--points", "8",
+                                      "--rtol", "0", "--max-lookups", "8", "--json", str(report)])
+    assert result.exit_code == 0, result.output
+    document = json.loads(report.read_text())
+    assert not document["certified"] and document["fit"]["lower_bound"] == 0
+    assert "no bound yet: this pose is the best found, not proven" in result.output
+    assert document["verdict"] == "no bound yet: this pose is the best found, not proven"
+    assert len(document["alternatives"]) == result.output.count("other pose ")
+    assert document["options"]["max_lookups"] == 8
+
+
+@pytest.mark.parametrize("name, content, reason", [
+    ("flat.csv", "x,y,z\n" + "".join(f"{i},{2 * i},{-i}\n" for i in range(8)), "one line"),
+])
+def test_degenerate_fragment_is_one_line(scene, name, content, reason):
+    folder = scene[0]
+    (folder / name).write_text(content)
+    result = CliRunner().invoke(cli, ["fit", str(folder / name), str(folder / "model.txt"), "--points", "8"])
+    _one_line_error(result, name, reason)
+
+
+def test_coincident_model_is_one_line(scene):
+    folder = scene[0]
+    _write_goicp(folder / "dot.txt", np.ones((20, 3)))
+    result = CliRunner().invoke(cli, ["fit", str(folder / "piece.csv"), str(folder / "dot.txt"), "--points", "8"])
+    _one_line_error(result, "dot.txt", "coincide")

@@ -216,6 +216,8 @@ def _parse_bool(text: str) -> bool:
 
 
 def _cell(value) -> str:
+    if value is None:
+        return ""  # read as NA by R's read.csv and as NaN by pandas
     if isinstance(value, bool):
         return _bool(value)
     if isinstance(value, float):

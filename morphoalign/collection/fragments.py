@@ -15,6 +15,16 @@ that function takes and its result into files:
   :data:`FRAGMENT_FILES`; a folder of fragments also gets the table
   :data:`FIT_TABLE`, one :class:`FitRecord` per fragment.
 
+The transform files.  With ``A`` the homogeneous 4 x 4 matrix of the fit
+(``[y; 1] = A [p; 1]``, fragment file coordinates to model file coordinates),
+``ID.matrix.txt`` holds ``A`` itself and ``ID.tfm`` the same motion for 3D
+Slicer (:func:`slicer_transform`): Slicer's world frame is RAS and the file
+coordinates are taken as RAS, while an ITK transform file holds the transform
+in LPS and in the resampling direction (from the parent, here the model,
+to the child, the fragment).  So the file holds ``C A^{-1} C`` with
+``C = diag(-1, -1, 1, 1)`` (RAS <-> LPS, its own inverse); applied to the
+fragment in Slicer as a transform node, it moves the fragment onto the model.
+
 Fitting a folder resumes: a fragment whose document in the output folder was
 made from the same files with the same options is read back, not fitted again.
 """
@@ -33,18 +43,32 @@ from morphoalign.collection.export import write_records_csv
 from morphoalign.errors import MeshError, MorphoalignError, PointFileError
 from morphoalign.io import MESH_EXTENSIONS, atomic_write_text, load_mesh, write_ply
 from morphoalign.pointfiles import POINT_EXTENSIONS, read_point_file
-from morphoalign.registration.fragment import FragmentFit, fit_fragment
+from morphoalign.registration.fragment import (
+    ALTERNATIVES,
+    MAX_LOOKUPS,
+    FragmentFit,
+    check_clouds,
+    fit_fragment,
+    inlier_count,
+)
 from morphoalign.sampling import DENSE_SURFACE_POINTS, check_sample_size, dense_surface_sample, sample_surface
 
 #: Files written for each fragment ``ID`` in the output folder: the fragment's
-#: sample in the model's frame, the fit document and the figure.
-FRAGMENT_FILES = {"points": "{id}.ply", "document": "{id}.json", "figure": "{id}.png"}
+#: sample in the model's frame, the fragment's own mesh in the model's frame
+#: (mesh input only), the transform as a 4 x 4 matrix and as a 3D Slicer (ITK)
+#: transform file, the fit document and the figure.
+FRAGMENT_FILES = {"points": "{id}.ply", "mesh": "{id}.aligned.ply", "matrix": "{id}.matrix.txt",
+                  "transform": "{id}.tfm", "document": "{id}.json", "figure": "{id}.png"}
 #: The table of a folder of fragments, in the output folder.
 FIT_TABLE = "fits.csv"
 #: Version of the fit document's layout.
-DOCUMENT_SCHEMA = 1
+DOCUMENT_SCHEMA = 2
 #: Options that change a fit: a stored document is reused only when all of them agree.
-FIT_OPTIONS = ("points", "trim", "rtol", "reflection", "time_limit", "seed")
+FIT_OPTIONS = ("points", "trim", "rtol", "mse_atol", "reflection", "time_limit", "max_lookups", "seed")
+#: Default fragment sample size of :func:`fit_fragments` (and of ``morphoalign fit``).
+FIT_POINTS = 100
+#: RAS <-> LPS (3D Slicer's world frame <-> ITK's), its own inverse.
+RAS_TO_LPS = np.diag([-1.0, -1.0, 1.0, 1.0])
 #: What a fragment or model file may be.
 SHAPE_EXTENSIONS = MESH_EXTENSIONS + POINT_EXTENSIONS
 
@@ -142,7 +166,12 @@ def model_cloud(shape: Shape, *, seed: int = 0) -> np.ndarray:
 
 @dataclass
 class FitRecord:
-    """One row of :data:`FIT_TABLE` (the columns are the fields, in order)."""
+    """One row of :data:`FIT_TABLE` (the columns are the fields, in order).
+
+    ``verdict`` is :attr:`FragmentFit.verdict`; ``altJ_energy``, ``altJ_rmse``
+    and ``altJ_angle`` (degrees to the returned rotation) describe the ``J``-th
+    of :attr:`FragmentFit.alternatives`, empty where there are fewer.
+    """
 
     fragment: str
     energy: float
@@ -156,6 +185,20 @@ class FitRecord:
     evaluations: int
     seconds: float
     stop_reason: str
+    verdict: str
+    alternatives: int
+    alt1_energy: float | None = None
+    alt1_rmse: float | None = None
+    alt1_angle: float | None = None
+    alt2_energy: float | None = None
+    alt2_rmse: float | None = None
+    alt2_angle: float | None = None
+    alt3_energy: float | None = None
+    alt3_rmse: float | None = None
+    alt3_angle: float | None = None
+
+
+assert ALTERNATIVES == 3, "FitRecord has columns for three alternatives"
 
 
 @dataclass
@@ -179,14 +222,18 @@ class FragmentResult:
     sample: np.ndarray
     document: dict
     resumed: bool = False
+    shape: Shape | None = None
 
     @property
     def record(self) -> FitRecord:
         f = self.fit
+        others = {}
+        for j, pose in enumerate(f.alternatives, start=1):
+            others.update({f"alt{j}_energy": pose.energy, f"alt{j}_rmse": pose.rmse, f"alt{j}_angle": pose.angle})
         return FitRecord(fragment=self.id, energy=f.energy, rmse=f.rmse, lower_bound=f.lower_bound, gap=f.gap,
                          certified=f.certified, reflection=f.reflection, inliers=len(f.inliers),
                          outer_evaluations=f.outer_evaluations, evaluations=f.inner_evaluations, seconds=f.seconds,
-                         stop_reason=f.stop_reason)
+                         stop_reason=f.stop_reason, verdict=f.verdict, alternatives=len(f.alternatives), **others)
 
 
 def fit_document(fragment: Shape, model: Shape, model_points: int, fit: FragmentFit, options: dict) -> dict:
@@ -203,14 +250,19 @@ def fit_document(fragment: Shape, model: Shape, model_points: int, fit: Fragment
         "rmse": fit.rmse,
         "gap": fit.gap,
         "certified": fit.certified,
+        "verdict": fit.verdict,
         "reflection": fit.reflection,
+        "alternatives": [{"energy": a.energy, "rmse": a.rmse, "angle": a.angle, "reflection": a.reflection}
+                         for a in fit.alternatives],
+        "matrix": fit.matrix.tolist(),
         "evaluations": fit.inner_evaluations,
         "seconds": fit.seconds,
         "fit": fit.to_dict(),
     }
 
 
-def _check_options(points: int, trim: float, rtol: float, time_limit: float | None, workers: int) -> None:
+def _check_options(points: int, trim: float, rtol: float, mse_atol: float, time_limit: float | None,
+                   max_lookups: int | None, workers: int) -> None:
     from morphoalign.errors import ParameterError
 
     if points < 4:
@@ -219,6 +271,10 @@ def _check_options(points: int, trim: float, rtol: float, time_limit: float | No
         raise ParameterError("trim", f"must be in [0, 1), not {trim}")
     if not rtol >= 0:
         raise ParameterError("rtol", f"must be non-negative, not {rtol}")
+    if not mse_atol >= 0:
+        raise ParameterError("mse_atol", f"must be non-negative, not {mse_atol}")
+    if max_lookups is not None and max_lookups < 1:
+        raise ParameterError("max_lookups", f"must be at least 1, not {max_lookups}")
     if time_limit is not None and not time_limit > 0:
         raise ParameterError("time_limit", f"must be positive, not {time_limit}")
     if workers < 1:
@@ -270,8 +326,9 @@ class FitSummary:
     table: Path | None
 
 
-def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0.0, rtol: float = 1e-4,
-                  reflection: bool = True, time_limit: float | None = None, seed: int = 0, workers: int = 1,
+def fit_fragments(source, model, *, out=None, points: int = FIT_POINTS, trim: float = 0.0, rtol: float = 1e-4,
+                  mse_atol: float = 0.0, reflection: bool = True, time_limit: float | None = None,
+                  max_lookups: int | None = MAX_LOOKUPS, seed: int = 0, workers: int = 1,
                   figure: Callable[[Shape, np.ndarray, np.ndarray, FragmentFit, Path], None] | None = None,
                   progress: Callable[[FragmentResult], None] | None = None) -> FitSummary:
     """Fit one fragment file, or every fragment file of a folder, to one model file.
@@ -287,8 +344,12 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
         :data:`FIT_TABLE` for a folder.  Needed for a folder.
     points : int
         Fragment sample size.
-    trim, rtol, reflection, time_limit
-        As :func:`morphoalign.fit_fragment` (``time_limit`` per fragment).
+    trim, rtol, reflection, time_limit, max_lookups
+        As :func:`morphoalign.fit_fragment` (the budgets per fragment).
+    mse_atol : float
+        Absolute tolerance *per inlier point* (squared model units; Go-ICP's
+        MSE threshold): :func:`morphoalign.fit_fragment` gets the total
+        ``atol = mse_atol * k``, ``k = points - floor(trim points)``.
     seed : int
         Seed of the dense surface samples.
     workers : int
@@ -307,18 +368,22 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
     Raises
     ------
     ParameterError
-        Bad ``points``, ``trim``, ``rtol`` or ``time_limit``; a folder without ``out``.
+        Bad ``points``, ``trim``, ``rtol``, ``mse_atol``, ``time_limit`` or
+        ``max_lookups``; a folder without ``out``.
     MorphoalignError
-        A bad file (naming it): every input is read and sampled before the
-        first fit, so a bad one stops the run before anything is written.
+        A bad file (naming it): every input is read, sampled and checked
+        (:func:`morphoalign.registration.fragment.check_clouds`: a model whose
+        points coincide, a fragment on one line) before the first fit, so a
+        bad one stops the run before anything is written.
     """
     from morphoalign.closest import build_model_index
     from morphoalign.errors import ParameterError
 
-    _check_options(points, trim, rtol, time_limit, workers)
+    _check_options(points, trim, rtol, mse_atol, time_limit, max_lookups, workers)
     source, out = Path(source), None if out is None else Path(out)
-    options = {"points": int(points), "trim": float(trim), "rtol": float(rtol), "reflection": bool(reflection),
-               "time_limit": None if time_limit is None else float(time_limit), "seed": int(seed)}
+    options = {"points": int(points), "trim": float(trim), "rtol": float(rtol), "mse_atol": float(mse_atol),
+               "reflection": bool(reflection), "time_limit": None if time_limit is None else float(time_limit),
+               "max_lookups": None if max_lookups is None else int(max_lookups), "seed": int(seed)}
     folder = source.is_dir()
     if folder and out is None:
         raise ParameterError("out", f"{source} is a folder: an output folder is needed for its table", usage=True)
@@ -334,6 +399,13 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
                                    f"rename one")
     samples = [fragment_sample(f, points, seed=seed) for f in fragments]
     Q = model_cloud(model_shape, seed=seed)
+    for shape, sample in [(model_shape, None)] + list(zip(fragments, samples)):
+        try:
+            check_clouds(samples[0] if sample is None else sample, Q)
+        except ParameterError as exc:
+            if (exc.parameter == "model") == (sample is None):
+                raise MorphoalignError(f"{shape.path}: {exc.problem}") from None
+    atol = float(mse_atol) * inlier_count(int(points), float(trim))
 
     index, index_seconds, results = None, 0.0, []
     for shape, sample in zip(fragments, samples):
@@ -346,9 +418,9 @@ def fit_fragments(source, model, *, out=None, points: int = 500, trim: float = 0
                 started = time.perf_counter()
                 index = build_model_index(Q)  # once per model, shared by its fragments
                 index_seconds = time.perf_counter() - started
-            fit = fit_fragment(sample, Q, rtol=rtol, trim=trim, reflection=reflection, time_limit=time_limit,
-                               index=index, workers=workers)
-        result = FragmentResult(id=shape.id, fit=fit, sample=sample, resumed=stored is not None,
+            fit = fit_fragment(sample, Q, rtol=rtol, atol=atol, trim=trim, reflection=reflection,
+                               time_limit=time_limit, max_lookups=max_lookups, index=index, workers=workers)
+        result = FragmentResult(id=shape.id, fit=fit, sample=sample, resumed=stored is not None, shape=shape,
                                 document=fit_document(shape, model_shape, len(Q), fit, options))
         if out is not None:
             write_fragment_files(out, result, model_shape, Q, figure=figure)
@@ -367,6 +439,8 @@ def write_fragment_files(out, result: FragmentResult, model: Shape, model_points
                          figure=None) -> list[Path]:
     """Write one fragment's files (:data:`FRAGMENT_FILES`) into ``out``; each is written whole or not at all.
 
+    ``ID.aligned.ply`` (every vertex of the fragment's file moved by the fit,
+    its triangles kept) only when the fragment was read from a mesh file.
     The document is written last: it marks the fragment as done for a resumed run.
     """
     out = Path(out)
@@ -374,6 +448,13 @@ def write_fragment_files(out, result: FragmentResult, model: Shape, model_points
     placed = result.fit.apply(result.sample)
     write_ply(names["points"], placed)
     written = [names["points"]]
+    shape = result.shape
+    if shape is not None and shape.path.suffix.lower() in MESH_EXTENSIONS:
+        write_ply(names["mesh"], result.fit.apply(shape.points), shape.faces)
+        written.append(names["mesh"])
+    write_matrix_text(names["matrix"], result.fit.matrix)
+    write_slicer_transform(names["transform"], result.fit.matrix)
+    written += [names["matrix"], names["transform"]]
     if figure is not None:
         figure(model, model_points, placed, result.fit, names["figure"])
         written.append(names["figure"])
@@ -382,11 +463,53 @@ def write_fragment_files(out, result: FragmentResult, model: Shape, model_points
     return written
 
 
+def write_matrix_text(path, matrix: np.ndarray) -> None:
+    """Write the fit's homogeneous 4 x 4 matrix ``A`` (``[y; 1] = A [p; 1]``, fragment -> model) as text.
+
+    Four rows of four numbers (exact decimals, ``repr``) after ``#`` comment
+    lines; ``numpy.loadtxt`` and R's ``read.table`` read it.
+    """
+    rows = [" ".join(repr(float(v)) for v in row) for row in np.asarray(matrix, dtype=np.float64)]
+    atomic_write_text(path, "# fragment -> model: [y; 1] = A [p; 1], in the files' coordinates\n"
+                            "# rows of A (rotation in the first three columns, translation in the last)\n"
+                            + "\n".join(rows) + "\n")
+
+
+def slicer_transform(matrix: np.ndarray) -> np.ndarray:
+    """The 4 x 4 matrix an ITK transform file must hold for 3D Slicer to apply ``matrix`` (RAS, child -> parent).
+
+    ``C A^{-1} C`` with ``C`` = :data:`RAS_TO_LPS`: ITK files are in LPS and in
+    the resampling direction (parent -> child), see the module docstring.
+    """
+    return RAS_TO_LPS @ np.linalg.inv(np.asarray(matrix, dtype=np.float64)) @ RAS_TO_LPS
+
+
+def write_slicer_transform(path, matrix: np.ndarray) -> None:
+    """Write ``matrix`` (fragment -> model, RAS) as an ITK text transform file (``.tfm``) that 3D Slicer reads.
+
+    ``AffineTransform_double_3_3`` whose ``Parameters`` are the 9 entries of
+    the linear part of :func:`slicer_transform` (row by row) and its
+    translation, ``FixedParameters`` the centre ``0 0 0``: ITK maps ``x`` to
+    ``M x + t``.  Loaded into Slicer and set as the fragment's parent
+    transform, it moves the fragment onto the model.
+    """
+    M = slicer_transform(matrix)
+    numbers = [repr(float(v)) for v in M[:3, :3].reshape(-1)] + [repr(float(v)) for v in M[:3, 3]]
+    atomic_write_text(path, "#Insight Transform File V1.0\n"
+                            "# morphoalign fit: fragment -> model in RAS is A (ID.matrix.txt); ITK stores\n"
+                            "# diag(-1,-1,1) applied on both sides of inv(A): LPS, model (fixed) -> fragment (moving)\n"
+                            "#Transform 0\n"
+                            "Transform: AffineTransform_double_3_3\n"
+                            f"Parameters: {' '.join(numbers)}\n"
+                            "FixedParameters: 0 0 0\n")
+
+
 def write_document(path, document: dict) -> None:
     """Write a fit document as indented JSON, atomically."""
     atomic_write_text(path, json.dumps(document, indent=2) + "\n")
 
 
-__all__ = ["FIT_TABLE", "FRAGMENT_FILES", "FitRecord", "FitSummary", "FragmentResult", "Shape", "fit_fragments",
-           "fragment_sample", "model_cloud", "read_shape", "write_fragment_files"]
+__all__ = ["FIT_POINTS", "FIT_TABLE", "FRAGMENT_FILES", "RAS_TO_LPS", "FitRecord", "FitSummary", "FragmentResult",
+           "Shape", "fit_fragments", "fragment_sample", "model_cloud", "read_shape", "slicer_transform",
+           "write_fragment_files", "write_matrix_text", "write_slicer_transform"]
 

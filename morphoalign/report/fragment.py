@@ -80,7 +80,8 @@ def fragment_figure(model, model_points: np.ndarray, placed: np.ndarray, fit, pa
             ax.set_aspect("equal")
             ax.set_title(f"view along the model's {view.name}", fontsize=9)
             ax.tick_params(labelsize=7)
-        state = "certified" if fit.certified else f"not certified ({fit.stop_reason})"
+        state = "certified" if fit.certified else (
+            "no bound yet, best found" if fit.lower_bound <= 0 else f"not proven, gap {fit.gap:.3g}")
         mirrored = ", mirrored" if fit.reflection else ""
         drawn = "surface" if images is not None else "points"
         fig.suptitle(f"fragment over the model ({drawn}): RMSE {fit.rmse:.4g} model units, {state}{mirrored}")
