@@ -143,8 +143,8 @@ def compare(name, model, data, *, mse, trim=0.0, goicp_python, cap, grid_size=12
     k = n - int(np.floor(trim * n + 1e-12))
     atol = mse * k
     tree = cKDTree(model)
-    fit = fit_fragment(data, model, rtol=rtol, atol=atol, trim=trim, index=index,
-                       grid_size=grid_size, time_limit=limit)
+    fit = fit_fragment(data, model, rtol=rtol, atol=atol, trim=trim, index=index, reflection=False,
+                       max_lookups=None, grid_size=grid_size, time_limit=limit)  # rotations only, as Go-ICP
     ours = exact_energy(tree, data, fit.rotation, fit.translation, k)
     assert abs(ours - fit.energy) <= 1e-9 * max(ours, 1e-12)
     centred = data - data.mean(axis=0)

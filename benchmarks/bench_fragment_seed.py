@@ -48,7 +48,8 @@ def main() -> None:
     for sigma in (0.0, 0.05):
         rng = np.random.default_rng(100)
         problems.append((f"noise sigma={sigma} #0", _noisy(view[rng.permutation(len(view))[:100]], sigma, rng)))
-    fragment.fit_fragment(view[:20], model, atol=0.02, index=index, time_limit=5, workers=2)  # compile first
+    fragment.fit_fragment(view[:20], model, atol=0.02, index=index, time_limit=5, workers=2,
+                          reflection=False)  # compile first
     lines = ["fit_fragment: first incumbent (seed) and threads, before and after, side by side", "", describe(), "",
              f"bunny model {len(model)} points, 128^3 grid prebuilt (not counted); MSE tolerance 1e-3 (atol = 1e-3 n); "
              f"each fit limited to {LIMIT:.0f} s.", "",
@@ -61,7 +62,7 @@ def main() -> None:
             seed_energy = fragment.seed(P, model, index, len(P), reflection=False)[2]
             started = time.perf_counter()
             fit = fragment.fit_fragment(data, model, rtol=0.0, atol=1e-3 * len(data), index=index, time_limit=LIMIT,
-                                        workers=workers)
+                                        workers=workers, reflection=False, max_lookups=None)  # as before
             seconds = time.perf_counter() - started
             lines.append(f"{name:<22}{label:<20}{seconds:>9.2f}{seed_energy:>13.4g}{fit.energy:>10.4g}"
                          f"{fit.lower_bound:>10.4g}{'yes' if fit.certified else 'no':>10}{fit.inner_evaluations:>13d}")
