@@ -205,5 +205,5 @@ def test_pair_stopped_early_says_how_much_it_knows(tmp_path):
     doc = json.loads((tmp_path / "p.json").read_text())
     assert doc["stop_reason"] == "time limit" and not doc["certified"]
     # the invariant bound still holds: the optimum is bracketed, and the words give the bracket
-    assert f"certified   no, stopped by the time limit: the optimum lies between {doc['lower_bound']:.6g}" in result.output
-    assert doc["proof"] in result.output
+    assert f"verdict     not proven: the global minimum lies in [{doc['lower_bound']:.6g}, " in result.output
+    assert doc["verdict"].endswith("(stopped by the time limit)") and doc["verdict"] in result.output

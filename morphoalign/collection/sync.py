@@ -92,6 +92,7 @@ import numpy as np
 
 from morphoalign.collection.result import SyncResult
 from morphoalign.errors import MorphoalignError, MorphoalignWarning, ParameterError
+from morphoalign.registration.geometry import rotation_angle
 from morphoalign.registration.procrustes import generalised_procrustes
 from morphoalign.registration.result import PairAlignment, inverse_permutation
 
@@ -501,21 +502,6 @@ def synchronise_translations(graph: nx.Graph, transforms: Mapping[str, np.ndarra
     if keep.any():
         solved[keep] = np.linalg.solve(laplacian[np.ix_(keep, keep)], rhs[keep])
     return {v: (np.zeros(d) if v == reference else solved[position[v]]) for v in nodes}
-
-
-def rotation_angle(matrix: np.ndarray) -> float:
-    """Geodesic angle in degrees of an orthogonal 3x3 (or 2x2) ``matrix`` from the identity.
-
-    For a rotation by ``theta``, ``||M - I||_F = 2 sqrt(2) sin(theta / 2)``,
-    so ``theta = 2 arcsin(||M - I||_F / (2 sqrt 2))``, in ``[0, 180]``: unlike
-    ``arccos((tr M - 1) / 2)`` it keeps full precision near 0. 180 for a
-    reflection (``det M < 0``), which no rotation reaches.
-    """
-    m = np.asarray(matrix, dtype=float)
-    if np.linalg.det(m) < 0:
-        return 180.0
-    half = np.linalg.norm(m - np.eye(len(m))) / (2.0 * np.sqrt(2.0))
-    return float(np.degrees(2.0 * np.arcsin(min(1.0, half))))
 
 
 def edge_residuals(graph: nx.Graph, transforms: Mapping[str, np.ndarray]) -> dict[tuple[str, str], float]:

@@ -1,4 +1,4 @@
-"""Small array geometry shared by the registration solvers: embeddings and direct energies."""
+"""Small array geometry shared by the registration solvers: embeddings, direct energies and angles."""
 
 from __future__ import annotations
 
@@ -44,3 +44,25 @@ def matched_energy(P: np.ndarray, Q: np.ndarray, rotation: np.ndarray, permutati
     """
     diff = np.einsum("mab,nb->mna", rotation, P) - Q[permutation]
     return np.einsum("mna,mna->m", diff, diff)
+
+
+def rotation_angle(matrix: np.ndarray) -> float:
+    """Geodesic angle in degrees of an orthogonal 3x3 (or 2x2) ``matrix`` from the identity.
+
+    For a rotation by ``theta``, ``||M - I||_F = 2 sqrt(2) sin(theta / 2)``,
+    so ``theta = 2 arcsin(||M - I||_F / (2 sqrt 2))``, in ``[0, 180]``: unlike
+    ``arccos((tr M - 1) / 2)`` it keeps full precision near 0. 180 for a
+    reflection (``det M < 0``), which no rotation reaches.
+    """
+    m = np.asarray(matrix, dtype=float)
+    if np.linalg.det(m) < 0:
+        return 180.0
+    half = np.linalg.norm(m - np.eye(len(m))) / (2.0 * np.sqrt(2.0))
+    return float(np.degrees(2.0 * np.arcsin(min(1.0, half))))
+
+
+def angle_between(A: np.ndarray, B: np.ndarray) -> float:
+    """Degrees between two orthogonal 3 x 3 matrices: :func:`rotation_angle` of ``A^T B``, or of the rotation
+    ``-A^T B`` when their handedness differs (two poses of opposite handedness are then compared as shapes)."""
+    M = np.asarray(A, dtype=np.float64).T @ np.asarray(B, dtype=np.float64)
+    return rotation_angle(-M if np.linalg.det(M) < 0 else M)

@@ -39,26 +39,28 @@ def relative_gap(gap: float, energy: float) -> float:
 STOPPED_BY = {"evaluation budget": "stopped by the evaluation budget", "time limit": "stopped by the time limit",
               "box limit": "stopped by the cap on live boxes", "resolution": "stopped at the solver's resolution",
               "max depth": "stopped at the depth limit"}
+#: The verdict on a result whose lower bound is 0: nothing is proven about its pose.
+NO_BOUND = "no bound yet: this pose is the best found, not proven"
 
 
-def proof_words(energy: float, lower_bound: float, certified: bool, stop_reason: str) -> str:
-    """What a result proves, in words: ``"yes"``; a relative gap that bounds the optimum; or nothing yet.
+def verdict(energy: float, lower_bound: float, tolerance: float, stop_reason: str = "certified") -> str:
+    """What a result proves, in words: certified; the interval holding the global minimum; or nothing yet.
 
     A search stopped by a budget still returns its best pose.  With a lower
     bound of 0 (or one that leaves a gap at least the energy itself) nothing
     is known about how far that pose is from the optimum, and "not
-    certified" alone would read as "nearly": this says so.
+    certified" alone would read as "nearly": :data:`NO_BOUND` says so.
     """
-    if certified:
-        return "yes"
-    if stop_reason == "local":
-        return "no: a local method proves nothing (this pose is the best it found)"
-    why = f", {STOPPED_BY[stop_reason]}" if stop_reason in STOPPED_BY else ""
     gap = max(float(energy) - float(lower_bound), 0.0)
+    why = f" ({STOPPED_BY[stop_reason]})" if stop_reason in STOPPED_BY else ""
+    if stop_reason == "local":
+        return "not proven: a local method proves nothing (this pose is the best it found)"
+    if gap <= tolerance:
+        return f"certified: no pose has an energy below this one's by more than {tolerance:.3g}"
     if lower_bound <= 0.0 or gap >= energy:
-        return f"no bound yet{why}: this pose is the best found, not proven"
-    return (f"no{why}: the optimum lies between {float(lower_bound):.6g} and {float(energy):.6g}, "
-            f"this pose within {100.0 * relative_gap(gap, energy):.3g}% of it")
+        return NO_BOUND + why
+    return (f"not proven: the global minimum lies in [{float(lower_bound):.6g}, {float(energy):.6g}] "
+            f"(gap {100.0 * relative_gap(gap, energy):.3g}% of the energy){why}")
 
 
 def inverse_permutation(permutation: np.ndarray, size: int | None = None) -> np.ndarray:
