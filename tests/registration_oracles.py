@@ -76,3 +76,58 @@ def symmetric_configurations() -> dict[str, np.ndarray]:
         "icosahedron_part": normalised(np.array([[0, 1, t], [0, -1, t], [0, 1, -t], [0, -1, -t],
                                                  [1, t, 0], [-1, t, 0], [1, -t, 0]], float)),
     }
+
+
+#: Machine epsilon of float64 (twice the unit roundoff ``u``).
+EPS = float(np.finfo(np.float64).eps)
+
+
+def energy_rounding_bound(energy: float, P: np.ndarray, Q: np.ndarray, linear_norm: float = 1.0) -> float:
+    """Largest ``|E_1 - E_2|`` rounding allows between two float64 evaluations of one energy.
+
+    ``E = sum_i ||r_i||^2`` with ``r_i = A p_i + t - q_i`` (``n`` residuals in
+    ``R^d``), evaluated once by a solver (centred, normalised, scaled back)
+    and once directly; the two differ in summation order, in the SIMD width
+    of the CPU and in how ``t`` is formed, so no relative tolerance on ``E``
+    holds when ``E`` is far below the size of the points.  What rounding
+    does allow:
+
+    * each residual is ``A (p_i - c_p) - (q_i - c_q)`` or ``A p_i + t - q_i``
+      with ``t = c_q - A c_p``, a handful (at most ``k = 2 d + 4``) of
+      products and sums per coordinate, so the computed ``r_i + delta_i``
+      has ``||delta_i|| <= gamma_k m_i`` with ``gamma_k <= k eps`` and ``m_i
+      = ||A|| (||p_i|| + ||c_p||) + ||q_i|| + ||c_q||`` (the centroids count
+      because ``t`` or the centring carries them); the scaling by the
+      normalising factor and back adds relative ``eps`` each, absorbed by
+      taking ``k = 2 d + 6``;
+    * then ``| ||r_i + delta_i||^2 - ||r_i||^2 | <= 2 ||r_i|| ||delta_i|| +
+      ||delta_i||^2``, and by Cauchy-Schwarz the sum over ``i`` is at most
+      ``2 sqrt(E D) + D`` with ``D = sum_i ||delta_i||^2 <= (k eps)^2 sum_i
+      m_i^2``;
+    * summing ``n d`` non-negative squares adds at most ``gamma_(n d) E <=
+      n d eps E`` (a little more than ``E`` itself, hence the factor 2 on it).
+
+    Each evaluation is within this of the exact ``E``, the two within twice
+    it.  For ``E`` near zero this is ``O(eps sqrt(E) ||P||)``, still far
+    below ``eps ||P||^2``, the error of ``||P||^2 + ||Q||^2 - 2 tr(...)``,
+    so it still catches an energy computed with cancellation.
+
+    Parameters
+    ----------
+    energy : float
+        Either evaluation (the bound is symmetric up to ``O(eps^2)``).
+    P, Q : ndarray, shape (n, d)
+        The moved points and the points they are matched to (passing more
+        points, e.g. the whole clouds, only loosens the bound).
+    linear_norm : float
+        ``||A||_2``, 1 for an orthogonal map.
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    n, d = P.shape
+    k = 2 * d + 6
+    m = (linear_norm * (np.linalg.norm(P, axis=1) + np.linalg.norm(P.mean(axis=0)))
+         + np.linalg.norm(Q, axis=1) + np.linalg.norm(Q.mean(axis=0)))
+    D = (k * EPS) ** 2 * float(np.sum(m * m))
+    one = 2.0 * np.sqrt(abs(energy) * D) + D + 2.0 * n * d * EPS * abs(energy)
+    return 2.0 * one

@@ -4,7 +4,7 @@ import itertools
 
 import numpy as np
 import pytest
-from registration_oracles import brute_force_minimum, normalised, random_rotation
+from registration_oracles import brute_force_minimum, energy_rounding_bound, normalised, random_rotation
 
 from morphoalign.registration.pair import align_pair, invariant_lower_bound
 from morphoalign.registration.qbnb import SearchOptions, qbnb_search
@@ -63,7 +63,8 @@ def test_energy_is_computed_from_the_returned_solution():
     Q, _, _ = _planted_copy(rng, P, noise=1e-9)
     result = align_pair(P, Q)
     direct = float(np.sum((result.apply(P) - Q[result.permutation]) ** 2))
-    assert result.energy == pytest.approx(direct, rel=1e-9, abs=1e-30)
+    # E ~ 1e-16 here, far below ||P||^2 = 1: only a bound in eps sqrt(E) ||P|| holds across CPUs.
+    assert abs(result.energy - direct) <= energy_rounding_bound(direct, P, Q[result.permutation])
     assert 0.0 <= result.lower_bound <= result.energy
 
 
@@ -87,7 +88,11 @@ def test_extreme_but_finite_scales_give_the_scaled_result(scale):
     assert scaled.certified
     np.testing.assert_array_equal(scaled.permutation, unit.permutation)
     np.testing.assert_allclose(scaled.rotation, unit.rotation, atol=1e-12)
-    assert scaled.energy == pytest.approx(unit.energy * scale * scale, rel=1e-12)
+    # The scaled inputs round differently (relative eps per coordinate, within the bound's slack);
+    # near 1e-160 the energy ~ 1e-320 is subnormal, each product rounding by half its spacing.
+    spacing = float(np.finfo(np.float64).smallest_subnormal)
+    bound = scale * scale * energy_rounding_bound(unit.energy, P, Q[unit.permutation]) + 2.0 * spacing * (1.0 + unit.energy)
+    assert abs(scaled.energy - unit.energy * scale * scale) <= bound
 
 
 def test_energies_beyond_float64_are_refused():

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from registration_oracles import brute_force_minimum, normalised, random_rotation
+from registration_oracles import brute_force_minimum, energy_rounding_bound, normalised, random_rotation
 
 from morphoalign.registration.pair import align_pair
 from morphoalign.registration.qbnb import qbnb_search
@@ -48,7 +48,7 @@ def test_against_brute_force(case, bound, reflection):
     if not reflection:
         assert not result.is_reflection
     direct = float(np.sum((result.apply(P) - Q[result.permutation]) ** 2))
-    assert result.energy == pytest.approx(direct, rel=1e-12, abs=1e-15)
+    assert abs(result.energy - direct) <= energy_rounding_bound(direct, P, Q[result.permutation])
     # The search alone (no local seed) reaches the same optimum.
     search = qbnb_search(P - P.mean(0), Q - Q.mean(0), bound=bound, rtol=rtol, atol=atol, reflection=reflection)
     assert search.certified and search.lower_bound <= exact + 1e-12 <= search.energy + 1e-12 + SLACK
