@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 from registration_oracles import (
     brute_force_minimum,
+    energy_rounding_bound,
     normalised,
     random_rotation,
     symmetric_configurations,
@@ -34,8 +35,8 @@ def _check(P, Q, bound, *, reflection=True, loose=1.0):
     assert exact - 1e-12 <= result.energy <= exact + tol + SLACK
     assert result.gap <= tol + SLACK
     # The reported pair really has the reported energy.
-    assert result.energy == pytest.approx(
-        alignment_energy(P, Q, result.rotation, result.permutation), abs=1e-12)
+    direct = alignment_energy(P, Q, result.rotation, result.permutation)
+    assert abs(result.energy - direct) <= energy_rounding_bound(direct, P, Q[result.permutation])
     if not reflection:
         assert np.linalg.det(result.rotation) > 0
     return result
