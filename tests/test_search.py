@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from morphoalign.errors import ParameterError
 from morphoalign.registration.search import Boxes, Evaluation, search, split_boxes
 
 #: A smooth test function on R^D with many local minima; its gradient norm is
@@ -16,6 +17,22 @@ def wavy(x: np.ndarray, shift: np.ndarray) -> np.ndarray:
     d = x.shape[1]
     y = x - shift[..., :d]
     return np.sum(np.sin(FREQUENCIES[:d] * y), axis=1) + 0.5 * np.sum(y * y, axis=1)
+
+
+def wavy_rounding_bound(x: np.ndarray) -> float:
+    """Largest difference rounding allows between two float64 evaluations of :func:`wavy` at ``x``.
+
+    A batch and a single row may take different SIMD paths of ``sin``
+    (a few ulps each) and sum in another order.  With ``|x - s| <= 2`` on
+    the domain each of the ``D`` sines is within ``4 eps`` of the true one,
+    each product ``w_k y_k`` (``|w_k y_k| <= 14``) moves its sine by at most
+    ``14 eps``, and the quadratic term (at most ``2 D``) and the ``2 D``
+    sums add relative ``(2 D + 2) eps``: ``(4 + 14) D eps + (2 D + 2) eps
+    (D + 2 D)`` for one evaluation, twice that for two.
+    """
+    d = x.shape[1]
+    eps = float(np.finfo(np.float64).eps)
+    return 2.0 * (18.0 * d * eps + (2 * d + 2) * eps * 3 * d)
 
 
 class WavyProblem:
@@ -61,7 +78,7 @@ def test_certified_minimum_brackets_the_true_minimum(dimension, selection, split
     assert result.upper[0] - result.lower[0] <= atol
     # The best state is the centre that gave the upper bound.
     np.testing.assert_array_equal(result.best_state["centre"][0], result.best_centre[0])
-    assert wavy(result.best_centre[:1], SHIFTS[0])[0] == pytest.approx(result.upper[0], abs=0)
+    assert abs(wavy(result.best_centre[:1], SHIFTS[0])[0] - result.upper[0]) <= wavy_rounding_bound(result.best_centre[:1])
     assert result.evaluations == sum(result.evaluations_per_round)
 
 
@@ -178,3 +195,43 @@ def test_a_budget_at_the_start_of_a_round_keeps_the_bound():
     assert result.lower[0] <= truth
     assert len(result.frontier) == result.live_boxes == 4
     assert result.frontier_state["centre"].shape == (4, 2)
+
+
+@pytest.mark.parametrize("option, value", [
+    ("max_depth", -1), ("max_depth", 2.5), ("rtol", -1e-3), ("rtol", float("nan")), ("atol", float("nan")),
+    ("atol", -1.0), ("time_limit", 0.0), ("time_limit", float("nan")), ("max_boxes", 0), ("max_evaluations", -1),
+    ("batch", 0), ("chunk", 0), ("min_half_width", float("nan")), ("resolution", -1.0),
+])
+def test_nonsensical_options_are_refused_naming_the_parameter(option, value):
+    problem = WavyProblem(SHIFTS[0], 1)
+    with pytest.raises(ParameterError) as info:
+        search(problem, **{"rtol": 0.0, "atol": 1e-3, option: value})
+    assert info.value.parameter == option and str(info.value).startswith(f"{option}: must be")
+    assert problem.calls == 0  # refused before any work
+
+
+def test_a_spent_evaluation_budget_ends_the_search_at_once():
+    # What a seed left of a caller's budget may be 0 (the callers refuse a budget of 0 themselves).
+    problem = WavyProblem(SHIFTS[0], 1)
+    result = search(problem, rtol=0.0, atol=1e-3, max_evaluations=0)
+    assert result.stop_reason == ["evaluation budget"] and problem.calls == 0
+
+
+class TimedOutHalf(WavyProblem):
+    """Leaves the second half of every batch unevaluated (``NaN`` bounds), as a problem past its deadline does."""
+
+    def evaluate(self, boxes, parent_state, incumbent, tolerance):
+        result = super().evaluate(boxes, parent_state, incumbent, tolerance)
+        if self.calls > 1:
+            half = len(boxes) // 2
+            result.lower[half:] = np.nan
+            result.value[half:] = np.inf
+            result.split = np.arange(len(boxes)) < half
+        return result
+
+
+def test_unevaluated_boxes_keep_their_parents_bound():
+    truth, _ = grid_minimum(SHIFTS[0], 2)
+    result = search(TimedOutHalf(SHIFTS[0], 2), rtol=0.0, atol=1e-3, max_evaluations=200, chunk=8)
+    assert np.isfinite(result.lower[0]) and result.lower[0] <= truth + 1e-12
+    assert not np.any(np.isnan(result.frontier_lower))

@@ -68,6 +68,7 @@ from typing import Protocol
 
 import numpy as np
 
+from morphoalign.errors import ParameterError
 from morphoalign.registration.result import STOP_REASONS
 
 SELECTIONS = ("breadth", "best")
@@ -75,6 +76,53 @@ SPLITS = ("all", "longest")
 
 #: Stop reason of a group whose lower bound passed its ``stop_above``.
 DECIDED = "decided"
+
+
+#: What each search option must be: ``(test, words)``; ``None`` (no budget) always passes.
+_OPTION_RULES = {
+    "rtol": (lambda v: 0.0 <= v < np.inf, "a finite non-negative number"),
+    "atol": (lambda v: 0.0 <= v < np.inf, "a finite non-negative number"),
+    "resolution": (lambda v: 0.0 <= v < np.inf, "a finite non-negative number"),
+    "min_half_width": (lambda v: 0.0 <= v < np.inf, "a finite non-negative number"),
+    "time_limit": (lambda v: v > 0.0, "a positive number of seconds"),
+    "max_evaluations": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
+    "evaluations_left": (lambda v: v >= 0 and v == int(v), "a whole number at least 0"),
+    "max_boxes": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
+    "batch": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
+    "chunk": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
+    "max_depth": (lambda v: v >= 0 and v == int(v), "a whole number at least 0"),
+}
+
+#: The parameter an internal rule speaks for.
+_NAMES = {"evaluations_left": "max_evaluations"}
+
+
+def check_search_options(**options) -> None:
+    """Raise :class:`~morphoalign.errors.ParameterError` naming the first nonsensical search option.
+
+    Every solver's budgets and tolerances pass through here before any work,
+    with the caller's parameter names: ``rtol``, ``atol``, ``resolution``
+    and ``min_half_width`` must be finite and ``>= 0``; ``time_limit``
+    ``> 0`` (``inf`` means none); ``max_evaluations``, ``max_boxes``,
+    ``batch`` and ``chunk`` whole numbers ``>= 1``; ``max_depth`` a whole
+    number ``>= 0``; ``evaluations_left`` (what a seed left of a
+    ``max_evaluations``, reported under that name) a whole number ``>= 0``.
+    ``NaN`` fails every rule (each is a comparison, false
+    for ``NaN``); ``None`` means no budget and passes.  ``atol`` and
+    ``resolution`` may be arrays (one value per group), checked entrywise.
+    """
+    for name, value in options.items():
+        if value is None:
+            continue
+        test, words = _OPTION_RULES[name]
+        name = _NAMES.get(name, name)
+        try:
+            values = np.asarray(value, dtype=np.float64).reshape(-1)
+            ok = bool(len(values)) and all(test(float(v)) for v in values)
+        except (TypeError, ValueError, OverflowError):
+            ok = False
+        if not ok:
+            raise ParameterError(name, f"must be {words}, not {value!r}")
 
 
 @dataclass
@@ -130,7 +178,9 @@ class Evaluation:
     Attributes
     ----------
     lower : ndarray, shape (m,)
-        Certified (quasi-)lower bound of each box (see the module docstring).
+        Certified (quasi-)lower bound of each box (see the module docstring);
+        ``NaN`` for a box the problem left unevaluated (its deadline passed
+        inside the batch): the box keeps its parent's bound.
     value : ndarray, shape (m,)
         ``F`` at a feasible point found while evaluating each box (not
         necessarily inside it; ``inf`` when none); used only as an incumbent.
@@ -418,7 +468,16 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     Returns
     -------
     SearchResult
+
+    Raises
+    ------
+    ParameterError
+        A nonsensical tolerance or budget (:func:`check_search_options`).
     """
+    # max_evaluations may be 0 here: a solver passes what its seed left of the caller's budget.
+    check_search_options(rtol=rtol, atol=atol, time_limit=time_limit, max_boxes=max_boxes, max_depth=max_depth,
+                         min_half_width=min_half_width, batch=batch, chunk=chunk, resolution=resolution,
+                         evaluations_left=max_evaluations)
     if selection not in SELECTIONS:
         raise ValueError(f"unknown selection {selection!r}; choose one of {', '.join(SELECTIONS)}")
     if split not in SPLITS:
@@ -500,7 +559,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             rows = slice(evaluated, evaluated + size)
             boxes = pending.take(rows)
             result = problem.evaluate(boxes, parent_state, upper.copy(), tolerance_of(upper, rtol, atol))
-            new_lower[rows] = result.lower
+            # NaN: a box the problem did not get to before the deadline keeps its parent's bound.
+            new_lower[rows] = np.where(np.isnan(result.lower), new_lower[rows], result.lower)
             new_value[rows] = result.value
             new_split[rows] = True if result.split is None else result.split
             chunk_states.append(result.state)
