@@ -82,6 +82,15 @@ Forming the dual bound costs ``O(n_x n_y + (n_x + n_y) log(n_x + n_y))``.
 The :func:`scipy_partial_assignment` reference solves the
 ``(n_x + n_y - k)``-square padded problem (``benchmarks/bench_partial_assignment.py``).
 
+Deadline
+--------
+A solve given a ``deadline`` (a ``time.perf_counter()`` value) reads the
+clock after every ``2^16`` cost-matrix entries scanned and stops
+(``stop == STOP_TIME``) once it has passed, so a time limit is kept to
+within that much work even inside one large solve.  Its ``lower`` is then
+the dual bound of the prices reached, still a certified lower bound (the
+bound holds for *any* prices), and there is no complete matching.
+
 Numba use
 ---------
 The ``*_nb`` kernels are ``@njit(cache=True, nogil=True)`` for C-contiguous
@@ -93,15 +102,17 @@ Deterministic: ties are broken by the lowest index.
 
 from __future__ import annotations
 
+import time
 from collections import namedtuple
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
+from numba import njit, objmode
 
 __all__ = [
     "STOP_OPTIMAL",
     "STOP_ABOVE",
+    "STOP_TIME",
     "PartialAssignment",
     "PartialAssignmentRecord",
     "partial_assignment",
@@ -116,7 +127,12 @@ __all__ = [
 STOP_OPTIMAL = 0  #: ``k`` matches found, optimal
 STOP_ABOVE = 1  #: stopped early: ``lower > decide_above`` was certified; no complete matching
 
-STOP_NAMES = {STOP_OPTIMAL: "optimal", STOP_ABOVE: "above"}
+STOP_TIME = 2  #: stopped at the deadline; ``lower`` is still certified; no complete matching
+
+STOP_NAMES = {STOP_OPTIMAL: "optimal", STOP_ABOVE: "above", STOP_TIME: "time"}
+
+#: Cost-matrix entries scanned between two readings of the clock (one reading costs about a microsecond).
+CLOCK_EVERY = 2**16
 
 #: Unit roundoff of float64.
 _U = 2.0**-53
@@ -153,7 +169,7 @@ class PartialAssignment:
     augmentations : int
         Augmenting paths found (``k`` for a completed solve).
     stop : int
-        ``STOP_OPTIMAL`` or ``STOP_ABOVE``.
+        ``STOP_OPTIMAL``, ``STOP_ABOVE`` or ``STOP_TIME``.
     """
 
     row_to_col: np.ndarray
@@ -235,8 +251,20 @@ def partial_dual_bound_nb(cost, k, prices):
     return total - margin
 
 
+@njit(cache=True)
+def clock_nb():
+    """``time.perf_counter()`` from jitted code (a short object-mode block, holding the GIL for it alone).
+
+    Not ``nogil`` itself: the object-mode block takes the GIL wherever it is
+    called from, and the kernels calling it still run without it otherwise.
+    """
+    with objmode(now="float64"):
+        now = time.perf_counter()
+    return now
+
+
 @njit(cache=True, nogil=True)
-def partial_assignment_nb(cost, k, decide_above):
+def partial_assignment_nb(cost, k, decide_above, deadline=np.inf):
     """Jitted :func:`partial_assignment`.
 
     Parameters
@@ -247,6 +275,8 @@ def partial_assignment_nb(cost, k, decide_above):
         Matches, ``0 <= k <= min(n_x, n_y)``.
     decide_above : float
         Stop as soon as the running lower bound exceeds it (``inf``: never).
+    deadline : float
+        ``time.perf_counter()`` value at which to stop (``STOP_TIME``; ``inf``: never).
 
     Returns
     -------
@@ -287,7 +317,14 @@ def partial_assignment_nb(cost, k, decide_above):
     matched_cost = 0.0
     augmentations = 0
     stop = STOP_OPTIMAL
+    timed = deadline < np.inf
+    work = 0
     for _ in range(k):
+        if timed and work >= CLOCK_EVERY:
+            work = 0
+            if clock_nb() > deadline:
+                return PartialAssignmentRecord(row_to_col, col_to_row, np.inf, partial_dual_bound_nb(cost, k, v), v,
+                                               augmentations, STOP_TIME)
         # Dijkstra from all free rows at once (reduced cost of source -> free row is 0).
         best = np.inf
         best_pos = 0
@@ -320,6 +357,7 @@ def partial_assignment_nb(cost, k, decide_above):
             row_dist[i] = dj
             scanned[n_scanned] = i
             n_scanned += 1
+            work += n_todo
             shift = dj - u[i]
             best = np.inf
             best_pos = 0
@@ -334,6 +372,7 @@ def partial_assignment_nb(cost, k, decide_above):
                 if d < best:
                     best = d
                     best_pos = pos
+        work += ny
         # Potentials: popped columns fall by (total - dist), scanned rows rise.
         for a in range(n_popped):
             jj = popped[a]
@@ -416,7 +455,7 @@ def _check_matches(matches, shape):
     return k
 
 
-def partial_assignment(cost, matches, *, decide_above=None) -> PartialAssignment:
+def partial_assignment(cost, matches, *, decide_above=None, deadline=None) -> PartialAssignment:
     """Cheapest ``matches`` one-to-one pairs of a rectangular cost matrix (exact).
 
     Parameters
@@ -429,6 +468,9 @@ def partial_assignment(cost, matches, *, decide_above=None) -> PartialAssignment
         Stop as soon as the minimum is certified to exceed this value
         (``stop == STOP_ABOVE``, ``cost == inf``, ``lower > decide_above``);
         a branch and bound passes its discard threshold.
+    deadline : float, optional
+        ``time.perf_counter()`` value at which to give up (``stop ==
+        STOP_TIME``, ``cost == inf``, ``lower`` still a certified bound).
 
     Returns
     -------
@@ -446,7 +488,10 @@ def partial_assignment(cost, matches, *, decide_above=None) -> PartialAssignment
     above = np.inf if decide_above is None else float(decide_above)
     if np.isnan(above):
         raise ValueError("decide_above must be a number")
-    return PartialAssignment(*partial_assignment_nb(C, k, above))
+    until = np.inf if deadline is None else float(deadline)
+    if np.isnan(until):
+        raise ValueError("deadline must be a number")
+    return PartialAssignment(*partial_assignment_nb(C, k, above, until))
 
 
 def partial_dual_bound(cost, matches, prices) -> float:
