@@ -33,7 +33,7 @@ from morphoalign.sampling import SAMPLING_MODES
 
 #: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
 FLAGS = {"formats": "--format", "reflection": "--no-reflection", "mode": "--sampling", "directory": "DIR",
-         "time_limit": "--time-limit"}
+         "time_limit": "--time-limit", "P": "A", "Q": "B"}
 
 
 def flag(parameter: str) -> str:

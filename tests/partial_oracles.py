@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from itertools import combinations, permutations
 
 import numpy as np
+from registration_oracles import energy_rounding_bound
 
 
 @dataclass
@@ -63,3 +64,15 @@ def brute_force_partial(X: np.ndarray, Y: np.ndarray, k: int, *, reflection: boo
 def centred(X: np.ndarray) -> np.ndarray:
     X = np.asarray(X, dtype=np.float64)
     return X - X.mean(axis=0)
+
+
+def reports_its_energy(result, X: np.ndarray, Y: np.ndarray) -> bool:
+    """A partial result's energy is that of its own motion and matching, to rounding.
+
+    ``sum ||R x_i + t - y_M(i)||^2`` over the matched rows, recomputed in the
+    caller's coordinates, within :func:`registration_oracles.energy_rounding_bound`.
+    """
+    matched = result.permutation >= 0
+    diff = X[matched] @ np.asarray(result.rotation).T + result.translation - Y[result.permutation[matched]]
+    direct = float(np.sum(diff * diff))
+    return abs(result.energy - direct) <= energy_rounding_bound(direct, X[matched], Y[result.permutation[matched]])

@@ -192,3 +192,34 @@ def test_cli_pair_similarity_of_plane_point_sets(tmp_path):
     np.testing.assert_allclose(matrix[:2, 2], 0.0, atol=1e-6)
     refused = CliRunner().invoke(cli, args[:5] + ["--transform", "affine"])
     assert refused.exit_code == 2 and "--transform" in refused.output and "rpm-htb" in refused.output
+
+
+def _one_line_error(result, code, *fragments):
+    assert result.exit_code == code, result.output
+    assert isinstance(result.exception, SystemExit)  # Click's exit, not a traceback
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), result.output
+    for fragment in fragments:
+        assert fragment in lines[0], result.output
+
+
+def _point_files(tmp_path, a, b):
+    for name, points in (("a.csv", a), ("b.csv", b)):
+        (tmp_path / name).write_text("x,y,z\n" + "\n".join(",".join(f"{v:.17g}" for v in p) for p in points) + "\n")
+    return str(tmp_path / "a.csv"), str(tmp_path / "b.csv")
+
+
+def test_cli_pair_refuses_a_specimen_of_coincident_points(tmp_path):
+    rng = np.random.default_rng(4)
+    a, b = _point_files(tmp_path, np.full((6, 3), 0.25), rng.normal(size=(6, 3)))
+    # (the point file is refused on loading, before the library's own refusal of such a cloud)
+    result = CliRunner().invoke(cli, ["pair", a, b, "--points", "6", "--overlap", "0.5", "--time-limit", "5"])
+    _one_line_error(result, 1, "a.csv", "coincide")
+
+
+@pytest.mark.parametrize("option", ["--rtol", "--atol", "--time-limit"])
+def test_cli_pair_refuses_nan_options(tmp_path, option):
+    rng = np.random.default_rng(5)
+    a, b = _point_files(tmp_path, rng.normal(size=(6, 3)), rng.normal(size=(6, 3)))
+    result = CliRunner().invoke(cli, ["pair", a, b, "--points", "6", option, "nan"])
+    _one_line_error(result, 2, f"{option}: must be")

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
-from partial_oracles import brute_force_partial
+from partial_oracles import brute_force_partial, reports_its_energy
 from scipy.spatial.transform import Rotation
 
 from morphoalign.damage import damaged_copy, protocol_pair
+from morphoalign.errors import ParameterError
+from morphoalign.partial_assignment import STOP_OPTIMAL, STOP_TIME, partial_assignment
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.partial import align_partial, partial_energy
+from morphoalign.registration.partial import SOLVED, TIMED, align_partial, evaluate_boxes
 
 
 def expm(r):
@@ -35,11 +39,11 @@ def check_against_brute_force(X, Y, k, reflection, rtol=1e-3):
     assert q.matches == k and q.target_size == len(Y)
     assert q.is_reflection == (np.linalg.det(q.rotation) < 0)
     # the reported energy is that of the reported motion and matching, in the caller's coordinates
-    assert q.energy == pytest.approx(partial_energy(X, Y, q.rotation, q.translation, q.permutation), abs=1e-12)
+    assert reports_its_energy(q, X, Y)
     h = align_partial(X, Y, matches=k, reflection=reflection, method="rpm-htb", grid_points=20)
     assert h.lower_bound <= opt.energy + 1e-12
     assert h.energy >= opt.energy - 1e-12
-    assert h.energy == pytest.approx(partial_energy(X, Y, h.rotation, h.translation, h.permutation), abs=1e-12)
+    assert reports_its_energy(h, X, Y)
     return opt, q, h
 
 
@@ -160,3 +164,53 @@ def test_translation_votes_find_an_exact_partial_match_among_outliers(test, leve
     # deterministic
     again = vote_partial(X, Y, k, reflection=False)
     assert np.array_equal(again.row_to_col, votes.row_to_col) and again.energy == votes.energy
+
+
+@pytest.mark.parametrize("which", ["P", "Q"])
+@pytest.mark.parametrize("method", ["qbnb", "rpm-htb"])
+def test_a_cloud_of_coincident_points_is_refused(which, method):
+    rng = np.random.default_rng(0)
+    same, spread = np.full((4, 3), 1.0 / 3.0), rng.normal(size=(6, 3))
+    P, Q = (same, spread) if which == "P" else (spread, same)
+    with pytest.raises(ParameterError) as info:
+        align_pair(P, Q, matches=3, method=method, time_limit=5)
+    assert info.value.parameter == which and "every point coincides" in str(info.value)
+
+
+def test_a_deadline_is_kept_inside_the_assignment_kernel():
+    # Past the deadline a solve stops at its next reading of the clock; its bound is still certified.
+    rng = np.random.default_rng(1)
+    C = rng.random((300, 320))
+    exact = partial_assignment(C, 250)
+    timed = partial_assignment(C, 250, deadline=time.perf_counter() - 1.0)
+    assert exact.stop == STOP_OPTIMAL and timed.stop == STOP_TIME
+    assert timed.cost == np.inf and 0 < timed.augmentations < 250
+    assert timed.lower <= exact.cost
+
+
+def test_a_deadline_is_kept_inside_a_batch_of_boxes():
+    X, Y = tiny_problem(3, 40, 45, 30)
+    X, Y = X - X.mean(0), Y - Y.mean(0)
+    rotations, translations = np.tile(np.eye(3), (200, 1, 1)), np.zeros((200, 3))
+    args = (X, Y, 30, rotations, translations, np.zeros(200), np.inf, np.full(200, -1), np.zeros((0, len(Y))))
+    timed = evaluate_boxes(*args, deadline=time.perf_counter() - 1.0)
+    # the clock is read every CLOCK_EVERY cost entries: a few boxes are solved, then every one left is TIMED
+    first = int(np.argmax(timed.status == TIMED))
+    assert 0 < first < 200 and np.all(timed.status[:first] == SOLVED) and np.all(timed.status[first:] == TIMED)
+    assert np.all(np.isnan(timed.lower[first + 1:])) and np.all(timed.value[first:] == np.inf)
+    assert np.all(evaluate_boxes(*args).status == SOLVED)
+
+
+def test_the_partial_search_keeps_a_short_time_limit():
+    """The seed and the search both stop at the deadline: a limit far below what the whole search needs."""
+    rng = np.random.default_rng(2)
+    X = rng.normal(size=(300, 3))
+    Y = np.r_[X[:220] @ expm([0.3, -0.2, 0.9]).T, rng.normal(size=(80, 3))]
+    align_pair(X[:12], Y[:14], matches=8, time_limit=5)  # compiled beforehand
+    start = time.perf_counter()
+    result = align_pair(X, Y, matches=220, rtol=0.0, atol=0.0, time_limit=0.2)
+    elapsed = time.perf_counter() - start
+    assert result.stop_reason == "time limit" and not result.certified
+    # one refinement step and one start's worth of work past the limit at most (about 0.1 s here)
+    assert elapsed < 2.0
+    assert reports_its_energy(result, X, Y)

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from partial_oracles import all_matchings, brute_force_partial, centred
+from partial_oracles import all_matchings, brute_force_partial, centred, reports_its_energy
 from scipy.spatial.transform import Rotation
 
+from morphoalign.errors import ParameterError
 from morphoalign.partial_assignment import scipy_partial_assignment
+from morphoalign.registration.pair import align_pair
 from morphoalign.registration.rpm_htb import RotationRangeGrid, correspondence_ranges, htb_bounds, unit_scale
 
 
@@ -126,3 +128,22 @@ def test_lower_bound_is_exact_on_a_point_box_and_below_the_optimum_around_it():
     # converging (Appendix A), though slowly: linearly in the box size
     assert lowers == sorted(lowers)
     assert opt.energy - lowers[-1] < 0.1 * (opt.energy - lowers[1])
+
+
+def test_a_time_limit_before_the_first_box_gives_the_seed_uncertified():
+    rng = np.random.default_rng(11)
+    X, Y = small_problem(rng, nx=7, ny=6, k=4)
+    result = align_pair(X, Y, matches=4, method="rpm-htb", time_limit=1e-9)
+    assert result.stop_reason == "time limit" and not result.certified
+    assert result.lower_bound == 0.0 and result.matches == 4
+    assert result.energy >= brute_force_partial(X, Y, 4, reflection=False).energy - 1e-12
+    assert reports_its_energy(result, X, Y)
+
+
+def test_nonsensical_depth_is_refused_naming_the_parameter():
+    rng = np.random.default_rng(12)
+    X, Y = small_problem(rng)
+    for value in (-1, 2.5, float("nan")):
+        with pytest.raises(ParameterError) as info:
+            align_pair(X, Y, matches=4, method="rpm-htb", max_depth=value)
+        assert info.value.parameter == "max_depth"

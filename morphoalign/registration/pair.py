@@ -13,6 +13,7 @@ from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.local import align_local, refine, seed_alignment
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.search import check_search_options
 
 #: Pairwise methods of :func:`align_pair` (the first is the default).
 METHODS = ("qbnb", "local", "rpm-htb")
@@ -238,6 +239,8 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if transform not in TRANSFORMS:
         raise ParameterError("transform", f"must be one of {', '.join(TRANSFORMS)}, not {transform!r}")
+    check_search_options(rtol=rtol, atol=atol, max_evaluations=max_evaluations, time_limit=time_limit,
+                         max_boxes=max_boxes, max_depth=max_depth)
     k = _matched_count(matches, overlap, len(P), len(Q))
     if method == "rpm-htb" or transform != "rigid" or (k is not None and k < len(P)) or \
             (k is not None and len(P) != len(Q)):
@@ -252,16 +255,6 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
     if bound not in BOUND_NAMES:
         raise ValueError(f"unknown bound {bound!r}; choose one of {', '.join(BOUND_NAMES)}")
-    if not rtol >= 0:
-        raise ValueError(f"rtol must be non-negative, got {rtol}")
-    if atol is not None and not atol >= 0:
-        raise ValueError(f"atol must be non-negative, got {atol}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
-    if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
-    if max_boxes is not None and max_boxes < 1:
-        raise ValueError(f"max_boxes must be at least 1, got {max_boxes}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     if initial_rotation is not None:
@@ -426,7 +419,8 @@ def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_eval
     linear = found.linear
     negative = bool(np.linalg.det(linear) < 0)
     rotation = procrustes_rotation(np.eye(2), linear.T, -1 if negative else 1)
-    lower = max(found.lower_bound, 0.0)  # E >= 0 whatever the envelopes say
+    # E >= 0 whatever the envelopes say; a bound over a box not proven to hold an optimum bounds nothing more
+    lower = max(found.lower_bound, 0.0) if found.box_proven else 0.0
     tolerance = float(max(atol, rtol * found.energy))
     # (the bound E >= 0 certifies a near-exact fit that the envelopes cannot)
     certified = bool(found.certified) or found.energy - lower <= tolerance

@@ -142,12 +142,20 @@ from itertools import permutations, product
 import numpy as np
 from numba import njit
 
-from morphoalign.partial_assignment import STOP_OPTIMAL, partial_assignment_nb, partial_dual_bound_nb
+from morphoalign.errors import ParameterError
+from morphoalign.partial_assignment import (
+    CLOCK_EVERY,
+    STOP_ABOVE,
+    STOP_TIME,
+    clock_nb,
+    partial_assignment_nb,
+    partial_dual_bound_nb,
+)
 from morphoalign.registration.bounds import singular_values
 from morphoalign.registration.local import principal_axes
 from morphoalign.registration.qbnb import rotations_from_exponential
 from morphoalign.registration.result import PairAlignment
-from morphoalign.registration.search import Boxes, Evaluation
+from morphoalign.registration.search import Boxes, Evaluation, check_search_options
 
 #: Unit roundoff of float64.
 _U = 2.0**-53
@@ -427,6 +435,7 @@ def make_partial_bound(X, Y, k: int) -> PartialBound:
 SCREENED = 0  #: discarded by the dual bound of the parent's prices, no solve
 DISCARDED = 1  #: discarded by an early-stopped solve
 SOLVED = 2  #: solved exactly (kept, or discarded after the solve)
+TIMED = 3  #: the deadline passed: its bound is what the solve reached (``NaN`` if it never started), not split
 
 
 @njit(cache=True, nogil=True)
@@ -460,11 +469,22 @@ def _cost_matrix_nb(X, Y, R, t, C):
 @njit(cache=True, nogil=True)
 def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices,
                       screen, status, lower, value, row_to_col, prices, fit_rotation,
-                      fit_translation):
+                      fit_translation, deadline=np.inf):
     """Bound ``F`` at ``m`` box centres (outputs written in place, see :func:`evaluate_boxes`)."""
     nx, ny = X.shape[0], Y.shape[0]
     C = np.empty((nx, ny))
+    timed = deadline < np.inf
+    work = 0
     for b in range(rotations.shape[0]):
+        work += nx * ny
+        if timed and work >= CLOCK_EVERY:
+            work = 0
+            if clock_nb() > deadline:
+                for rest in range(b, rotations.shape[0]):
+                    status[rest] = TIMED
+                    lower[rest] = np.nan
+                    value[rest] = np.inf
+                return
         R = rotations[b]
         cmax = _cost_matrix_nb(X, Y, R, translations[b], C)
         # float64 rounding of the costs (relative ~4u each) over k terms.
@@ -480,11 +500,17 @@ def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, paren
                 lower[b] = max(bound - margin, 0.0)
                 value[b] = np.inf
                 continue
-        rec = partial_assignment_nb(C, k, threshold)
+        rec = partial_assignment_nb(C, k, threshold, deadline)
         lower[b] = max(rec.lower - margin, 0.0)
         for j in range(ny):
             prices[b, j] = rec.prices[j]
-        if rec.stop != STOP_OPTIMAL:
+        if rec.stop == STOP_TIME:
+            for rest in range(b, rotations.shape[0]):
+                status[rest] = TIMED
+                lower[rest] = np.nan if rest > b else lower[b]
+                value[rest] = np.inf
+            return
+        if rec.stop == STOP_ABOVE:
             status[b] = DISCARDED
             value[b] = np.inf
             continue
@@ -535,7 +561,7 @@ class BoxEvaluations:
 
 
 def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices, *,
-                   screen: bool = True) -> BoxEvaluations:
+                   screen: bool = True, deadline: float | None = None) -> BoxEvaluations:
     """Certified lower bounds of ``F(R, t) = min_M E(R, t, M)`` minus each box's ``delta``, and feasible values.
 
     For box ``b`` with centre motion ``(R_b, t_b)`` the cost matrix is
@@ -560,6 +586,13 @@ def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_o
         Row of ``parent_prices`` for screening, ``-1`` for none.
     parent_prices : ndarray, shape (p, n_y)
     screen : bool
+    deadline : float, optional
+        ``time.perf_counter()`` value: the clock is read every
+        :data:`~morphoalign.partial_assignment.CLOCK_EVERY` cost entries
+        (between boxes and inside each solve); once it has passed, the box
+        in hand keeps the dual bound its solve reached and the rest are
+        left with a ``NaN`` bound (status ``TIMED``, the search keeps their
+        parent's bound).
 
     Returns
     -------
@@ -577,7 +610,8 @@ def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_o
                       np.ascontiguousarray(deltas, dtype=np.float64), float(incumbent),
                       np.ascontiguousarray(parent_of, dtype=np.int64),
                       np.ascontiguousarray(parent_prices, dtype=np.float64), bool(screen),
-                      out.status, out.lower, out.value, out.row_to_col, out.prices, out.rotation, out.translation)
+                      out.status, out.lower, out.value, out.row_to_col, out.prices, out.rotation, out.translation,
+                      np.inf if deadline is None else float(deadline))
     return out
 
 
@@ -611,13 +645,17 @@ class PartialProblem:
         balanced against the rotation, see the constructor's comment).
     polish_iterations : int
         Refine each round's best solution by alternation (0: off).
+    deadline : float, optional
+        The search's deadline (``time.perf_counter()``), also kept inside
+        each batch of boxes (:func:`evaluate_boxes`).
     """
 
     groups = 1
     dimension = 6
 
     def __init__(self, X, Y, k: int, *, reflection: bool = True, screen: bool = True, translation_scale=None,
-                 polish_iterations: int = 0):
+                 polish_iterations: int = 0, deadline: float | None = None):
+        self.deadline = deadline
         self.X = np.ascontiguousarray(X, dtype=np.float64)
         self.Y = np.ascontiguousarray(Y, dtype=np.float64)
         self.k = int(k)
@@ -635,6 +673,9 @@ class PartialProblem:
             b = self.bound
             translation_scale = np.sqrt((b.constant + b.matches * b.mean_bound**2) / max(b.matches, 1))
         self.scale = float(translation_scale)
+        if not 0.0 < self.scale < np.inf:
+            raise ParameterError("X", "every point coincides (no translation scale); a partial match needs points "
+                                 "that are not all the same")
 
     def roots(self) -> Boxes:
         count = len(self.components)
@@ -660,7 +701,7 @@ class PartialProblem:
         parent_prices = parent_state.get("prices", np.zeros((0, len(self.Y))))
         result = evaluate_boxes(self.X, self.Y, self.k, rotations, translations, deltas, float(incumbent[0]),
                                 boxes.parent if len(parent_prices) else np.full(len(boxes), -1),
-                                parent_prices, screen=self.screen)
+                                parent_prices, screen=self.screen, deadline=self.deadline)
         return Evaluation(lower=result.lower, value=result.value,
                           evaluations=int(np.count_nonzero(result.status != SCREENED)),
                           screened=int(np.count_nonzero(result.status == SCREENED)), split=result.status == SOLVED,
@@ -704,11 +745,13 @@ class LocalPartial:
     evaluations: int
 
 
-def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int = 100) -> LocalPartial:
+def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int = 100,
+                   deadline: float | None = None) -> LocalPartial:
     """Alternate ``M <- argmin_M E(R, t, M)`` and ``(R, t) <- argmin E(., ., M)`` (determinant kept).
 
-    Both steps never increase ``E``; the loop stops when a matching repeats
-    or after ``max_iterations`` assignments.  No certificate.
+    Both steps never increase ``E``; the loop stops when a matching repeats,
+    after ``max_iterations`` assignments or, after the first, once
+    ``deadline`` (``time.perf_counter()``) has passed.  No certificate.
     """
     X = np.ascontiguousarray(X, dtype=np.float64)
     Y = np.ascontiguousarray(Y, dtype=np.float64)
@@ -720,6 +763,8 @@ def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int =
     best = LocalPartial(R, t, np.full(len(X), -1, np.int64), np.inf, 0)
     evaluations = 0
     for _ in range(max(int(max_iterations), 1)):
+        if evaluations and _past(deadline):
+            break
         _cost_matrix_nb(X, Y, np.ascontiguousarray(R), t, C)
         record = partial_assignment_nb(C, k, np.inf)
         evaluations += 1
@@ -732,6 +777,11 @@ def refine_partial(X, Y, k: int, rotation, translation, *, max_iterations: int =
         seen.add(key)
     best.evaluations = evaluations
     return best
+
+
+def _past(deadline: float | None) -> bool:
+    """Whether a ``time.perf_counter()`` deadline (``None``: none) has passed."""
+    return deadline is not None and time.perf_counter() > deadline
 
 
 def _octahedral_rotations() -> np.ndarray:
@@ -749,8 +799,11 @@ def _octahedral_rotations() -> np.ndarray:
 _OCTAHEDRAL = _octahedral_rotations()
 
 
-def local_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
+def local_partial(X, Y, k: int, *, reflection: bool = True, deadline: float | None = None) -> LocalPartial:
     """Best of :func:`refine_partial` from 24 (48 with reflections) starts (translation 0 for centred clouds).
+
+    Past ``deadline`` (``time.perf_counter()``) no further start is tried
+    (the first always is).
 
     The starts map the principal axes of ``X`` onto those of ``Y`` in every
     order and orientation (``U_Y g U_X^T`` for the 24 rotations ``g`` of the
@@ -768,7 +821,9 @@ def local_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
             R = UY @ g @ mirror @ UX.T
             if np.linalg.det(R) < 0 and not reflection:
                 R = R @ np.diag([1.0, 1.0, -1.0])
-            local = refine_partial(X, Y, k, R, np.zeros(3))
+            if best is not None and _past(deadline):
+                break
+            local = refine_partial(X, Y, k, R, np.zeros(3), deadline=deadline)
             evaluations += local.evaluations
             if best is None or local.energy < best.energy:
                 best = local
@@ -855,7 +910,7 @@ def _climb_votes(X, Y, R, t, h, origin, size, counts):
     return R, t
 
 
-def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
+def vote_partial(X, Y, k: int, *, reflection: bool = True, deadline: float | None = None) -> LocalPartial:
     """A start robust to outliers: translation votes over a rotation grid, scored and refined.
 
     For every rotation of :func:`~morphoalign.registration.qbnb.grid_rotations`
@@ -871,7 +926,9 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     principal axes, the mode ignores points that have no partner: a
     rotation near the true one gathers the ``k`` matched pairs in one cell
     whatever the outliers do.  ``O(g n^2)`` for ``g`` rotations
-    (``g = 416`` per component); deterministic.
+    (``g = 416`` per component); deterministic.  Past ``deadline``
+    (``time.perf_counter()``) no further refinement starts; one that
+    finds no start returns energy ``inf``.
     """
     from scipy.spatial import cKDTree
 
@@ -901,6 +958,8 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     C = np.empty((len(Xv), len(Yv)))
     scored = []
     for votes, index, order, t in candidates:
+        if scored and _past(deadline):
+            break
         _cost_matrix_nb(Xv, Yv, rotations[index], t, C)
         scored.append((partial_assignment_nb(C, k_votes, np.inf).lower, votes, order))
     # The best by energy and the most voted (a cell of many votes may still
@@ -915,18 +974,22 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     subsampled = Xv is not X or Yv is not Y
     starts = []
     for order in chosen:
+        if starts and _past(deadline):
+            break
         _, index, _, t = candidates[order]
         R, t = _climb_votes(Xv, Yv, rotations[index], t, spacing, low, size, counts)
         if subsampled:
             # refined on the subsamples first; only the best few with every point
-            local = refine_partial(Xv, Yv, k_votes, R, t)
+            local = refine_partial(Xv, Yv, k_votes, R, t, deadline=deadline)
             evaluations += local.evaluations
             starts.append((local.energy, order, local.rotation, local.translation))
         else:
             starts.append((0.0, order, R, t))
     starts.sort(key=lambda c: c[:2])
     for _, _, R, t in starts[:VOTE_FULL] if subsampled else starts:
-        local = refine_partial(X, Y, k, R, t)
+        if best is not None and _past(deadline):
+            break
+        local = refine_partial(X, Y, k, R, t, deadline=deadline)
         evaluations += local.evaluations
         if best is None or local.energy < best.energy:
             best = local
@@ -936,10 +999,13 @@ def vote_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
     return best
 
 
-def seed_partial(X, Y, k: int, *, reflection: bool = True) -> LocalPartial:
-    """The search's first incumbent: the better of :func:`local_partial` and :func:`vote_partial`."""
-    axes = local_partial(X, Y, k, reflection=reflection)
-    votes = vote_partial(X, Y, k, reflection=reflection)
+def seed_partial(X, Y, k: int, *, reflection: bool = True, deadline: float | None = None) -> LocalPartial:
+    """The search's first incumbent: the better of :func:`local_partial` and :func:`vote_partial`.
+
+    Both stop starting refinements past ``deadline`` (``time.perf_counter()``).
+    """
+    axes = local_partial(X, Y, k, reflection=reflection, deadline=deadline)
+    votes = vote_partial(X, Y, k, reflection=reflection, deadline=deadline)
     best = votes if votes.energy < axes.energy else axes
     best.evaluations = axes.evaluations + votes.evaluations
     return best
@@ -986,6 +1052,25 @@ class PartialSearch:
 FRONTIER_MEMORY = 1 << 30
 
 
+def check_spread(name: str, X: np.ndarray, centred: np.ndarray) -> None:
+    """Refuse a cloud whose points all coincide (to the rounding of its centroid).
+
+    Such a cloud leaves the rotation of a partial match undetermined and
+    gives the search no scale to measure translations in (the constant
+    ``B`` and the mean bound ``m`` of :class:`PartialBound` are both 0).
+    The centroid of ``n`` points rounds by at most ``n eps max|x|`` per
+    coordinate, so a spread within ``4 n eps max|x|`` is no spread.
+
+    Raises
+    ------
+    ParameterError
+        Naming ``name``.
+    """
+    size = float(np.max(np.abs(X))) if len(X) else 0.0
+    if float(np.max(np.abs(centred), initial=0.0)) <= 4.0 * len(X) * np.finfo(np.float64).eps * size:
+        raise ParameterError(name, "every point coincides; a partial match needs points that are not all the same")
+
+
 def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, reflection: bool = True,
                    max_evaluations: int | None = None, deadline: float | None = None,
                    max_boxes: int | None = None, polish_iterations: int = 20) -> PartialSearch:
@@ -1020,8 +1105,8 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
 
     X = np.ascontiguousarray(X, dtype=np.float64)
     Y = np.ascontiguousarray(Y, dtype=np.float64)
-    seed = seed_partial(X, Y, k, reflection=reflection)
-    problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations)
+    seed = seed_partial(X, Y, k, reflection=reflection, deadline=deadline)
+    problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations, deadline=deadline)
     if max_boxes is None:
         max_boxes = max(1024, FRONTIER_MEMORY // (8 * (len(X) + len(Y)) + 256))
     state = {"row_to_col": seed.row_to_col[None], "prices": np.zeros((1, len(Y))),
@@ -1109,6 +1194,9 @@ def align_partial(P, Q, *, matches: int | None = None, overlap: float | None = N
     ------
     ValueError
         Bad shapes, non-finite coordinates or bad options, naming the parameter.
+    ParameterError
+        A cloud whose points all coincide (:func:`check_spread`), or a
+        nonsensical budget or tolerance.
     """
     from morphoalign.registration.pair import normalising_scale
     from morphoalign.registration.rpm_htb import GRID_POINTS, MAX_DEPTH, rpm_htb_search
@@ -1126,17 +1214,13 @@ def align_partial(P, Q, *, matches: int | None = None, overlap: float | None = N
     k = matches_for(overlap, min(len(P), len(Q))) if matches is None else int(matches)
     if matches is not None and (k != matches or not 1 <= k <= min(len(P), len(Q))):
         raise ValueError(f"matches must be an integer in [1, {min(len(P), len(Q))}], got {matches!r}")
-    if not rtol >= 0:
-        raise ValueError(f"rtol must be non-negative, got {rtol}")
-    if atol is not None and not atol >= 0:
-        raise ValueError(f"atol must be non-negative, got {atol}")
-    if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
+    check_search_options(rtol=rtol, atol=atol, time_limit=time_limit, max_evaluations=max_evaluations,
+                         max_boxes=max_boxes, max_depth=max_depth)
 
     centroid_p, centroid_q = P.mean(axis=0), Q.mean(axis=0)
     Pc, Qc = P - centroid_p, Q - centroid_q
+    check_spread("P", P, Pc)
+    check_spread("Q", Q, Qc)
     scale = normalising_scale(Pc, Qc) or 1.0
     Pn, Qn = Pc / scale, Qc / scale
     unit = scale * scale

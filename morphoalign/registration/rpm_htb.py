@@ -94,7 +94,7 @@ from numba import njit
 
 from morphoalign.partial_assignment import partial_assignment_nb
 from morphoalign.registration.envelopes import minorant_nb
-from morphoalign.registration.partial import PartialSearch, matched_fit_nb
+from morphoalign.registration.partial import PartialSearch, matched_fit_nb, refine_partial
 from morphoalign.registration.search import Boxes, Evaluation
 
 __all__ = [
@@ -590,6 +590,8 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
         minimum over the initial ranges); ``certified`` is rare (the paper
         stops by depth); ``evaluations`` counts bounded boxes (one
         assignment each) and ``history`` has one entry per iteration (split).
+        A budget that ends before the first box gives the seed's pose
+        (the roots' centre motion, refined once), lower bound 0, uncertified.
     """
     from morphoalign.registration.search import search
 
@@ -608,6 +610,15 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
     best = result.best_state
     energy = float(result.upper[0])
     lower = float(min(result.lower[0], energy))
+    if not best:
+        # The budget ended before the first box was bounded: nothing is proven (lower bound 0, the
+        # energy's own floor), and the pose is the seed of the roots' centre motion (no rotation, the
+        # translation box's centre) with the best fit of its matching.
+        centre = 0.5 * (problem.t_box[0] + problem.t_box[1])
+        seed = refine_partial(problem.Xs[0], problem.Y, k, np.eye(3), centre, max_iterations=1)
+        best = {"rotation": seed.rotation[None], "translation": seed.translation[None],
+                "row_to_col": seed.row_to_col[None]}
+        energy, lower = seed.energy, 0.0
     return PartialSearch(rotation=best["rotation"][0].copy(), translation=scale * best["translation"][0],
                          row_to_col=best["row_to_col"][0].copy(), energy=energy * unit, lower_bound=lower * unit,
                          certified=bool(result.certified[0]), stop_reason=result.stop_reason[0],
