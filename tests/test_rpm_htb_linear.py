@@ -4,14 +4,18 @@ from itertools import combinations, permutations, product
 
 import numpy as np
 import pytest
+from registration_oracles import energy_rounding_bound
 from scipy.optimize import linear_sum_assignment, minimize
 
+from morphoalign.registration.pair import align_pair
 from morphoalign.registration.rpm_htb_linear import (
     AFFINE,
+    ROOT_HALF_WIDTH,
     SIMILARITY,
     TRANSFORMS,
     BoxQuadratic,
     best_partial_matching,
+    optimum_box,
     rpm_htb_linear,
     rpm_htb_problem,
 )
@@ -230,6 +234,15 @@ def _energy_of(result, X, Y):
     return float(np.sum(diff * diff))
 
 
+def _is_its_energy(result, X, Y):
+    """The reported energy is the direct one of the returned map, to rounding (:func:`energy_rounding_bound`)."""
+    matched = result.correspondence >= 0
+    direct = _energy_of(result, X, Y)
+    bound = energy_rounding_bound(direct, X[matched], Y[result.correspondence[matched]],
+                                  linear_norm=float(np.linalg.norm(result.matrix[:2, :2], 2)))
+    return abs(result.energy - direct) <= bound
+
+
 @pytest.mark.parametrize("transform, matches, seed", [
     ("similarity", 3, 0), ("similarity", 3, 1), ("similarity", 4, 2), ("affine", 4, 0), ("affine", 4, 1),
 ])
@@ -243,7 +256,7 @@ def test_search_against_brute_force(transform, matches, seed):
     assert result.lower_bound <= optimum + 1e-9
     assert result.energy >= optimum - 1e-9
     assert result.energy == pytest.approx(optimum, rel=1e-7, abs=1e-10)
-    assert result.energy == pytest.approx(_energy_of(result, X, Y), rel=1e-9, abs=1e-12)
+    assert _is_its_energy(result, X, Y)
     assert result.gap == pytest.approx(result.energy - result.lower_bound)
     assert np.count_nonzero(result.correspondence >= 0) == matches
     matched = result.correspondence[result.correspondence >= 0]
@@ -298,8 +311,9 @@ def test_search_recovers_a_map_with_clutter_away_from_the_shape(transform):
     ({"refine": -1}, "refine must be a non-negative whole number"),
     ({"bounds": [1.0, 2.0]}, "bounds must be a number, 4 half-widths"),
     ({"bounds": [[1, 1, 1, 1], [0, 2, 2, 2]]}, "every upper bound above its lower bound"),
-    ({"rtol": -1.0}, "rtol and atol must be non-negative"),
-    ({"time_limit": 0}, "time_limit must be positive"),
+    ({"rtol": -1.0}, "rtol: must be a finite non-negative number"),
+    ({"atol": float("nan")}, "atol: must be a finite non-negative number"),
+    ({"time_limit": 0}, "time_limit: must be a positive number"),
 ])
 def test_search_refuses_bad_parameters(kwargs, fragment):
     X, Y = tiny_instance("similarity", 0)
@@ -375,4 +389,53 @@ def test_budgets_end_the_search_with_a_feasible_result():
         result = rpm_htb_linear(X, Y, matches=3, refine=0, **kwargs)
         assert result.stop_reason == reason and not result.certified
         assert result.lower_bound <= optimum + 1e-12 <= result.energy + 2e-12
-        assert result.energy == pytest.approx(_energy_of(result, X, Y))
+        assert _is_its_energy(result, X, Y)
+
+
+# --- the root box: proven to hold an optimum ----------------------------------------------------------
+
+
+def spread_apart_instance(seed, shrink):
+    """A tight model triangle (spread ``shrink``) mapped by a large similarity beside two spread-out points."""
+    rng = np.random.default_rng(seed)
+    small = shrink * rng.normal(size=(3, 2))
+    X = np.vstack([small, 2.0 * rng.normal(size=(2, 2))])
+    angle, scale = rng.uniform(-np.pi, np.pi), rng.uniform(0.5, 2.0) / shrink
+    A = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    Y = np.vstack([small @ A.T + rng.normal(size=2), rng.normal(size=(2, 2))])
+    return normalised(X), normalised(Y)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_proven_box_holds_the_brute_force_optimum(seed):
+    shrink = [1.0, 0.1, 0.01][seed % 3]
+    X, Y = spread_apart_instance(seed, shrink) if seed % 2 else tiny_instance("similarity", seed)
+    for k in (2, 3):  # (k = 1: every map through one pair is optimal, A = 0 among them)
+        optimum, theta_star, _, _ = brute_force(X, Y, k, "similarity")
+        lo, hi = optimum_box(X, Y, SIMILARITY, k)
+        assert np.all(lo <= theta_star) and np.all(theta_star <= hi), (k, theta_star, hi)
+    assert optimum_box(X, Y, AFFINE, 3) is None  # nothing proven for affine maps
+
+
+def test_subsets_of_very_different_spread_are_solved_in_the_proven_box():
+    """The optimum's parameters reach 8.8, outside the paper's [-3, 3]; brute force finds it exactly."""
+    X, Y = spread_apart_instance(3, 0.2)
+    optimum, theta_star, _, _ = brute_force(X, Y, 3, "similarity")
+    assert optimum < 1e-20 and np.max(np.abs(theta_star)) > 3.0
+    result = rpm_htb_linear(X, Y, matches=3)
+    assert result.box_proven and result.lower_bound <= optimum + 1e-12
+    assert result.energy <= optimum + 1e-12 * float(np.sum(Y * Y))
+    # inside the paper's box alone the optimum is out of reach: neither found nor certified
+    boxed = rpm_htb_linear(X, Y, matches=3, bounds=ROOT_HALF_WIDTH)
+    assert not boxed.box_proven and not boxed.certified and boxed.energy > 1e-6
+    # through align_pair: certified (E >= 0 against an energy at the resolution), lower bound not above the optimum
+    pair = align_pair(X, Y, matches=3, method="rpm-htb", transform="similarity")
+    assert pair.certified and pair.lower_bound <= optimum + 1e-12 and pair.energy <= 1e-12 * float(np.sum(Y * Y))
+
+
+def test_a_box_not_proven_to_hold_an_optimum_certifies_nothing_beyond_zero():
+    X, Y = tiny_instance("affine", 0)
+    result = rpm_htb_linear(X, Y, transform="affine", matches=3, max_depth=6)
+    assert not result.box_proven and not result.certified
+    pair = align_pair(X, Y, matches=3, method="rpm-htb", transform="affine", max_depth=6)
+    assert pair.lower_bound == 0.0 and pair.certified == (pair.energy <= pair.tolerance)

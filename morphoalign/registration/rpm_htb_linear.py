@@ -65,8 +65,16 @@ from the best few boxes refines (``refine``; ``0`` for the paper's upper
 bound alone).
 
 Both point sets are centred and scaled to unit RMS radius first (the paper
-rescales to unit size), so that a fixed root box (default ``[-3, 3]`` per
-parameter, as in the paper) fits every pair; results are mapped back.
+rescales to unit size) and results are mapped back.  The root box is the
+paper's ``[-3, 3]`` per parameter, widened to hold the box of
+:func:`optimum_box`, which provably contains an optimum; a fixed box does
+*not* fit every pair (a partial match between subsets of very different
+spread has its scale far above 3).  Where no such box can be proven (affine
+maps, or ``n_p`` coincident model points) or the caller's ``bounds`` do not
+contain it, the search is over that box only, and the result says so
+(``box_proven`` False): its lower bound then holds for the maps of the box
+alone, and ``certified`` only where the energy is within the tolerance of 0
+(``E >= 0`` for every map).
 
 The ``n_p``-cardinality assignments go through :func:`best_partial_matching`,
 which picks the fastest exact kernel of the package for each shape of problem.
@@ -85,7 +93,7 @@ from morphoalign.assignment import RELATIVE_RESOLUTION, linear_assignment
 from morphoalign.partial_assignment import partial_assignment
 from morphoalign.registration.envelopes import monomial_minorants
 from morphoalign.registration.result import homogeneous_matrix
-from morphoalign.registration.search import Boxes, Evaluation, search
+from morphoalign.registration.search import Boxes, Evaluation, check_search_options, search
 
 # --------------------------------------------------------------------------------------------------
 # Transformation families
@@ -692,6 +700,10 @@ class RpmHtbAlignment:
         limit ended the search, ``"certified"`` when the gap closed).
     history : list of (int, float, float)
         ``(iteration, upper, lower)`` after each round (squared scene units).
+    box_proven : bool
+        The searched box holds a proven global optimum (:func:`optimum_box`).
+        When False, ``lower_bound`` bounds the maps of the box only and the
+        result is ``certified`` only by ``E >= 0`` (an energy within the tolerance of 0).
     """
 
     matrix: np.ndarray
@@ -708,6 +720,7 @@ class RpmHtbAlignment:
     seconds: float
     stop_reason: str
     history: list[tuple[int, float, float]] = field(default_factory=list)
+    box_proven: bool = True
 
     @property
     def linear(self) -> np.ndarray:
@@ -786,7 +799,7 @@ def _points(name: str, X) -> np.ndarray:
 
 
 def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None = None, max_depth: int = 10,
-                   bounds=ROOT_HALF_WIDTH, refine: int = REFINED_STARTS, rtol: float = 1e-4, atol: float = 0.0,
+                   bounds=None, refine: int = REFINED_STARTS, rtol: float = 1e-4, atol: float = 0.0,
                    max_evaluations: int | None = None, time_limit: float | None = None) -> RpmHtbAlignment:
     """Align a 2D model onto a partially overlapping scene with ``n_p`` matches (RPM-HTB, Lian & Zuo).
 
@@ -822,11 +835,14 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
         search's upper bounds are those of boxes some 0.4-0.75 wide in the
         normalised parameters: the refinement is what reaches the bottom of
         the basin (see ``benchmarks/results/rpm2d.txt``).
-    bounds : float or array_like, shape (m,) or (2, m)
+    bounds : float or array_like, shape (m,) or (2, m), optional
         Root box of ``theta`` in normalised coordinates (both sets centred,
         unit RMS radius): a half-width for every parameter, one per
         parameter, or ``(lower, upper)`` rows.  Parameters in the order of
-        ``TRANSFORMS[transform].parameters``.
+        ``TRANSFORMS[transform].parameters``.  Default: ``[-3, 3]`` per
+        parameter (:data:`ROOT_HALF_WIDTH`, the paper's) widened to hold
+        :func:`optimum_box`.  A box that does not hold that proven box (or
+        any box where none is proven) gives ``box_proven`` False.
     rtol, atol : float
         Certified when ``energy - lower_bound <= max(atol, rtol * energy)``
         (``atol`` in squared scene units).
@@ -859,10 +875,14 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     Y = _points("Y", Y)
     family, matches = _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_evaluations,
                                      time_limit)
-    root_lo, root_hi = _root_box(bounds, family)
     nx, ny = normalisation(X), normalisation(Y)
-    problem = rpm_htb_problem((X - nx.centre) / nx.scale, (Y - ny.centre) / ny.scale, family, matches,
-                              root_lo, root_hi)
+    Xn, Yn = (X - nx.centre) / nx.scale, (Y - ny.centre) / ny.scale
+    proven = optimum_box(Xn, Yn, family, matches)
+    root_lo, root_hi = _root_box(ROOT_HALF_WIDTH if bounds is None else bounds, family)
+    if bounds is None and proven is not None:
+        root_lo, root_hi = np.minimum(root_lo, proven[0]), np.maximum(root_hi, proven[1])
+    box_proven = proven is not None and bool(np.all(root_lo <= proven[0]) and np.all(proven[1] <= root_hi))
+    problem = rpm_htb_problem(Xn, Yn, family, matches, root_lo, root_hi)
     energy_scale = ny.scale ** 2
     searched = RpmHtbSearch(problem, keep=int(refine))
     result = search(searched, rtol=rtol, atol=atol / energy_scale, max_depth=int(max_depth),
@@ -891,7 +911,10 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     # E >= 0 for every map: a bound below zero says nothing more
     lower = min(max(float(result.lower[0]) * energy_scale, 0.0), energy)
     gap = max(energy - lower, 0.0)
-    certified = bool(result.certified[0]) or gap <= max(atol, rtol * energy)
+    # a certificate for the box alone is none for the problem unless the box holds an optimum
+    # (E >= 0 for every map certifies a fit within the tolerance of 0 whatever the box)
+    certified = (box_proven and (bool(result.certified[0]) or gap <= max(atol, rtol * energy))) or \
+        energy <= max(atol, rtol * energy)
     history = [(k + 1, float(u[0]) * energy_scale, float(low[0]) * energy_scale)
                for k, (_, u, low) in enumerate(result.history)]
     return RpmHtbAlignment(matrix=homogeneous_matrix(linear, translation), correspondence=correspondence,
@@ -899,7 +922,8 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
                            matches=matches, parameters=theta, iterations=int(result.rounds),
                            evaluations=int(result.evaluations) + 2 * family.size + refined + 1,
                            seconds=time.perf_counter() - start,
-                           stop_reason="certified" if certified else str(result.stop_reason[0]), history=history)
+                           stop_reason="certified" if certified else str(result.stop_reason[0]), history=history,
+                           box_proven=box_proven)
 
 
 def _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_evaluations,
@@ -914,13 +938,74 @@ def _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_
     for name, value in (("max_depth", max_depth), ("refine", refine)):
         if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
             raise ValueError(f"{name} must be a non-negative whole number, got {value!r}")
-    if not (rtol >= 0 and atol >= 0):
-        raise ValueError(f"rtol and atol must be non-negative, got rtol={rtol}, atol={atol}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
-    if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
+    check_search_options(rtol=rtol, atol=atol, max_evaluations=max_evaluations, time_limit=time_limit)
     return TRANSFORMS[transform], int(matches)
+
+
+def optimum_box(X, Y, family: LinearFamily, matches: int) -> tuple[np.ndarray, np.ndarray] | None:
+    r"""A box of ``theta`` that provably holds a global optimum, or None where none is proven.
+
+    For the similarity family, ``X``, ``Y`` any point sets (here the
+    normalised ones) and ``k = matches``.  Let ``(P^*, \theta^*)`` be
+    optimal, ``S`` its matched rows, ``\bar x``, ``\bar y`` the means of
+    the matched points and ``\tilde x_i = x_i - \bar x``, ``\tilde y =
+    y - \bar y`` (matched pairs).  With ``A = s Q`` (``s = \sqrt{a^2 +
+    b^2}``, ``Q`` a rotation):
+
+    1. ``E^* \le U``, the sum of the ``k`` smallest ``\|y_j\|^2`` (the
+       map ``\theta = 0`` with those ``k`` scene points);
+    2. the optimal translation for the matching is ``t^* = \bar y - A^*
+       \bar x`` (normal equations in ``t``), so ``E^* = \sum \|A^*
+       \tilde x_i - \tilde y_i\|^2`` and, by the triangle inequality in
+       the Frobenius norm, ``s^* \|\tilde X\|_F \le \sqrt{E^*} +
+       \|\tilde Y\|_F \le \sqrt U + \sqrt L`` with ``L`` the sum of
+       the ``k`` largest ``\|y_j\|^2`` (centring does not increase a sum
+       of squares);
+    3. ``\|\tilde X\|_F^2 = \frac{1}{2k} \sum_{i, l \in S} \|x_i -
+       x_l\|^2 \ge \frac{1}{2k} \sum_{i \in S} g_i \ge \sigma^2 :=
+       \frac{1}{2k} (\text{sum of the } k \text{ smallest } g_i)``, where
+       ``g_i`` is the sum of the ``k - 1`` smallest ``\|x_i - x_l\|^2``,
+       ``l \ne i`` (a row of ``S`` meets ``k - 1`` others);
+    4. hence ``|a^*|, |b^*| \le s^* \le s_{max} = (\sqrt U + \sqrt
+       L) / \sigma`` and ``|t^*_c| \le \max_j |y_{jc}| + s_{max} \max_i
+       \|x_i\|`` (``\|\bar x\| \le \max_i \|x_i\|``).
+
+    With ``k = 1`` the map ``A = 0``, ``t = y_j`` is optimal (energy 0),
+    inside ``a = b = 0``, ``|t_c| \le \max_j |y_{jc}|``.  A relative margin
+    of ``10^{-9}`` covers the rounding of these sums.  ``sigma = 0`` (``k``
+    coincident model points) proves nothing: None.  For the affine family
+    ``||A \tilde X||_F`` is not bounded below by ``||A||`` (a collinear
+    subset leaves a direction of ``A`` free), so no box is proven: None.
+    ``O(n_x k \log n_x + n_y \log n_y)`` (a k-d tree).
+
+    Returns
+    -------
+    (lower, upper) : ndarrays, shape (m,), or None
+    """
+    if family.name != "similarity":
+        return None
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    k = int(matches)
+    y_reach = np.max(np.abs(Y), axis=0)
+    if k == 1:
+        s_max = 0.0
+    else:
+        squares = np.sort(np.sum(Y * Y, axis=1))
+        U, L = float(np.sum(squares[:k])), float(np.sum(squares[-k:]))
+        from scipy.spatial import cKDTree
+
+        # The k nearest points of each x_i, itself first (distance 0) or, among duplicates, k at
+        # distance 0: either way the k - 1 largest of the k are its k - 1 nearest others.
+        near, _ = cKDTree(X).query(X, k=k)
+        g = np.sum(np.sort(near * near, axis=1)[:, 1:], axis=1)
+        sigma = float(np.sqrt(np.sum(np.sort(g)[:k]) / (2 * k)))
+        if not sigma > 0:
+            return None
+        s_max = (np.sqrt(U) + np.sqrt(L)) / sigma
+    t_max = y_reach + s_max * float(np.max(np.linalg.norm(X, axis=1)))
+    half = np.r_[s_max, s_max, t_max] * (1.0 + 1e-9)
+    return -half, half
 
 
 def _root_box(bounds, family: LinearFamily) -> tuple[np.ndarray, np.ndarray]:
