@@ -131,3 +131,21 @@ def energy_rounding_bound(energy: float, P: np.ndarray, Q: np.ndarray, linear_no
     D = (k * EPS) ** 2 * float(np.sum(m * m))
     one = 2.0 * np.sqrt(abs(energy) * D) + D + 2.0 * n * d * EPS * abs(energy)
     return 2.0 * one
+
+
+def inner_product_rounding_bound(X: np.ndarray, Y: np.ndarray) -> float:
+    """Largest ``|S_1 - S_2|`` between two float64 evaluations of ``S = sum_i <x_i, y_pi(i)>``, any ``pi``.
+
+    ``S`` sums ``n d`` products; summed in any order (any tree, with or
+    without fused multiply-adds) the result is within ``gamma_(n d) sum
+    |x_ia y_pi(i)a| <= n d eps n max ||x_i|| max ||y_j||`` of the exact sum
+    (Higham, *Accuracy and Stability*, 4.2), so two evaluations (a kernel's
+    and numpy's) are within twice that of each other, for every permutation.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    Y = np.asarray(Y, dtype=np.float64)
+    n, d = X.shape
+    if n == 0:
+        return 0.0
+    largest = float(np.max(np.linalg.norm(X, axis=1)) * np.max(np.linalg.norm(Y, axis=1)))
+    return 2.0 * n * d * EPS * n * largest

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from numba import njit
+from registration_oracles import inner_product_rounding_bound
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
@@ -278,8 +279,9 @@ def test_empty_matrix():
 def assert_bracket(res, truth, X, Y):
     n = X.shape[0]
     assert_permutation(res.permutation, n)
-    assert res.value == pytest.approx(benefit(X, Y, res.permutation), abs=1e-13)
-    assert res.value <= truth + 1e-13
+    rounding = inner_product_rounding_bound(X, Y)
+    assert abs(res.value - benefit(X, Y, res.permutation)) <= rounding
+    assert res.value <= truth + rounding
     assert truth <= res.upper
     assert res.prices.shape == (n,)
     assert res.upper >= res.value
