@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from partial_oracles import all_matchings, brute_force_partial, centred
+from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
 from morphoalign.partial_assignment import scipy_partial_assignment
@@ -55,7 +56,9 @@ def test_fit_matched_is_optimal_for_its_matching():
     for determinant in (1, -1):
         fit = fit_matched(X, Y, row_to_col, determinant)
         assert np.linalg.det(fit.rotation) == pytest.approx(determinant)
-        assert fit.energy == pytest.approx(partial_energy(X, Y, fit.rotation, fit.translation, row_to_col), abs=1e-12)
+        direct = partial_energy(X, Y, fit.rotation, fit.translation, row_to_col)
+        rows = row_to_col >= 0
+        assert abs(fit.energy - direct) <= energy_rounding_bound(direct, X[rows], Y[row_to_col[rows]])
         for _ in range(200):
             R = fit.rotation @ expm(0.3 * rng.normal(size=3))
             t = fit.translation + 0.3 * rng.normal(size=3)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from partial_oracles import all_matchings, brute_force_partial, centred, reports_its_energy
+from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
 from morphoalign.errors import ParameterError
@@ -103,9 +104,11 @@ def test_lower_bound_is_below_the_energy_everywhere_in_the_box(determinant):
                 t = c_t + rng.uniform(-1, 1, 3) * h_t
                 assert b.lower <= F(Xs, Y, k, expm(r), t) + 1e-12
             # the upper bound is the energy of its own motion and matching
-            diff = X[b.row_to_col >= 0] @ b.rotation.T + b.translation - Y[b.row_to_col[b.row_to_col >= 0]]
+            rows = b.row_to_col >= 0
+            diff = X[rows] @ b.rotation.T + b.translation - Y[b.row_to_col[rows]]
             assert np.linalg.det(b.rotation) == pytest.approx(determinant)
-            assert b.upper == pytest.approx(float(np.sum(diff * diff)), abs=1e-12)
+            direct = float(np.sum(diff * diff))
+            assert abs(b.upper - direct) <= energy_rounding_bound(direct, X[rows], Y[b.row_to_col[rows]])
 
 
 def test_lower_bound_is_exact_on_a_point_box_and_below_the_optimum_around_it():
