@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from morphoalign.errors import ParameterError
 from morphoalign.partial_assignment import scipy_partial_assignment
 from morphoalign.registration.pair import align_pair
+from morphoalign.registration.partial import align_partial
 from morphoalign.registration.rpm_htb import RotationRangeGrid, correspondence_ranges, htb_bounds, unit_scale
 
 
@@ -150,3 +151,21 @@ def test_nonsensical_depth_is_refused_naming_the_parameter():
         with pytest.raises(ParameterError) as info:
             align_pair(X, Y, matches=4, method="rpm-htb", max_depth=value)
         assert info.value.parameter == "max_depth"
+
+
+def test_ranges_that_may_miss_every_optimum_bound_nothing():
+    """The default ranges hold every optimum (module docstring); ranges away from it leave only E >= 0.
+
+    Over small ranges far from the optimum the search closes its gap there, at an energy far above the
+    optimum: that is no certificate for the problem.
+    """
+    rng = np.random.default_rng(13)
+    X, Y = small_problem(rng, nx=6, ny=5, k=4)
+    optimum = brute_force_partial(X, Y, 4, reflection=False).energy
+    away = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=8,
+                         rotation_box=(np.full(3, -0.01), np.full(3, 0.01)),
+                         translation_box=(np.full(3, 1.49), np.full(3, 1.51)))
+    assert away.energy > 100 * optimum
+    assert away.lower_bound == 0.0 and not away.certified
+    full = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=6)
+    assert 0.0 <= full.lower_bound <= optimum + 1e-12 <= full.energy + 2e-12

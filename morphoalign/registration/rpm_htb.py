@@ -83,6 +83,14 @@ enumeration here does not, but the normalisation is kept) and scaled by one
 common factor so that the farthest point is at distance 1 ("unit sized");
 the default initial ranges are ``r in [-pi, pi]^3`` and ``t in [-3, 3]^3``
 in those units.  Energies are reported in the caller's units.
+
+The default ranges hold every optimum: every rotation is ``exp([r])`` with
+``||r|| <= pi``, and the optimal translation for a matching ``M`` is ``t* =
+ybar_M - R xbar_M`` (normal equations in ``t``), so ``|t*_c| <= ||ybar_M||
++ ||xbar_M|| <= 2`` for points within distance 1 of the origin.  Ranges that
+do not contain ``[-pi, pi]^3`` and ``[-2, 2]^3`` may miss every optimum:
+the search's bound then holds for the maps of those ranges alone, and the
+reported lower bound is 0 (what holds for every map).
 """
 
 from __future__ import annotations
@@ -114,6 +122,10 @@ GRID_POINTS = 150
 #: float32 rounding of stored entries in [-1, 1], with room to spare.
 _STORE_ROUNDING = 2.0**-23
 _U = 2.0**-53
+
+
+#: Every optimal translation lies in ``[-2, 2]^3`` for unit-sized clouds (module docstring).
+PROVEN_REACH = 2.0
 
 
 def unit_scale(X: np.ndarray, Y: np.ndarray) -> float:
@@ -587,7 +599,8 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
     PartialSearch
         Motions and energies in the input's units; ``lower_bound`` is the
         smallest lower bound over the boxes left (a true lower bound of the
-        minimum over the initial ranges); ``certified`` is rare (the paper
+        minimum over the initial ranges, and of the minimum itself when they
+        contain ``[-pi, pi]^3`` and ``[-2, 2]^3``; 0 otherwise); ``certified`` is rare (the paper
         stops by depth); ``evaluations`` counts bounded boxes (one
         assignment each) and ``history`` has one entry per iteration (split).
         A budget that ends before the first box gives the seed's pose
@@ -610,6 +623,10 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
     best = result.best_state
     energy = float(result.upper[0])
     lower = float(min(result.lower[0], energy))
+    proven = bool(np.all(problem.r_box[0] <= -np.pi) and np.all(problem.r_box[1] >= np.pi)
+                  and np.all(problem.t_box[0] <= -PROVEN_REACH) and np.all(problem.t_box[1] >= PROVEN_REACH))
+    if not proven:
+        lower = 0.0  # a bound over ranges that may miss every optimum bounds nothing more than E >= 0
     if not best:
         # The budget ended before the first box was bounded: nothing is proven (lower bound 0, the
         # energy's own floor), and the pose is the seed of the roots' centre motion (no rotation, the
