@@ -1,5 +1,7 @@
 """The branch-and-bound engine on problems with known minima (independent of any registration kernel)."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -235,3 +237,24 @@ def test_unevaluated_boxes_keep_their_parents_bound():
     result = search(TimedOutHalf(SHIFTS[0], 2), rtol=0.0, atol=1e-3, max_evaluations=200, chunk=8)
     assert np.isfinite(result.lower[0]) and result.lower[0] <= truth + 1e-12
     assert not np.any(np.isnan(result.frontier_lower))
+
+
+class SlowWavy(WavyProblem):
+    """Five milliseconds per box (sleeping, so the timing holds on a busy machine), and a bound too
+    weak to prune any box: every round splits all of them."""
+
+    def evaluate(self, boxes, parent_state, incumbent, tolerance):
+        time.sleep(0.005 * len(boxes))
+        result = super().evaluate(boxes, parent_state, incumbent, tolerance)
+        result.lower = result.value - 1e6
+        return result
+
+
+def test_a_chunk_that_would_overrun_the_deadline_is_cut():
+    # Breadth first in 2-D: rounds of 1, 4, 16, 64 boxes take 0.43 s, and the fifth (256 boxes, one
+    # chunk of 1000) would take 1.3 s more, far past a 0.6 s limit.
+    start = time.perf_counter()
+    result = search(SlowWavy(SHIFTS[0], 2), rtol=0.0, atol=0.0, time_limit=0.6, chunk=1000)
+    elapsed = time.perf_counter() - start
+    assert result.stop_reason == ["time limit"] and len(result.evaluations_per_round) == 5
+    assert elapsed < 0.6 + 0.3

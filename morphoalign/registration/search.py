@@ -43,8 +43,12 @@ for cubes) or ``"longest"`` (two children bisecting the longest edge).
 
 Budgets.  ``max_evaluations`` (as counted by the problem), ``time_limit``
 (seconds), ``max_boxes`` (live boxes, which bounds memory) and
-``max_depth`` end the search uncertified; boxes whose edges are all below
-``min_half_width`` are not split, and a group whose gap is below
+``max_depth`` end the search uncertified.  The deadline is checked before
+every chunk, and a chunk that would run past it at the last chunk's rate
+is cut to what fits, so the limit is kept to about one box's evaluation
+(a problem may also stop inside a chunk, see :class:`Evaluation`).  Boxes
+whose edges are all below ``min_half_width`` are not split, and a group
+whose gap is below
 ``resolution`` (the precision of the problem's own bounds) stops, both
 with the reason ``"resolution"``.  When a budget stops a
 round half way, the boxes not yet evaluated keep their parent's lower
@@ -52,7 +56,9 @@ bound, which is valid for them (the parent contained them).
 
 Determinism.  Boxes are evaluated in a fixed order in fixed-size chunks,
 and the incumbent is updated between chunks, so the result depends only on
-the inputs and options (not on threads inside ``evaluate``).
+the inputs and options (not on threads inside ``evaluate``); only a chunk
+cut short by a deadline about to pass depends on the machine's speed, as
+every result stopped by a time limit does.
 
 Cost.  ``O(m D)`` bookkeeping per round for ``m`` live boxes, plus the
 problem's evaluations; memory ``O(m (D + s))`` for ``s`` numbers of state
@@ -508,6 +514,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     per_round: list[int] = []
     history: list[tuple[int, np.ndarray, np.ndarray]] = []
     budget_reason = ""
+    seconds_per_box = 0.0  # of the last chunk: cuts a chunk that would overrun the deadline
 
     frontier = Frontier(D)
     pending = problem.roots()
@@ -556,9 +563,15 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             size = min(chunk, m - evaluated)
             if max_evaluations is not None:
                 size = min(size, max_evaluations - evaluations)
+            if deadline is not None and seconds_per_box > 0.0:
+                # A chunk that would run past the deadline is cut to what fits (one box at least).
+                fits = int((deadline - time.perf_counter()) / seconds_per_box)
+                size = max(1, min(size, fits))
             rows = slice(evaluated, evaluated + size)
             boxes = pending.take(rows)
+            began = time.perf_counter()
             result = problem.evaluate(boxes, parent_state, upper.copy(), tolerance_of(upper, rtol, atol))
+            seconds_per_box = (time.perf_counter() - began) / size
             # NaN: a box the problem did not get to before the deadline keeps its parent's bound.
             new_lower[rows] = np.where(np.isnan(result.lower), new_lower[rows], result.lower)
             new_value[rows] = result.value
