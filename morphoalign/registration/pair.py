@@ -217,8 +217,11 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         Options that do not go together (``matches`` with ``overlap``,
         ``"local"`` with a partial matching, ``"similarity"`` in 3-D, a
         partial ``"qbnb"`` in 2-D, ``bound``, ``initial_rotation`` or
-        ``max_depth`` where the solver chosen has no use for them), naming
-        the parameter.
+        ``max_depth`` where the solver chosen has no use for them), a
+        nonsensical tolerance or budget (negative, ``NaN``, a depth below
+        0: :func:`~morphoalign.registration.search.check_search_options`),
+        or, for a partial matching, a cloud whose points all coincide;
+        naming the parameter.
 
     Notes
     -----
