@@ -149,3 +149,36 @@ def inner_product_rounding_bound(X: np.ndarray, Y: np.ndarray) -> float:
         return 0.0
     largest = float(np.max(np.linalg.norm(X, axis=1)) * np.max(np.linalg.norm(Y, axis=1)))
     return 2.0 * n * d * EPS * n * largest
+
+
+def distance_rounding_bound(distance, power: int = 1):
+    """Largest difference rounding allows between two float64 evaluations of a distance in ``R^3``.
+
+    ``d = ||y - m||`` as ``sqrt`` of a sum of three squared differences, in
+    any order (a k-d tree, ``cKDTree``, numpy): the differences round by
+    ``eps / 2`` relative each, their squares double that and add ``eps / 2``,
+    two additions add ``eps / 2`` each and the square root halves the
+    relative error and adds ``eps / 2``: each evaluation is within ``2 eps
+    d`` of the exact value, so two are within ``4 eps d``.  For ``d^2``
+    (``power=2``, squared again or never rooted) double it: ``8 eps d^2``.
+    Elementwise on arrays.
+    """
+    return 4.0 * power * EPS * np.asarray(distance, dtype=np.float64)
+
+
+def map_rounding_bound(points, centroid, translation, scale: float = 1.0) -> float:
+    """Largest coordinate difference rounding allows between two float64 evaluations of ``R (x - c) / s + u``.
+
+    ``R`` orthogonal (``|R_ab| <= 1``) in ``R^d``, evaluated as written or as
+    one homogeneous matrix ``[R / s, u - R c / s]`` applied to ``[x; 1]``
+    (its last column itself rounded): each coordinate is a sum of at most
+    ``2 d + 2`` terms, each at most ``M = d (max|x| + max|c|) / s + max|u|``,
+    so each evaluation is within ``(2 d + 2) eps M`` of the exact value and
+    the matrix's column adds as much again: two evaluations are within
+    ``4 (2 d + 2) eps M`` of each other.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    d = points.shape[1]
+    size = d * (float(np.max(np.abs(points))) + float(np.max(np.abs(centroid)))) / scale \
+        + float(np.max(np.abs(translation)))
+    return 4.0 * (2 * d + 2) * EPS * size

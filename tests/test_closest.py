@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+from registration_oracles import distance_rounding_bound
 
 from morphoalign.closest import (
     build_distance_grid,
@@ -32,9 +33,10 @@ def test_kdtree_matches_ckdtree():
     Y = _queries(rng)
     index = build_model_index(M, grid_size=None)
     d2, which = exact_distances(index, Y)
-    assert np.allclose(d2, reference_distances(M, Y), rtol=0, atol=1e-12)
+    reference = reference_distances(M, Y)
+    assert np.all(np.abs(d2 - reference) <= distance_rounding_bound(reference, power=2))
     # the index returned realises the distance
-    assert np.allclose(np.sum((M[which] - Y) ** 2, axis=1), d2, rtol=0, atol=1e-12)
+    assert np.all(np.abs(np.sum((M[which] - Y) ** 2, axis=1) - d2) <= distance_rounding_bound(d2, power=2))
 
 
 def test_seeds_do_not_change_exact_distances():
@@ -70,8 +72,9 @@ def test_grid_bracket_holds_everywhere(size):
     exact = np.sqrt(reference_distances(M, Y))
     lower, upper, candidate = grid_brackets(index, Y)
     assert np.all(lower <= exact)
-    assert np.all(exact <= upper + 1e-15)
-    assert np.allclose(upper, np.linalg.norm(Y - M[candidate], axis=1), rtol=0, atol=1e-15)
+    assert np.all(exact <= upper + distance_rounding_bound(exact))
+    direct = np.linalg.norm(Y - M[candidate], axis=1)
+    assert np.all(np.abs(upper - direct) <= distance_rounding_bound(direct))
     if size >= 9:
         # the grid really is used: many brackets are far from trivial
         assert np.mean(lower > 0) > 0.3

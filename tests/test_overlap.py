@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from registration_oracles import map_rounding_bound
 
 import morphoalign
 from morphoalign.cli import cli
@@ -235,7 +236,8 @@ def test_exports_carry_the_translations(study):
         common = np.c_[mesh.vertices, np.ones(len(mesh.vertices))] @ entry["matrix"].T
         by_parts = (mesh.vertices - entry["centroid"]) @ entry["rotation"].T / entry["scale"] + entry["translation"]
         assert np.allclose(common[:, :3], by_parts, atol=1e-12)
-        assert np.allclose(common[:, :3], result.common_frame(sid, mesh.vertices), atol=1e-15)
+        rounding = map_rounding_bound(mesh.vertices, entry["centroid"], entry["translation"], entry["scale"])
+        assert np.max(np.abs(common[:, :3] - result.common_frame(sid, mesh.vertices))) <= rounding
         aligned = load_mesh(out / "aligned" / f"{sid}.ply")
         assert np.allclose(aligned.vertices, common[:, :3] * entry["scale"], atol=1e-12)
     # landmarks: the common frame includes the translation, the original frame gives back the input points
