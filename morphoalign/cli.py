@@ -35,7 +35,7 @@ from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES
 
 #: Library parameter -> command-line flag, where the two differ beyond ``_`` -> ``-``.
 FLAGS = {"formats": "--format", "reflection": "--no-reflection", "mode": "--sampling", "directory": "DIR",
-         "time_limit": "--time-limit", "mse_atol": "--atol"}
+         "time_limit": "--time-limit", "mse_atol": "--atol", "P": "A", "Q": "B"}
 
 
 def flag(parameter: str) -> str:

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from partial_oracles import all_matchings, brute_force_partial, centred
+from partial_oracles import all_matchings, brute_force_partial, centred, reports_its_energy
+from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
+from morphoalign.errors import ParameterError
 from morphoalign.partial_assignment import scipy_partial_assignment
+from morphoalign.registration.pair import align_pair
+from morphoalign.registration.partial import align_partial
 from morphoalign.registration.rpm_htb import RotationRangeGrid, correspondence_ranges, htb_bounds, unit_scale
 
 
@@ -101,9 +105,11 @@ def test_lower_bound_is_below_the_energy_everywhere_in_the_box(determinant):
                 t = c_t + rng.uniform(-1, 1, 3) * h_t
                 assert b.lower <= F(Xs, Y, k, expm(r), t) + 1e-12
             # the upper bound is the energy of its own motion and matching
-            diff = X[b.row_to_col >= 0] @ b.rotation.T + b.translation - Y[b.row_to_col[b.row_to_col >= 0]]
+            rows = b.row_to_col >= 0
+            diff = X[rows] @ b.rotation.T + b.translation - Y[b.row_to_col[rows]]
             assert np.linalg.det(b.rotation) == pytest.approx(determinant)
-            assert b.upper == pytest.approx(float(np.sum(diff * diff)), abs=1e-12)
+            direct = float(np.sum(diff * diff))
+            assert abs(b.upper - direct) <= energy_rounding_bound(direct, X[rows], Y[b.row_to_col[rows]])
 
 
 def test_lower_bound_is_exact_on_a_point_box_and_below_the_optimum_around_it():
@@ -126,3 +132,40 @@ def test_lower_bound_is_exact_on_a_point_box_and_below_the_optimum_around_it():
     # converging (Appendix A), though slowly: linearly in the box size
     assert lowers == sorted(lowers)
     assert opt.energy - lowers[-1] < 0.1 * (opt.energy - lowers[1])
+
+
+def test_a_time_limit_before_the_first_box_gives_the_seed_uncertified():
+    rng = np.random.default_rng(11)
+    X, Y = small_problem(rng, nx=7, ny=6, k=4)
+    result = align_pair(X, Y, matches=4, method="rpm-htb", time_limit=1e-9)
+    assert result.stop_reason == "time limit" and not result.certified
+    assert result.lower_bound == 0.0 and result.matches == 4
+    assert result.energy >= brute_force_partial(X, Y, 4, reflection=False).energy - 1e-12
+    assert reports_its_energy(result, X, Y)
+
+
+def test_nonsensical_depth_is_refused_naming_the_parameter():
+    rng = np.random.default_rng(12)
+    X, Y = small_problem(rng)
+    for value in (-1, 2.5, float("nan")):
+        with pytest.raises(ParameterError) as info:
+            align_pair(X, Y, matches=4, method="rpm-htb", max_depth=value)
+        assert info.value.parameter == "max_depth"
+
+
+def test_ranges_that_may_miss_every_optimum_bound_nothing():
+    """The default ranges hold every optimum (module docstring); ranges away from it leave only E >= 0.
+
+    Over small ranges far from the optimum the search closes its gap there, at an energy far above the
+    optimum: that is no certificate for the problem.
+    """
+    rng = np.random.default_rng(13)
+    X, Y = small_problem(rng, nx=6, ny=5, k=4)
+    optimum = brute_force_partial(X, Y, 4, reflection=False).energy
+    away = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=8,
+                         rotation_box=(np.full(3, -0.01), np.full(3, 0.01)),
+                         translation_box=(np.full(3, 1.49), np.full(3, 1.51)))
+    assert away.energy > 100 * optimum
+    assert away.lower_bound == 0.0 and not away.certified
+    full = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=6)
+    assert 0.0 <= full.lower_bound <= optimum + 1e-12 <= full.energy + 2e-12

@@ -14,6 +14,7 @@ from morphoalign.registration.local import align_local, refine, seed_alignment
 from morphoalign.registration.procrustes import best_orthogonal_fit
 from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
 from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.search import check_search_options
 
 #: Pairwise methods of :func:`align_pair` (the first is the default).
 METHODS = ("qbnb", "local", "rpm-htb")
@@ -235,8 +236,11 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         Options that do not go together (``matches`` with ``overlap``,
         ``"local"`` with a partial matching, ``"similarity"`` in 3-D, a
         partial ``"qbnb"`` in 2-D, ``bound``, ``initial_rotation`` or
-        ``max_depth`` where the solver chosen has no use for them), naming
-        the parameter.
+        ``max_depth`` where the solver chosen has no use for them), a
+        nonsensical tolerance or budget (negative, ``NaN``, a depth below
+        0: :func:`~morphoalign.registration.search.check_search_options`),
+        or, for a partial matching, a cloud whose points all coincide;
+        naming the parameter.
 
     Notes
     -----
@@ -257,6 +261,8 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ValueError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
     if transform not in TRANSFORMS:
         raise ParameterError("transform", f"must be one of {', '.join(TRANSFORMS)}, not {transform!r}")
+    check_search_options(rtol=rtol, atol=atol, max_evaluations=max_evaluations, time_limit=time_limit,
+                         max_boxes=max_boxes, max_depth=max_depth)
     if correspondence not in CORRESPONDENCES:
         raise ParameterError("correspondence", f"must be one of {', '.join(CORRESPONDENCES)}, not {correspondence!r}")
     k = _matched_count(matches, overlap, len(P), len(Q))
@@ -276,16 +282,6 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
     if bound not in BOUND_NAMES:
         raise ValueError(f"unknown bound {bound!r}; choose one of {', '.join(BOUND_NAMES)}")
-    if not rtol >= 0:
-        raise ValueError(f"rtol must be non-negative, got {rtol}")
-    if atol is not None and not atol >= 0:
-        raise ValueError(f"atol must be non-negative, got {atol}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ValueError(f"max_evaluations must be at least 1, got {max_evaluations}")
-    if time_limit is not None and not time_limit > 0:
-        raise ValueError(f"time_limit must be positive, got {time_limit}")
-    if max_boxes is not None and max_boxes < 1:
-        raise ValueError(f"max_boxes must be at least 1, got {max_boxes}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
     if initial_rotation is not None:
@@ -373,10 +369,6 @@ def _align_given(P, Q, k, start, *, method, rtol, atol, reflection, transform, m
     if method == "rpm-htb" or transform != TRANSFORMS[0] or max_depth is not None:
         raise ParameterError("correspondence", "'given' fits a rigid map (method qbnb or local, transform rigid); "
                                                "use 'search' for rpm-htb and its transforms")
-    if not rtol >= 0:
-        raise ValueError(f"rtol must be non-negative, got {rtol}")
-    if atol is not None and not atol >= 0:
-        raise ValueError(f"atol must be non-negative, got {atol}")
     d = P.shape[1]
     centroid_p, centroid_q = P.mean(axis=0), Q.mean(axis=0)
     Pc, Qc = P - centroid_p, Q - centroid_q
@@ -491,7 +483,8 @@ def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_eval
     linear = found.linear
     negative = bool(np.linalg.det(linear) < 0)
     rotation = procrustes_rotation(np.eye(2), linear.T, -1 if negative else 1)
-    lower = max(found.lower_bound, 0.0)  # E >= 0 whatever the envelopes say
+    # E >= 0 whatever the envelopes say; a bound over a box not proven to hold an optimum bounds nothing more
+    lower = max(found.lower_bound, 0.0) if found.box_proven else 0.0
     tolerance = float(max(atol, rtol * found.energy))
     # (the bound E >= 0 certifies a near-exact fit that the envelopes cannot)
     certified = bool(found.certified) or found.energy - lower <= tolerance
