@@ -2,10 +2,10 @@
 
 Median time per solve at n = 50, 200, 500 for
 ``scipy.optimize.linear_sum_assignment``, the exact integer auction
-(:func:`morphoalign.assignment.assign_inner_product` and
-:func:`~morphoalign.assignment.linear_assignment`), warm starts from a
+(:func:`morphoalign.assignment.square.assign_inner_product` and
+:func:`~morphoalign.assignment.square.linear_assignment`), warm starts from a
 rotation perturbed by 0.001-0.1 rad, early-stopped solves, and
-:func:`~morphoalign.assignment.dual_upper_bound`; all as ratios to scipy.
+:func:`~morphoalign.assignment.square.dual_upper_bound`; all as ratios to scipy.
 
 Clouds: farthest-point samples of the vertices of real molars from
 ``../shared/data/teeth15`` when present, else Gaussian random clouds; both
@@ -27,7 +27,7 @@ from machine import describe
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from morphoalign.assignment import (
+from morphoalign.assignment.square import (
     assign_inner_product,
     dual_bounds_nb,
     dual_upper_bound,

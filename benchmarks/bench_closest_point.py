@@ -54,9 +54,9 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from machine import describe  # noqa: E402
 
 from morphoalign import fit_fragment  # noqa: E402
-from morphoalign.closest import build_model_index  # noqa: E402
-from morphoalign.io import load_mesh  # noqa: E402
-from morphoalign.registration.fragment import translation_box  # noqa: E402
+from morphoalign.io.meshes import load_mesh  # noqa: E402
+from morphoalign.registration.fragment.closest import build_model_index  # noqa: E402
+from morphoalign.registration.fragment.fit import translation_box  # noqa: E402
 from morphoalign.sampling import farthest_point_sampling  # noqa: E402
 
 DATA = ROOT / ".." / "shared" / "data"

@@ -22,7 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from machine import describe  # noqa: E402
 
-from morphoalign.io import load_mesh  # noqa: E402
+from morphoalign.io.meshes import load_mesh  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
 from morphoalign.sampling import sample_specimen  # noqa: E402
 

@@ -31,8 +31,8 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 from bench_closest_point import DATA, RESULTS, _noisy, read_points  # noqa: E402
 from machine import describe  # noqa: E402
 
-import morphoalign.registration.fragment as fragment  # noqa: E402
-from morphoalign.closest import build_model_index  # noqa: E402
+import morphoalign.registration.fragment.fit as fragment  # noqa: E402
+from morphoalign.registration.fragment.closest import build_model_index  # noqa: E402
 
 CONFIGURATIONS = (("before", (), 1), ("seeded", fragment.SEED_GRIDS, 1), ("seeded, 2 threads", fragment.SEED_GRIDS, 2))
 LIMIT = 90.0

@@ -9,7 +9,7 @@ Writes benchmarks/results/overlap.txt (machine description included).
    so the same energy and evaluations, and the ratio of seconds is noise.
 2. Damaged collections: one intact crown and damaged copies (a patch of
    ``removed`` of its points replaced by debris, size kept:
-   :func:`morphoalign.damage.size_preserving_damaged_copy`, under random
+   :func:`morphoalign.synthetic.damage.size_preserving_damaged_copy`, under random
    rigid motions), aligned by ``align_collection`` at ``overlap = 1`` and at
    ``1 - 2 removed`` (what two damaged copies share at least): wall seconds,
    pairs certified, and the largest disagreement of the synchronised frames
@@ -33,11 +33,11 @@ from machine import describe  # noqa: E402
 
 from morphoalign.collection.run import align_collection, read_results  # noqa: E402
 from morphoalign.collection.sync import errors_against_truth  # noqa: E402
-from morphoalign.damage import size_preserving_damaged_copy  # noqa: E402
-from morphoalign.io import write_ply  # noqa: E402
+from morphoalign.io.meshes import write_ply  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
 from morphoalign.sampling import sample_vertices  # noqa: E402
-from morphoalign.synthetic import random_rotation, species_template  # noqa: E402
+from morphoalign.synthetic.crowns import random_rotation, species_template  # noqa: E402
+from morphoalign.synthetic.damage import size_preserving_damaged_copy  # noqa: E402
 
 RESULTS = Path(__file__).parent / "results" / "overlap.txt"
 #: (points, specimens, removed fraction)

@@ -54,7 +54,7 @@ def subset_pairs(ids: list[str], count: int) -> list[tuple[str, str]]:
 
 
 def load_clouds(n: int, seed: int = 0) -> dict[str, np.ndarray]:
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import sample_specimen
 
     files = sorted(DATA.glob("*.off"))
@@ -124,8 +124,8 @@ ABLATIONS = {
 
 def ablation(ns: list[int], count: int, rtol: float, out: Path) -> str:
     """Each evaluation idea switched off in turn, on the fixed subset of pairs (tight bound)."""
-    from morphoalign.registration.local import align_local
-    from morphoalign.registration.qbnb import SearchOptions, qbnb_search
+    from morphoalign.registration.bijective.local import align_local
+    from morphoalign.registration.bijective.qbnb import SearchOptions, qbnb_search
 
     warm = np.random.default_rng(0).normal(size=(12, 3))
     for workers in (1, 2):

@@ -2,11 +2,11 @@
 
 Built on real molars (``../shared/data/teeth15``, surface farthest-point
 samples at unit centroid size): for each test of
-:data:`morphoalign.damage.PROTOCOL_TESTS` (deformation, noise, mixed outliers,
+:data:`morphoalign.synthetic.damage.PROTOCOL_TESTS` (deformation, noise, mixed outliers,
 separate outliers, occlusion + outliers) and level, instances on different
 molars under random rigid motions; ``n_p`` from 1/2 to 1/1 of the true
-inlier count.  Methods: qBnB (``align_partial(method="qbnb")``, certified to
-rtol 1e-4 unless its time limit stops it) and RPM-HTB (``method="rpm-htb"``,
+inlier count.  Methods: qBnB (``align_partial``, certified to
+rtol 1e-4 unless its time limit stops it) and RPM-HTB (``align_rpm_htb``,
 the paper's settings: depth 10, grid 150, ``r in [-pi, pi]^3``, ``t in
 [-3, 3]^3``), both over rotations only (the protocol's motions).  Go-ICP with
 trimming, what a user would pick instead, runs on these instances in
@@ -47,7 +47,7 @@ QUICK_PLAN = ((30, {"separate": (0.3,), "noise": (0.02,)}, 2, (0.5, 1.0), 5.0),)
 
 @lru_cache(maxsize=None)
 def _molar(index: int, n: int) -> np.ndarray:
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import normalise, sample_surface
 
     files = sorted(MESHES.glob("*.off"))
@@ -63,8 +63,9 @@ def molar_clouds(n: int, count: int) -> list[np.ndarray]:
 
 
 def run(plan, rows_out: Path) -> list[dict]:
-    from morphoalign.damage import protocol_pair
-    from morphoalign.registration.partial import align_partial
+    from morphoalign.registration.partial.search import align_partial
+    from morphoalign.registration.rpm_htb.rigid import align_rpm_htb
+    from morphoalign.synthetic.damage import protocol_pair
 
     rows = []
     with open(rows_out, "w") as fh:
@@ -81,8 +82,8 @@ def run(plan, rows_out: Path) -> list[dict]:
                             for method in ("qbnb", "rpm-htb"):
                                 options = dict(time_limit=limit) if method == "qbnb" else {}
                                 t0 = time.perf_counter()
-                                result = align_partial(pair.model, pair.scene, matches=k, method=method,
-                                                       reflection=False, **options)
+                                solve = align_partial if method == "qbnb" else align_rpm_htb
+                                result = solve(pair.model, pair.scene, matches=k, reflection=False, **options)
                                 seconds = time.perf_counter() - t0
                                 row = dict(n=n, test=test, level=level, instance=instance, fraction=fraction,
                                            matches=k, inliers=pair.inliers, method=method,

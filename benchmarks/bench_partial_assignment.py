@@ -1,9 +1,9 @@
 """Benchmark of the k-cardinality assignment kernel against scipy on the equivalent padded problem.
 
 For ``n`` = 50, 100, 200 and ``k / n`` = 0.5, 0.75, 1: median time per solve of
-:func:`morphoalign.partial_assignment.partial_assignment` and of
+:func:`morphoalign.assignment.partial.partial_assignment` and of
 ``scipy.optimize.linear_sum_assignment`` on the ``(2n - k)``-square matrix of
-:func:`~morphoalign.partial_assignment.padded_cost_matrix` (padding time not
+:func:`~morphoalign.assignment.partial.padded_cost_matrix` (padding time not
 counted), on the costs the registration solves meet: ``C_ij = ||R x_i + t -
 y_j||^2`` between a molar and a damaged copy of it (25% replaced by separate
 outliers), at the true motion ("aligned") and at a random one ("random"),
@@ -26,9 +26,9 @@ from bench_partial import molar_clouds
 from machine import describe
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.damage import damaged_copy
-from morphoalign.partial_assignment import padded_cost_matrix, partial_assignment, partial_dual_bound
-from morphoalign.synthetic import random_rotation
+from morphoalign.assignment.partial import padded_cost_matrix, partial_assignment, partial_dual_bound
+from morphoalign.synthetic.crowns import random_rotation
+from morphoalign.synthetic.damage import damaged_copy
 
 ROOT = Path(__file__).resolve().parents[1]
 SIZES = (50, 100, 200)

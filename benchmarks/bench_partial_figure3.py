@@ -24,9 +24,10 @@ from bench_partial import molar_clouds
 from machine import describe
 from scipy.spatial.transform import Rotation
 
-from morphoalign.damage import protocol_pair
-from morphoalign.registration.partial import RESOLUTION, partial_search
-from morphoalign.registration.rpm_htb import rpm_htb_search, unit_scale
+from morphoalign.registration.partial.align import RESOLUTION
+from morphoalign.registration.partial.search import partial_search
+from morphoalign.registration.rpm_htb.rigid import rpm_htb_search, unit_scale
+from morphoalign.synthetic.damage import protocol_pair
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 50

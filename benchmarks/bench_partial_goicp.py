@@ -36,9 +36,9 @@ from bench_closest_point import run_goicp  # noqa: E402
 from bench_partial import PLAN, molar_clouds  # noqa: E402
 from machine import describe  # noqa: E402
 
-from morphoalign.damage import protocol_pair  # noqa: E402
-from morphoalign.partial_assignment import partial_assignment_nb  # noqa: E402
-from morphoalign.registration.partial import _cost_matrix_nb  # noqa: E402
+from morphoalign.assignment.partial import partial_assignment_nb  # noqa: E402
+from morphoalign.registration.partial.evaluate import _cost_matrix_nb  # noqa: E402
+from morphoalign.synthetic.damage import protocol_pair  # noqa: E402
 
 RESULTS = ROOT / "benchmarks" / "results"
 QUICK = " (--quick: the first level of each, n_p = 1/1 only)"

@@ -7,7 +7,7 @@ Clouds: the 55-molar collection (``../shared/data/teeth15`` and
 spread-out subset of the 1,485 (every k-th in sorted order), fewer at large n.
 
 For every pair, ``align_pair`` (tight bound, rtol 1e-4, one thread) runs with
-:func:`morphoalign.registration.evaluate.evaluate_cubes` and its jitted
+:func:`morphoalign.registration.bijective.evaluate.evaluate_cubes` and its jitted
 kernel wrapped by timers, which gives per depth: cubes, solves, screened
 cubes, auction phases and seconds; and per pair: time in the kernel, in the
 wrapper of ``evaluate_cubes``, in the local seeding and in the Python search
@@ -51,6 +51,8 @@ from pathlib import Path
 import numpy as np
 from machine import describe
 
+from morphoalign.assignment import DISCARDED, SCREENED
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
 FOLDERS = ("teeth15", "pnas40")
@@ -73,7 +75,7 @@ def collection_paths() -> list[Path] | None:
 
 def load_collection(paths: list[Path], n: int = LARGEST) -> dict[str, np.ndarray]:
     """``{id: cloud}`` with ``n`` surface FPS points (seed 0), normalised as the collection does."""
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import sample_specimen
 
     return {p.stem: sample_specimen(load_mesh(p), n, mode="surface", seed=0).points for p in paths}
@@ -110,7 +112,8 @@ class Probe:
     """Timers around ``evaluate_cubes``, its kernel and the local seeding (installed by monkeypatching)."""
 
     def __init__(self, keep_calls: bool = False):
-        from morphoalign.registration import evaluate, pair, qbnb
+        from morphoalign.registration import pair
+        from morphoalign.registration.bijective import evaluate, qbnb
 
         self.modules = (evaluate, pair, qbnb)
         self.keep_calls = keep_calls
@@ -135,9 +138,9 @@ class Probe:
             seconds = time.perf_counter() - t0
             record = self.depths.setdefault(kwargs["delta"], DepthRecord(delta=kwargs["delta"]))
             record.cubes += len(result.status)
-            record.screened += int(np.count_nonzero(result.status == evaluate.SCREENED))
-            record.discarded += int(np.count_nonzero(result.status == evaluate.DISCARDED))
-            record.solves += int(np.count_nonzero(result.status != evaluate.SCREENED))
+            record.screened += int(np.count_nonzero(result.status == SCREENED))
+            record.discarded += int(np.count_nonzero(result.status == DISCARDED))
+            record.solves += int(np.count_nonzero(result.status != SCREENED))
             record.phases += int(result.phases.sum())
             record.seconds += seconds
             record.kernel += self.kernel - k0
@@ -163,7 +166,7 @@ class Probe:
 
 def screening_seconds(record: DepthRecord) -> float:
     """Kernel time of the depth's calls replayed with every parented cube screened (dual bounds only)."""
-    from morphoalign.registration.evaluate import evaluate_cubes
+    from morphoalign.registration.bijective.evaluate import evaluate_cubes
 
     total = 0.0
     for args, kwargs in record.calls:
@@ -219,7 +222,7 @@ def curvature_at_optimum(P, Q, rotation, permutation) -> tuple[float, float, flo
     ``pi*``, ``M`` has eigenvalues ``k_1, k_2, d k_3`` and ``B_w`` ranges over
     ``[k_2 + d k_3, k_1 + k_2]``.
     """
-    from morphoalign.registration.bounds import pair_norm_bound
+    from morphoalign.registration.bijective.bounds import pair_norm_bound
 
     M = P.T @ Q[permutation] @ rotation
     M = 0.5 * (M + M.T)
@@ -232,9 +235,9 @@ def containing_cubes(P, Q, rotation, energy, depths: int):
     """Per depth ``g``: (half-edge, angle centre-optimum / sqrt(3) h, (F(c) - F*) / Delta(h))."""
     from scipy.spatial.transform import Rotation
 
-    from morphoalign.registration.bounds import make_bound
-    from morphoalign.registration.evaluate import max_inner_assignment, sum_sq_of
-    from morphoalign.registration.qbnb import rotations_from_exponential
+    from morphoalign.registration.bijective.bounds import make_bound
+    from morphoalign.registration.bijective.evaluate import max_inner_assignment, sum_sq_of
+    from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 
     sign = 1.0 if np.linalg.det(rotation) > 0 else -1.0
     Ps = sign * P
@@ -321,7 +324,7 @@ def with_evaluate_options(options: dict):
     """Make the search call ``evaluate_cubes`` with ``options`` (this process only)."""
     import functools
 
-    from morphoalign.registration import evaluate, qbnb
+    from morphoalign.registration.bijective import evaluate, qbnb
 
     qbnb.evaluate_cubes = functools.partial(evaluate.evaluate_cubes, **options) if options else evaluate.evaluate_cubes
 
@@ -437,7 +440,7 @@ def main(argv=None) -> int:
                 detail.append("")
             if n <= 200:
                 # The incumbent is a cube centre; the minimiser of E(., pi*) lies next to it.
-                from morphoalign.registration.local import refine
+                from morphoalign.registration.bijective.local import refine
 
                 star = refine(clouds[a], clouds[b], p.rotation)
                 B, bmax, bmin = curvature_at_optimum(clouds[a], clouds[b], star.rotation, star.permutation)

@@ -30,7 +30,7 @@ from machine import describe  # noqa: E402
 
 from morphoalign.collection.result import CollectionResult, SyncResult  # noqa: E402
 from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
-from morphoalign.io import load_mesh  # noqa: E402
+from morphoalign.io.meshes import load_mesh  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
 from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
@@ -49,7 +49,7 @@ def mesh_files(n: int, scratch: Path) -> tuple[list[Path], str]:
     if TEETH.is_dir():
         files = sorted(TEETH.glob("*.off"))
         return [files[i % len(files)] for i in range(n)], f"teeth15 meshes ({files[0].name}, ...)"
-    from morphoalign.synthetic import make_collection
+    from morphoalign.synthetic.crowns import make_collection
 
     make_collection(scratch / "crowns", n_per_species=(n,))
     return sorted((scratch / "crowns").glob("*.ply"))[:n], "synthetic crowns (teeth15 absent)"

@@ -48,7 +48,7 @@ from machine import describe  # noqa: E402
 
 from morphoalign.registration.pair import align_pair  # noqa: E402
 from morphoalign.registration.procrustes import procrustes_fit  # noqa: E402
-from morphoalign.registration.rpm_htb_linear import REFINED_STARTS, rpm_htb_linear  # noqa: E402
+from morphoalign.registration.rpm_htb.linear import REFINED_STARTS, rpm_htb_linear  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data" / "rpm2d_prgls"

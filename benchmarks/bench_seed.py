@@ -1,10 +1,10 @@
 """The certified search's seed: auto3dgm's full local alignment against the subsample seed, side by side.
 
 ``align_pair(method="qbnb")`` seeds its search with a local alignment.  The
-*full* seed is :func:`morphoalign.registration.local.align_local` (every
+*full* seed is :func:`morphoalign.registration.bijective.local.align_local` (every
 principal-axis start refined on all ``n`` points: what ``method="local"``
 returns); the *subsample* seed is
-:func:`morphoalign.registration.local.seed_alignment` (the starts refined on
+:func:`morphoalign.registration.bijective.local.seed_alignment` (the starts refined on
 farthest-point subsamples of ``SEED_SUBSAMPLE`` points, the best one again at
 full size).  Both run in this one process on the same pairs, interleaved (the
 order alternating from run to run), so the machine's load affects both alike.
@@ -77,7 +77,7 @@ def main(argv=None) -> int:
     if paths is None:
         print("bench_seed: ../shared/data/teeth15 or pnas40 missing; nothing to do")
         return 0
-    from morphoalign.registration import local
+    from morphoalign.registration.bijective import local
     from morphoalign.registration.pair import align_pair
 
     seeds = {"full": functools.partial(local.seed_alignment, subsample=None), "subsample": local.seed_alignment}

@@ -7,10 +7,10 @@ this tree, one pair after the other (the order alternating from pair to
 pair), each tree in its own long-lived Python process, and reports the
 ratio baseline / variant per pair, their geometric mean and range.  Several
 *variants* of this tree can run beside it, each a set of keyword arguments
-of :func:`morphoalign.registration.evaluate.evaluate_cubes` that the search
+of :func:`morphoalign.registration.bijective.evaluate.evaluate_cubes` that the search
 then passes (``precision='int64'``, ``subsample=True``),
 ``single_screen=False`` (no float32 screening), or ``evaluate.NAME=value`` (a
-module constant of :mod:`morphoalign.registration.evaluate`, e.g. ``SUBSAMPLE_MAX_FRACTION``).
+module constant of :mod:`morphoalign.registration.bijective.evaluate`, e.g. ``SUBSAMPLE_MAX_FRACTION``).
 
 Pairs: :func:`bench_profile.spread_pairs` of the 55 specimens, the clouds
 sampled once here (surface FPS, seed 0, as ``morphoalign align`` samples
@@ -45,7 +45,7 @@ RESULTS = ROOT / "benchmarks" / "results" / "versus.txt"
 SERVER = textwrap.dedent("""
     import functools, json, sys, time
     import numpy as np
-    from morphoalign.registration import evaluate, qbnb
+    from morphoalign.registration.bijective import evaluate, qbnb
     from morphoalign.registration.pair import align_pair
     options = json.loads(sys.argv[1])
     if options.pop("single_screen", True) is False:

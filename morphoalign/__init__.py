@@ -27,12 +27,12 @@ __version__ = "0.1.0"
 _EXPORTS = {
     "align_pair": "morphoalign.registration.pair",
     "PairAlignment": "morphoalign.registration.result",
-    "load_mesh": "morphoalign.io",
+    "load_mesh": "morphoalign.io.meshes",
     "sample_specimen": "morphoalign.sampling",
     "align_collection": "morphoalign.collection.run",
     "read_results": "morphoalign.collection.run",
-    "fit_fragment": "morphoalign.registration.fragment",
-    "FragmentFit": "morphoalign.registration.fragment",
+    "fit_fragment": "morphoalign.registration.fragment.fit",
+    "FragmentFit": "morphoalign.registration.fragment.fit",
 }
 
 __all__ = [
@@ -49,8 +49,8 @@ __all__ = [
 
 if TYPE_CHECKING:  # what static analysers and IDEs see
     from morphoalign.collection.run import align_collection, read_results
-    from morphoalign.io import load_mesh
-    from morphoalign.registration.fragment import FragmentFit, fit_fragment
+    from morphoalign.io.meshes import load_mesh
+    from morphoalign.registration.fragment.fit import FragmentFit, fit_fragment
     from morphoalign.registration.pair import align_pair
     from morphoalign.registration.result import PairAlignment
     from morphoalign.sampling import sample_specimen

@@ -28,8 +28,8 @@ from morphoalign.errors import (
     ParameterError,
     StoredResultsMismatch,
 )
-from morphoalign.registration.bounds import BOUND_NAMES
-from morphoalign.registration.fragment import MAX_LOOKUPS
+from morphoalign.registration.bijective.bounds import BOUND_NAMES
+from morphoalign.registration.fragment.fit import MAX_LOOKUPS
 from morphoalign.registration.pair import CORRESPONDENCES, METHODS, TRANSFORMS
 from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES
 
@@ -230,7 +230,7 @@ def cli(ctx: click.Context) -> None:
 
 def load_input(path, *, recursive: bool, strict: bool, min_vertices: int, quiet: bool = False):
     """Load specimens for a command, printing one warning line per skipped file."""
-    from morphoalign.io import load_specimens
+    from morphoalign.io.meshes import load_specimens
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -331,7 +331,7 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
     import numpy as np
 
     from morphoalign.collection.inputs import INPUT_KINDS, load_study, study_kind
-    from morphoalign.io import write_clouds_csv, write_clouds_npz
+    from morphoalign.io.meshes import write_clouds_csv, write_clouds_npz
     from morphoalign.sampling import check_sample_size, required_vertices, sample_specimens
 
     check_sample_size(points, sampling)
@@ -580,7 +580,7 @@ def make_samples_command(out, seed, per_species, quiet):
     \b
         morphoalign make-samples sample_meshes --seed 0
     """
-    from morphoalign.synthetic import TRUTH_FILE, make_collection
+    from morphoalign.synthetic.crowns import TRUTH_FILE, make_collection
 
     specimens = make_collection(out, n_per_species=per_species, seed=seed)
     if not quiet:
@@ -644,7 +644,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     from pathlib import Path
 
     from morphoalign.collection.inputs import choose_correspondence, load_one, pair_study
-    from morphoalign.io import atomic_write_text
+    from morphoalign.io.meshes import atomic_write_text
     from morphoalign.registration.pair import align_pair
     from morphoalign.registration.result import verdict
     from morphoalign.sampling import check_sample_size, sample_specimens
@@ -778,7 +778,7 @@ def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflectio
     from pathlib import Path
 
     from morphoalign.collection.fragments import fit_fragments, write_document
-    from morphoalign.io import MESH_EXTENSIONS
+    from morphoalign.io.meshes import MESH_EXTENSIONS
     from morphoalign.report.fragment import fragment_figure
 
     def show(result):

@@ -22,8 +22,8 @@ import numpy as np
 from numba import njit
 
 from morphoalign.errors import MorphoalignError, ParameterError
-from morphoalign.io import Specimen
-from morphoalign.pointfiles import PointSpecimen
+from morphoalign.io.meshes import Specimen
+from morphoalign.io.pointfiles import PointSpecimen
 
 #: Size of the dense area-weighted surface sample FPS runs on. It does not
 #: depend on the number of points requested, which keeps samples nested.
@@ -281,7 +281,7 @@ def sample_points(specimen: Specimen | PointSpecimen, k: int, *, mode: str = "su
 
     Samples of meshes are nested: the first ``k1`` points of a ``k2``-point
     sample (same mode and seed) are the ``k1``-point sample, bit for bit.
-    A point-set specimen (:class:`~morphoalign.pointfiles.PointSpecimen`,
+    A point-set specimen (:class:`~morphoalign.io.pointfiles.PointSpecimen`,
     2D or 3D) is sampled from its own points whatever the mode
     (:func:`sample_given_points`); nested too, unless exactly ``k2`` points
     are kept in their given order (``keep_order=False`` orders them by FPS).

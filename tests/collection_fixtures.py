@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from morphoalign.io import write_ply
+from morphoalign.io.meshes import write_ply
 
 
 def random_orthogonal(rng: np.random.Generator, mirrored: bool = False) -> np.ndarray:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from morphoalign.pointfiles import write_tps
+from morphoalign.io.pointfiles import write_tps
 
 
 def outline(n: int, variation: np.ndarray) -> np.ndarray:

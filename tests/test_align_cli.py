@@ -14,7 +14,7 @@ from morphoalign.cli import cli
 from morphoalign.collection.export import read_matrix_csv, read_pairs_csv, read_transforms_json
 from morphoalign.collection.run import read_results
 from morphoalign.collection.store import ResultsStore, store_path
-from morphoalign.io import load_mesh, write_ply
+from morphoalign.io.meshes import load_mesh, write_ply
 
 FAST = ["--points", "30", "--method", "local", "--workers", "1"]
 

@@ -1,4 +1,4 @@
-"""Tests of morphoalign.assignment against independent oracles.
+"""Tests of morphoalign.assignment.square against independent oracles.
 
 Oracles: brute force over all permutations (n <= 6) and
 scipy.optimize.linear_sum_assignment (Hungarian / shortest augmenting path).
@@ -16,7 +16,7 @@ from registration_oracles import inner_product_rounding_bound
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from morphoalign.assignment import (
+from morphoalign.assignment.square import (
     LEVELS_32,
     STOP_DISCARD,
     STOP_EXACT,

@@ -1,4 +1,4 @@
-"""Sampling tests: no bound of morphoalign.registration.bounds is ever violated."""
+"""Sampling tests: no bound of morphoalign.registration.bijective.bounds is ever violated."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,7 @@ from registration_oracles import brute_force_optimum, normalised, random_rotatio
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
-from morphoalign.registration.bounds import (
+from morphoalign.registration.bijective.bounds import (
     SQRT3,
     cube_angle,
     make_bound,

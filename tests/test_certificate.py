@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from registration_oracles import brute_force_minimum, energy_rounding_bound, normalised, random_rotation
 
+from morphoalign.registration.bijective.qbnb import SearchOptions, qbnb_search
 from morphoalign.registration.pair import align_pair, invariant_lower_bound
-from morphoalign.registration.qbnb import SearchOptions, qbnb_search
 
 GRID = np.array(list(itertools.product([-1.0, 0.0, 1.0], repeat=3)))
 

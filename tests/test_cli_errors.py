@@ -6,9 +6,9 @@ import pytest
 import trimesh
 from click.testing import CliRunner
 
-from morphoalign import io
 from morphoalign.cli import cli
 from morphoalign.errors import MorphoalignError
+from morphoalign.io import meshes as io
 
 
 def _meshes(folder):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from registration_oracles import distance_rounding_bound
 
-from morphoalign.closest import (
+from morphoalign.registration.fragment.closest import (
     build_distance_grid,
     build_kdtree,
     build_model_index,

@@ -17,7 +17,7 @@ import pytest
 
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.collection.sync import project_orthogonal
-from morphoalign.io import load_mesh
+from morphoalign.io.meshes import load_mesh
 
 TOLERANCE = 0.35
 

@@ -21,7 +21,7 @@ from collection_fixtures import blob, write_copies
 from scipy.spatial.transform import Rotation
 
 from morphoalign.collection.run import align_collection, read_results
-from morphoalign.io import load_mesh
+from morphoalign.io.meshes import load_mesh
 
 FRAME_TOLERANCE = 0.3
 MIRRORED = {2, 4}

@@ -16,7 +16,7 @@ from morphoalign.collection.export import read_pairs_csv
 from morphoalign.collection.pairs import effective_atol, needs_solving, restate
 from morphoalign.collection.run import read_results
 from morphoalign.collection.store import ResultsStore, StoredPair, store_path
-from morphoalign.io import load_mesh, write_ply
+from morphoalign.io.meshes import load_mesh, write_ply
 from morphoalign.registration.result import PairAlignment
 
 FAST = ["--points", "30", "--method", "local", "--workers", "1", "--no-report"]
@@ -123,7 +123,8 @@ def test_lifting_the_time_limit_finishes_the_uncertified_pairs(tmp_path):
     assert first.exit_code == 0, first.output
     stopped = read_results(tmp_path / "out").pairs
     assert all(p.stop_reason == "time limit" and not p.certified for p in stopped.values())
-    assert "3 pair(s) not certified" in first.stdout and "3 stopped by --time-limit: run the same command without it" in first.stdout
+    assert "3 pair(s) not certified" in first.stdout
+    assert "3 stopped by --time-limit: run the same command without it" in first.stdout
     again = _align(tmp_path / "in", "--out", tmp_path / "out", *qbnb, "--time-limit", "1e-6")
     assert "(0 computed, 3 already stored)" in again.stdout  # the same limit would stop them the same way
     finished = _align(tmp_path / "in", "--out", tmp_path / "out", *qbnb)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from morphoalign.registration.envelopes import bilinear_average, monomial_facets, monomial_minorants
+from morphoalign.registration.rpm_htb.envelopes import bilinear_average, monomial_facets, monomial_minorants
 
 
 def random_boxes(rng, m, d):

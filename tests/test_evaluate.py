@@ -1,25 +1,23 @@
-"""Cube evaluations (morphoalign.registration.evaluate) against exact assignments (scipy), and end to end."""
+"""Cube evaluations (morphoalign.registration.bijective.evaluate) against exact assignments (scipy), and end to end."""
 
 import numpy as np
 import pytest
 from registration_oracles import brute_force_minimum, normalised, random_rotation
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.assignment import dual_bounds_nb, subsample_prices_nb
-from morphoalign.registration import evaluate, qbnb
-from morphoalign.registration.evaluate import (
-    DISCARDED,
-    SCREENED,
-    SOLVED,
+from morphoalign.assignment import DISCARDED, SCREENED, SOLVED
+from morphoalign.assignment.square import dual_bounds_nb, subsample_prices_nb
+from morphoalign.registration.bijective import evaluate, qbnb
+from morphoalign.registration.bijective.evaluate import (
     evaluate_cubes,
     max_inner_assignment,
     screen_in_single,
     subsample_size,
     sum_sq_of,
 )
+from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.geometry import matched_energy
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.qbnb import rotations_from_exponential
 from morphoalign.sampling import farthest_point_sampling
 
 

@@ -26,7 +26,7 @@ from morphoalign.collection.export import (
 from morphoalign.collection.result import to_common_frame
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.errors import ParameterError
-from morphoalign.io import load_mesh, write_ply
+from morphoalign.io.meshes import load_mesh, write_ply
 
 
 @pytest.fixture(scope="module")

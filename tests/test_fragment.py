@@ -9,10 +9,10 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from morphoalign import FragmentFit, fit_fragment
-from morphoalign.closest import build_model_index
 from morphoalign.errors import ParameterError
-from morphoalign.io import load_mesh
-from morphoalign.registration.fragment import DISTINCT_ANGLE, distinct_poses
+from morphoalign.io.meshes import load_mesh
+from morphoalign.registration.fragment.closest import build_model_index
+from morphoalign.registration.fragment.fit import DISTINCT_ANGLE, distinct_poses
 from morphoalign.registration.result import NO_BOUND
 from morphoalign.sampling import farthest_point_sampling
 

@@ -6,8 +6,8 @@ from registration_oracles import random_rotation
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from morphoalign.registration.bounds import psi2
-from morphoalign.registration.fragment_bounds import (
+from morphoalign.registration.bijective.bounds import psi2
+from morphoalign.registration.fragment.bounds import (
     outlier_norm_sum,
     rotation_constant,
     rotation_delta,

@@ -15,7 +15,7 @@ from morphoalign.collection.export import read_transforms_json
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.collection.sync import rotation_angle
 from morphoalign.errors import ParameterError
-from morphoalign.pointfiles import write_tps
+from morphoalign.io.pointfiles import write_tps
 from morphoalign.registration.pair import align_pair
 from morphoalign.registration.procrustes import generalised_procrustes
 

@@ -3,7 +3,7 @@ import pytest
 import trimesh
 
 from morphoalign.errors import MeshError, MorphoalignError
-from morphoalign.io import (
+from morphoalign.io.meshes import (
     load_mesh,
     load_specimens,
     write_clouds_csv,

@@ -5,7 +5,7 @@ import pytest
 from registration_oracles import brute_force_minimum, normalised, random_rotation
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.registration.local import align_local, principal_axes, principal_axis_starts, refine, seed_alignment
+from morphoalign.registration.bijective.local import align_local, principal_axes, principal_axis_starts, refine, seed_alignment
 from morphoalign.registration.procrustes import alignment_energy
 
 

@@ -18,13 +18,13 @@ from morphoalign.collection.export import landmark_coordinates, read_landmarks_c
 from morphoalign.collection.run import align_collection, read_results
 from morphoalign.collection.store import SCHEMA_VERSION, ResultsStore, store_path
 from morphoalign.collection.sync import errors_against_truth
-from morphoalign.damage import size_preserving_damaged_copy
 from morphoalign.errors import ParameterError, StoredResultsMismatch
-from morphoalign.io import load_mesh, write_ply
+from morphoalign.io.meshes import load_mesh, write_ply
 from morphoalign.registration.pair import METHODS, TRANSFORMS
-from morphoalign.registration.partial import align_partial
+from morphoalign.registration.partial.search import align_partial
 from morphoalign.sampling import sample_vertices
-from morphoalign.synthetic import random_rotation, species_template
+from morphoalign.synthetic.crowns import random_rotation, species_template
+from morphoalign.synthetic.damage import size_preserving_damaged_copy
 
 POINTS = 20
 REMOVED = 0.2  # 4 of 20 points per damaged specimen
@@ -296,11 +296,12 @@ def test_older_store_is_migrated_to_a_full_overlap(study, tmp_path):
     with ResultsStore(copy, read_only=True) as store:  # read as it is
         assert store.schema_version == 3 and store.parameters()["overlap"] == 1.0
     with ResultsStore(copy) as store:  # migrated when opened for writing
-        assert store.schema_version == SCHEMA_VERSION == 4
+        assert store.schema_version == SCHEMA_VERSION == 5
     db = sqlite3.connect(copy)
     stored = json.loads(db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()[0])
     db.close()
-    assert stored["overlap"] == 1.0
+    # (and every version 3 and 4 study searched its correspondences)
+    assert stored["overlap"] == 1.0 and stored["correspondence"] == "search"
 
 
 def test_collection_refuses_what_a_partial_run_cannot_do(tmp_path):
@@ -359,7 +360,7 @@ def test_report_shows_the_unmatched_points_only_below_full_overlap(study):
 def test_pair_overlap_keeps_the_sizes_of_a_damaged_copy(tmp_path):
     # Debris changes a copy's centroid size (here by far): scaled to unit centroid size the part the two
     # share would no longer fit rigidly. Kept at their sizes, the shared part fits exactly.
-    from morphoalign.damage import damaged_copy
+    from morphoalign.synthetic.damage import damaged_copy
 
     template = _template()
     pair = damaged_copy(template, np.random.default_rng(2), removed=REMOVED)

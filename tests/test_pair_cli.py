@@ -10,7 +10,7 @@ from registration_oracles import brute_force_minimum, normalised, random_rotatio
 
 import morphoalign
 from morphoalign.cli import cli
-from morphoalign.io import load_mesh
+from morphoalign.io.meshes import load_mesh
 from morphoalign.registration.pair import align_pair, invariant_lower_bound
 from morphoalign.registration.result import PairAlignment
 from morphoalign.sampling import sample_specimen

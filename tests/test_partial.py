@@ -9,11 +9,14 @@ import pytest
 from partial_oracles import brute_force_partial, reports_its_energy
 from scipy.spatial.transform import Rotation
 
-from morphoalign.damage import damaged_copy, protocol_pair
+from morphoalign.assignment import SOLVED, TIMED
+from morphoalign.assignment.partial import STOP_OPTIMAL, STOP_TIME, partial_assignment
 from morphoalign.errors import ParameterError
-from morphoalign.partial_assignment import STOP_OPTIMAL, STOP_TIME, partial_assignment
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.partial import SOLVED, TIMED, align_partial, evaluate_boxes
+from morphoalign.registration.partial.evaluate import evaluate_boxes
+from morphoalign.registration.partial.search import align_partial
+from morphoalign.registration.rpm_htb.rigid import align_rpm_htb
+from morphoalign.synthetic.damage import damaged_copy, protocol_pair
 
 
 def expm(r):
@@ -40,7 +43,7 @@ def check_against_brute_force(X, Y, k, reflection, rtol=1e-3):
     assert q.is_reflection == (np.linalg.det(q.rotation) < 0)
     # the reported energy is that of the reported motion and matching, in the caller's coordinates
     assert reports_its_energy(q, X, Y)
-    h = align_partial(X, Y, matches=k, reflection=reflection, method="rpm-htb", grid_points=20)
+    h = align_rpm_htb(X, Y, matches=k, reflection=reflection, grid_points=20)
     assert h.lower_bound <= opt.energy + 1e-12
     assert h.energy >= opt.energy - 1e-12
     assert reports_its_energy(h, X, Y)
@@ -75,13 +78,20 @@ def test_overlap_sets_the_number_of_matches_and_f1_is_the_bijective_energy():
     (dict(matches=2, overlap=0.5), "exactly one"),
     (dict(), "exactly one"),
     (dict(overlap=1.5), "overlap"),
-    (dict(matches=2, method="icp"), "method"),
     (dict(matches=2, rtol=-1.0), "rtol"),
 ])
 def test_bad_options_name_the_parameter(bad, message):
     X, Y = tiny_problem(5, 5, 4, 3)
     with pytest.raises(ValueError, match=message):
         align_partial(X, Y, **bad)
+
+
+def test_an_unknown_method_is_named():
+    from morphoalign.registration.pair import align_pair
+
+    X, Y = tiny_problem(5, 5, 4, 3)
+    with pytest.raises(ValueError, match="method"):
+        align_pair(X, Y, matches=2, method="icp")
 
 
 def test_bad_points():
@@ -93,7 +103,7 @@ def test_bad_points():
 
 @pytest.fixture
 def molar(shared_data):
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import normalise, sample_surface
 
     mesh = load_mesh(shared_data / "teeth15" / "meshes" / "001.off")
@@ -141,9 +151,9 @@ def test_translation_votes_find_an_exact_partial_match_among_outliers(test, leve
     The protocol's inliers match exactly, so the minimum is 0 and the search
     certifies at once when, and only when, its first incumbent is exact.
     """
-    from morphoalign.registration.partial import local_partial, seed_partial, vote_partial
+    from morphoalign.registration.partial.seed import local_partial, seed_partial, vote_partial
     from morphoalign.sampling import normalise, sample_surface
-    from morphoalign.synthetic import species_template
+    from morphoalign.synthetic.crowns import species_template
 
     crown = species_template("alpha")
     points = normalise(sample_surface(crown.vertices, crown.faces, 50)).points

@@ -1,4 +1,4 @@
-"""Tests of morphoalign.partial_assignment against independent oracles.
+"""Tests of morphoalign.assignment.partial against independent oracles.
 
 Oracles: enumeration of every k-matching (tiny cases) and
 scipy.optimize.linear_sum_assignment on the equivalent padded square problem.
@@ -13,7 +13,7 @@ import pytest
 from numba import njit
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.partial_assignment import (
+from morphoalign.assignment.partial import (
     STOP_ABOVE,
     STOP_OPTIMAL,
     padded_cost_matrix,

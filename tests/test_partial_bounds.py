@@ -1,4 +1,4 @@
-"""Sampling tests of the partial-overlap quasi-lower bounds (morphoalign.registration.partial)."""
+"""Sampling tests of the partial-overlap quasi-lower bounds (morphoalign.registration.partial.search)."""
 
 from __future__ import annotations
 
@@ -8,15 +8,9 @@ from partial_oracles import all_matchings, brute_force_partial, centred
 from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
-from morphoalign.partial_assignment import scipy_partial_assignment
-from morphoalign.registration.partial import (
-    fit_matched,
-    largest_squares,
-    make_partial_bound,
-    partial_energy,
-    subset_mean_bound,
-    translation_box,
-)
+from morphoalign.assignment.partial import scipy_partial_assignment
+from morphoalign.registration.partial.bounds import largest_squares, make_partial_bound, subset_mean_bound, translation_box
+from morphoalign.registration.partial.fit import fit_matched, partial_energy
 from morphoalign.registration.procrustes import procrustes_rotation
 
 

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from morphoalign.collection.run import align_collection, read_results
-from morphoalign.synthetic import load_truth
+from morphoalign.synthetic.crowns import load_truth
 
 SAMPLES = Path(__file__).resolve().parents[1] / "sample_meshes"
 #: Largest allowed angle between T_i M_i and their common value, degrees. Within-species shape

@@ -13,8 +13,8 @@ from morphoalign.cli import cli
 from morphoalign.collection.export import read_landmarks_csv, read_tps, read_transforms_json
 from morphoalign.collection.run import read_results
 from morphoalign.collection.sync import synchronise
-from morphoalign.pointfiles import read_tps as read_tps_specimens
-from morphoalign.pointfiles import write_tps
+from morphoalign.io.pointfiles import read_tps as read_tps_specimens
+from morphoalign.io.pointfiles import write_tps
 from morphoalign.sampling import farthest_point_sampling
 
 N_POINTS = 24
@@ -203,7 +203,7 @@ def test_a_study_of_3d_point_files_is_aligned_over_o3(tmp_path):
     assert "matrix" not in read_transforms_json(out / "transforms.json")["specimens"]["s0"]
     assert read_results(out).energies.max() < 1e-3
     # the OUT of a point study is not resumed from meshes
-    from morphoalign.io import write_ply
+    from morphoalign.io.meshes import write_ply
 
     meshes = tmp_path / "meshes"
     meshes.mkdir()

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from morphoalign.errors import MorphoalignError, PointFileError
-from morphoalign.pointfiles import (
+from morphoalign.io.pointfiles import (
     format_tps,
     load_point_specimens,
     points_digest,

@@ -10,9 +10,9 @@ from registration_oracles import (
     symmetric_configurations,
 )
 
+from morphoalign.registration.bijective.qbnb import qbnb_search, rotations_from_exponential
 from morphoalign.registration.pair import align_pair
 from morphoalign.registration.procrustes import alignment_energy
-from morphoalign.registration.qbnb import qbnb_search, rotations_from_exponential
 
 #: Tolerances per bound; Lipschitz BnB needs ~eps^(-3/2) evaluations, so a loose absolute gap.
 OPTIONS = {
@@ -79,7 +79,7 @@ def test_against_brute_force(case, bound):
 def test_subsample_seed_against_brute_force(monkeypatch, reflection):
     """The search seeded on subsamples (the path large clouds take) still certifies the brute-force optimum."""
     from morphoalign.registration import pair
-    from morphoalign.registration.local import seed_alignment
+    from morphoalign.registration.bijective.local import seed_alignment
 
     calls = []
 
@@ -204,7 +204,7 @@ def test_rodrigues_matches_scipy():
 
 @pytest.mark.parametrize("which", ["P", "Q"])
 def test_collinear_cloud_searches_a_plane_and_matches_brute_force(which):
-    from morphoalign.registration.qbnb import search_plane
+    from morphoalign.registration.bijective.qbnb import search_plane
 
     rng = np.random.default_rng(28)
     line = normalised(np.outer(rng.normal(size=6), rng.normal(size=3)))
@@ -220,7 +220,8 @@ def test_inexact_cube_evaluations_bracket_the_exact_value():
     """Screened / early-stopped evaluations: lower <= F(c) <= value, discards only when F(c) - delta > ub."""
     from scipy.optimize import linear_sum_assignment
 
-    from morphoalign.registration.evaluate import DISCARDED, SCREENED, evaluate_cubes, max_inner_assignment
+    from morphoalign.assignment import DISCARDED, SCREENED
+    from morphoalign.registration.bijective.evaluate import evaluate_cubes, max_inner_assignment
 
     rng = np.random.default_rng(29)
     P, Q = normalised(rng.normal(size=(30, 3))), normalised(rng.normal(size=(30, 3)))
@@ -250,7 +251,7 @@ def test_inexact_cube_evaluations_bracket_the_exact_value():
 
 
 def test_assignment_kernel_agrees_with_scipy():
-    from morphoalign.registration.evaluate import max_inner_assignment, scipy_inner_assignment
+    from morphoalign.registration.bijective.evaluate import max_inner_assignment, scipy_inner_assignment
 
     rng = np.random.default_rng(30)
     for n in (3, 10, 57, 120):
@@ -265,7 +266,7 @@ def test_assignment_kernel_agrees_with_scipy():
 @pytest.mark.parametrize("rtol", [1e-4, 1e-2])
 @pytest.mark.parametrize("case", CASES[:8], ids=[c[0] for c in CASES[:8]])
 def test_parking_settled_cubes_keeps_the_certificate(case, rtol):
-    from morphoalign.registration.qbnb import SearchOptions
+    from morphoalign.registration.bijective.qbnb import SearchOptions
 
     name, P, Q = case
     exact = brute_force_minimum(P, Q)
@@ -279,7 +280,7 @@ def test_parking_settled_cubes_keeps_the_certificate(case, rtol):
 
 
 def test_parking_saves_evaluations_on_a_loose_tolerance():
-    from morphoalign.registration.qbnb import SearchOptions
+    from morphoalign.registration.bijective.qbnb import SearchOptions
 
     rng = np.random.default_rng(24)
     P = normalised(rng.normal(size=(30, 3)) * [3, 2, 1])

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from registration_oracles import brute_force_minimum, energy_rounding_bound, normalised, random_rotation
 
+from morphoalign.registration.bijective.qbnb import qbnb_search
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.qbnb import qbnb_search
 
 #: Certified precision of the assignment kernel (energy units, unit-size clouds).
 SLACK = 1e-7

@@ -20,7 +20,7 @@ from scipy.spatial.distance import cdist  # noqa: E402
 from morphoalign.collection.result import CollectionResult, SyncResult, to_common_frame  # noqa: E402
 from morphoalign.collection.sync import alignment_graph, minimum_spanning_tree  # noqa: E402
 from morphoalign.errors import ParameterError  # noqa: E402
-from morphoalign.io import write_ply  # noqa: E402
+from morphoalign.io.meshes import write_ply  # noqa: E402
 from morphoalign.registration.result import PairAlignment  # noqa: E402
 from morphoalign.report import build as build_module  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
@@ -481,7 +481,7 @@ def test_missing_mesh_is_drawn_as_points_and_noted(collection, tmp_path, backend
 
 
 def test_changed_mesh_falls_back_to_the_aligned_export(collection, tmp_path):
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
 
     out = tmp_path / "out"
     original = load_mesh(collection.mesh_paths["sp01"])
@@ -611,7 +611,7 @@ def test_report_command_without_a_store_fails_in_one_line(tmp_path):
 def test_real_molar_is_centred_in_its_tiles(backend):
     if not SHARED_DATA.is_dir():
         pytest.skip("../shared/data is not available")
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.report.render import TileMesh, render_tiles
     from morphoalign.sampling import sample_specimen
 

@@ -1,4 +1,4 @@
-"""RPM-HTB (morphoalign.registration.rpm_htb): bounds checked by sampling and against brute force."""
+"""RPM-HTB (morphoalign.registration.rpm_htb.rigid): bounds checked by sampling and against brute force."""
 
 from __future__ import annotations
 
@@ -8,11 +8,10 @@ from partial_oracles import all_matchings, brute_force_partial, centred, reports
 from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
+from morphoalign.assignment.partial import scipy_partial_assignment
 from morphoalign.errors import ParameterError
-from morphoalign.partial_assignment import scipy_partial_assignment
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.partial import align_partial
-from morphoalign.registration.rpm_htb import RotationRangeGrid, correspondence_ranges, htb_bounds, unit_scale
+from morphoalign.registration.rpm_htb.rigid import RotationRangeGrid, align_rpm_htb, correspondence_ranges, htb_bounds, unit_scale
 
 
 def expm(r):
@@ -162,10 +161,10 @@ def test_ranges_that_may_miss_every_optimum_bound_nothing():
     rng = np.random.default_rng(13)
     X, Y = small_problem(rng, nx=6, ny=5, k=4)
     optimum = brute_force_partial(X, Y, 4, reflection=False).energy
-    away = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=8,
+    away = align_rpm_htb(X, Y, matches=4, grid_points=20, max_depth=8,
                          rotation_box=(np.full(3, -0.01), np.full(3, 0.01)),
                          translation_box=(np.full(3, 1.49), np.full(3, 1.51)))
     assert away.energy > 100 * optimum
     assert away.lower_bound == 0.0 and not away.certified
-    full = align_partial(X, Y, matches=4, method="rpm-htb", grid_points=20, max_depth=6)
+    full = align_rpm_htb(X, Y, matches=4, grid_points=20, max_depth=6)
     assert 0.0 <= full.lower_bound <= optimum + 1e-12 <= full.energy + 2e-12

@@ -7,18 +7,12 @@ import pytest
 from registration_oracles import energy_rounding_bound
 from scipy.optimize import linear_sum_assignment, minimize
 
+from morphoalign.assignment.matching import best_partial_matching
 from morphoalign.registration.pair import align_pair
-from morphoalign.registration.rpm_htb_linear import (
-    AFFINE,
-    ROOT_HALF_WIDTH,
-    SIMILARITY,
-    TRANSFORMS,
-    BoxQuadratic,
-    best_partial_matching,
-    optimum_box,
-    rpm_htb_linear,
-    rpm_htb_problem,
-)
+from morphoalign.registration.rpm_htb.families import AFFINE, SIMILARITY, TRANSFORMS
+from morphoalign.registration.rpm_htb.linear import ROOT_HALF_WIDTH, optimum_box, rpm_htb_linear
+from morphoalign.registration.rpm_htb.linear_problem import rpm_htb_problem
+from morphoalign.registration.rpm_htb.quadratic import BoxQuadratic
 
 # --- independent oracles ------------------------------------------------------------------------------
 

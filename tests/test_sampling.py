@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from morphoalign.io import load_mesh
+from morphoalign.io.meshes import load_mesh
 from morphoalign.sampling import (
     farthest_point_sampling,
     normalise,

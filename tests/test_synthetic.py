@@ -1,4 +1,4 @@
-"""Tests of the synthetic specimen generator (morphoalign.synthetic) and `make-samples`.
+"""Tests of the synthetic specimen generator (morphoalign.synthetic.crowns) and `make-samples`.
 
 The checks here are independent of the generator's internals: meshes are read
 back with trimesh, the truth is read back from truth.json, and distances are
@@ -19,10 +19,10 @@ from click.testing import CliRunner
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from morphoalign import synthetic
 from morphoalign.cli import cli
 from morphoalign.errors import MorphoalignError
-from morphoalign.synthetic import (
+from morphoalign.synthetic import crowns as synthetic
+from morphoalign.synthetic.crowns import (
     MIRROR,
     SPECIES,
     TRUTH_FILE,
@@ -366,7 +366,7 @@ def test_sampled_procrustes_distances_separate_the_species(collection):
     upper bound of the optimum); between species the best of 48 principal-axis
     starts is kept for the first specimen of each species.
     """
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import sample_specimen
 
     _, specimens = collection
@@ -517,7 +517,7 @@ def test_certified_alignment_recovers_the_true_transform_within_each_species(col
     move the optimum by a few degrees).
     """
     from morphoalign import align_pair
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
     from morphoalign.sampling import sample_specimen
 
     _, specimens = collection

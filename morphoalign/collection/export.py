@@ -40,9 +40,9 @@ import numpy as np
 from morphoalign.collection.inputs import INPUT_KINDS
 from morphoalign.collection.result import CollectionResult
 from morphoalign.errors import MorphoalignError, ParameterError
-from morphoalign.io import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
-from morphoalign.pointfiles import points_digest, read_point_file
-from morphoalign.pointfiles import read_tps as read_tps_specimens
+from morphoalign.io.meshes import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
+from morphoalign.io.pointfiles import points_digest, read_point_file
+from morphoalign.io.pointfiles import read_tps as read_tps_specimens
 from morphoalign.registration.result import PairAlignment
 
 #: Every file an ``align`` run writes in OUT, by export group (``--format``); a study writes those
@@ -529,7 +529,7 @@ def write_tps(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndar
 
 def read_tps(path: str | Path) -> tuple[list[str], np.ndarray]:
     """``(ids, landmarks)`` of a TPS file of equal-size blocks, ``landmarks`` shape (N, k, d), each block times its
-    ``SCALE=`` (:func:`morphoalign.pointfiles.read_tps`)."""
+    ``SCALE=`` (:func:`morphoalign.io.pointfiles.read_tps`)."""
     specimens = read_tps_specimens(path)
     return [s.id for s in specimens], np.array([s.points for s in specimens], dtype=float)
 

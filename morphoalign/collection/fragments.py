@@ -41,9 +41,9 @@ import numpy as np
 
 from morphoalign.collection.export import write_records_csv
 from morphoalign.errors import MeshError, MorphoalignError, PointFileError
-from morphoalign.io import MESH_EXTENSIONS, atomic_write_text, load_mesh, write_ply
-from morphoalign.pointfiles import POINT_EXTENSIONS, read_point_file
-from morphoalign.registration.fragment import (
+from morphoalign.io.meshes import MESH_EXTENSIONS, atomic_write_text, load_mesh, write_ply
+from morphoalign.io.pointfiles import POINT_EXTENSIONS, read_point_file
+from morphoalign.registration.fragment.fit import (
     ALTERNATIVES,
     MAX_LOOKUPS,
     FragmentFit,
@@ -372,12 +372,12 @@ def fit_fragments(source, model, *, out=None, points: int = FIT_POINTS, trim: fl
         ``max_lookups``; a folder without ``out``.
     MorphoalignError
         A bad file (naming it): every input is read, sampled and checked
-        (:func:`morphoalign.registration.fragment.check_clouds`: a model whose
+        (:func:`morphoalign.registration.fragment.fit.check_clouds`: a model whose
         points coincide, a fragment on one line) before the first fit, so a
         bad one stops the run before anything is written.
     """
-    from morphoalign.closest import build_model_index
     from morphoalign.errors import ParameterError
+    from morphoalign.registration.fragment.closest import build_model_index
 
     _check_options(points, trim, rtol, mse_atol, time_limit, max_lookups, workers)
     source, out = Path(source), None if out is None else Path(out)

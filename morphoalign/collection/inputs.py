@@ -3,7 +3,7 @@
 A folder holding mesh files is a mesh study, as it always was (CSV and text
 files beside the meshes are metadata, not specimens); a folder without
 meshes is a point-set study of its ``.tps``, ``.csv`` and ``.txt`` files
-(:mod:`morphoalign.pointfiles`), every specimen of a TPS file counting as
+(:mod:`morphoalign.io.pointfiles`), every specimen of a TPS file counting as
 one specimen of the study.  TPS files beside meshes, and 2D specimens beside
 3D ones, are refused with one line naming a file of each kind.
 """
@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import Union
 
 from morphoalign.errors import MorphoalignError, ParameterError
-from morphoalign.io import Specimen, find_mesh_files, load_mesh, load_specimens
-from morphoalign.pointfiles import POINT_EXTENSIONS, PointSpecimen, find_point_files, load_point_specimens
+from morphoalign.io.meshes import Specimen, find_mesh_files, load_mesh, load_specimens
+from morphoalign.io.pointfiles import POINT_EXTENSIONS, PointSpecimen, find_point_files, load_point_specimens
 from morphoalign.registration.pair import CORRESPONDENCES
 from morphoalign.sampling import DEFAULT_POINTS, required_vertices
 
@@ -109,8 +109,8 @@ def load_study(path: str | Path, *, points: int | None, sampling: str, recursive
     Raises
     ------
     MorphoalignError
-        As :func:`morphoalign.io.load_specimens` and
-        :func:`morphoalign.pointfiles.load_point_specimens` (mixed 2D and 3D
+        As :func:`morphoalign.io.meshes.load_specimens` and
+        :func:`morphoalign.io.pointfiles.load_point_specimens` (mixed 2D and 3D
         specimens among them), :func:`study_kind`, and a point file of one
         specimen.
     """
@@ -178,8 +178,8 @@ def load_one(path: str | Path, *, points: int | None, sampling: str) -> StudySpe
     Raises
     ------
     MorphoalignError
-        As :func:`morphoalign.io.load_mesh` or
-        :func:`morphoalign.pointfiles.load_point_specimens`, and a point file
+        As :func:`morphoalign.io.meshes.load_mesh` or
+        :func:`morphoalign.io.pointfiles.load_point_specimens`, and a point file
         holding several specimens (naming how many).
     """
     if not is_point_file(path):

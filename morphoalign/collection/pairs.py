@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING, Iterable, Mapping
 import numpy as np
 
 from morphoalign.errors import MorphoalignError
-from morphoalign.registration.qbnb import RESOLUTION
+from morphoalign.registration.bijective.qbnb import RESOLUTION
 from morphoalign.registration.result import PairAlignment
 
 if TYPE_CHECKING:

@@ -47,7 +47,7 @@ from morphoalign.collection.sync import (
     synchronise,
 )
 from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
-from morphoalign.registration.bounds import BOUND_NAMES
+from morphoalign.registration.bijective.bounds import BOUND_NAMES
 from morphoalign.registration.pair import CORRESPONDENCES, METHODS
 from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES, check_sample_size, sample_points, sample_specimens
 
@@ -172,10 +172,15 @@ def _validate(*, points: int | None, method: str, bound: str, rtol: float, atol:
     if (overlap < 1.0 or method == "rpm-htb") and bound != BOUND_NAMES[0]:
         raise ParameterError("bound", f"applies to the bijective qbnb search only; the partial searches use their "
                                       f"own bound, not {bound!r}")
-    if overlap < 1.0:
-        if landmarks is not None and points is not None and landmarks > points:
-            raise ParameterError("landmarks", f"dense pseudo-landmarks (more than points, {points}) need overlap 1, "
-                                              f"not {overlap:g}")
+    # (checked again once the inputs have given points its default)
+    check_dense_landmarks(DEFAULT_POINTS if points is None else points, landmarks, overlap)
+
+
+def check_dense_landmarks(points: int, landmarks: int | None, overlap: float) -> None:
+    """Dense pseudo-landmarks (more than ``points``) are refused below full overlap."""
+    if overlap < 1.0 and landmarks is not None and landmarks > points:
+        raise ParameterError("landmarks", f"dense pseudo-landmarks (more than points, {points}) need overlap 1, "
+                                          f"not {overlap:g}")
 
 
 def _clear_outputs(out: Path) -> None:
@@ -251,7 +256,7 @@ def align_collection(
         Seed of the surface sampling.
     sampling : {"surface", "vertices"}
     recursive, strict : bool
-        Passed to :func:`morphoalign.io.load_specimens`.
+        Passed to :func:`morphoalign.io.meshes.load_specimens`.
     workers : int, optional
         Local worker processes (default: all cores).
     quiet : bool
@@ -340,6 +345,7 @@ def align_collection(
     report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
     points = report.points
     check_sample_size(points, sampling)
+    check_dense_landmarks(points, landmarks, overlap)
     if correspondence is None and not overwrite:
         # A study being continued keeps its correspondence (stores older than the choice searched it).
         correspondence = _stored_parameter(out, "correspondence")
@@ -456,8 +462,12 @@ def _stored_parameter(out: Path, name: str) -> Any:
     """A parameter of the study already in ``out`` (None when there is none yet)."""
     if not store_path(out).is_file():
         return None
-    with ResultsStore(store_path(out), read_only=True) as store:
-        return store.parameters().get(name) if store.is_initialised() else None
+    try:
+        with ResultsStore(store_path(out), read_only=True) as store:
+            return store.parameters().get(name) if store.is_initialised() else None
+    except MorphoalignError:
+        # A store that a run killed before its first commit: the run opening it for writing makes it anew.
+        return None
 
 
 def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int,

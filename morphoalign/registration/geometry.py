@@ -1,6 +1,9 @@
-"""Small array geometry shared by the registration solvers: embeddings, direct energies and angles."""
+"""Small array geometry shared by the registration solvers: embeddings, direct energies, angles and the
+normalising scale."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -66,3 +69,28 @@ def angle_between(A: np.ndarray, B: np.ndarray) -> float:
     ``-A^T B`` when their handedness differs (two poses of opposite handedness are then compared as shapes)."""
     M = np.asarray(A, dtype=np.float64).T @ np.asarray(B, dtype=np.float64)
     return rotation_angle(-M if np.linalg.det(M) < 0 else M)
+
+
+def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
+    """A power of two ``s`` near the RMS norm of the centred clouds (``0`` if every point is at the centroid).
+
+    Dividing by a power of two is exact in floating point, so the solver
+    works on clouds of norm ~1 whatever the input's units (no underflow
+    near 1e-160, no overflow near 1e154) and every energy scales back by
+    ``s^2`` exactly.
+
+    Raises
+    ------
+    ValueError
+        When the energies themselves (``~ n s^2``) would overflow float64.
+    """
+    largest = max(float(np.max(np.abs(Pc))), float(np.max(np.abs(Qc))))
+    if largest == 0.0:
+        return 0.0
+    # Scale by the largest magnitude first so the squares cannot over- or underflow.
+    unit = 2.0 ** math.frexp(largest)[1]
+    rms = unit * math.sqrt((float(np.sum((Pc / unit) ** 2)) + float(np.sum((Qc / unit) ** 2))) / (2 * len(Pc)))
+    scale = 2.0 ** math.frexp(rms)[1]
+    if not math.isfinite(16.0 * len(Pc) * scale * scale):
+        raise ValueError(f"P and Q: coordinates up to {largest:.3g} give energies beyond float64; rescale the clouds")
+    return scale

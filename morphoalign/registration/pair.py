@@ -2,18 +2,21 @@
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
 
 from morphoalign.errors import ParameterError
-from morphoalign.registration.bounds import BOUND_NAMES, singular_values
-from morphoalign.registration.geometry import matched_energy
-from morphoalign.registration.local import align_local, refine, seed_alignment
-from morphoalign.registration.procrustes import best_orthogonal_fit
-from morphoalign.registration.qbnb import RESOLUTION, qbnb_search
+from morphoalign.registration.bijective.bounds import BOUND_NAMES, singular_values
+from morphoalign.registration.bijective.local import align_local, refine, seed_alignment
+from morphoalign.registration.bijective.qbnb import RESOLUTION, qbnb_search
+from morphoalign.registration.geometry import matched_energy, normalising_scale
+from morphoalign.registration.partial.align import matches_for
+from morphoalign.registration.partial.search import align_partial
+from morphoalign.registration.procrustes import best_orthogonal_fit, procrustes_rotation
 from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.rpm_htb.linear import rpm_htb_linear
+from morphoalign.registration.rpm_htb.rigid import MAX_DEPTH, align_rpm_htb
 from morphoalign.registration.search import check_search_options
 
 #: Pairwise methods of :func:`align_pair` (the first is the default).
@@ -71,31 +74,6 @@ def _check_cloud(name: str, X) -> np.ndarray:
     return X
 
 
-def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
-    """A power of two ``s`` near the RMS norm of the centred clouds (``0`` if every point is at the centroid).
-
-    Dividing by a power of two is exact in floating point, so the solver
-    works on clouds of norm ~1 whatever the input's units (no underflow
-    near 1e-160, no overflow near 1e154) and every energy scales back by
-    ``s^2`` exactly.
-
-    Raises
-    ------
-    ValueError
-        When the energies themselves (``~ n s^2``) would overflow float64.
-    """
-    largest = max(float(np.max(np.abs(Pc))), float(np.max(np.abs(Qc))))
-    if largest == 0.0:
-        return 0.0
-    # Scale by the largest magnitude first so the squares cannot over- or underflow.
-    unit = 2.0 ** math.frexp(largest)[1]
-    rms = unit * math.sqrt((float(np.sum((Pc / unit) ** 2)) + float(np.sum((Qc / unit) ** 2))) / (2 * len(Pc)))
-    scale = 2.0 ** math.frexp(rms)[1]
-    if not math.isfinite(16.0 * len(Pc) * scale * scale):
-        raise ValueError(f"P and Q: coordinates up to {largest:.3g} give energies beyond float64; rescale the clouds")
-    return scale
-
-
 def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float = 1e-4,
                atol: float | None = None, reflection: bool = True, max_evaluations: int | None = None,
                time_limit: float | None = None, max_boxes: int | None = None,
@@ -116,11 +94,11 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     ``E(R, t, M) = sum_{(i, j) in M} ||R p_i + t - q_j||^2`` over partial
     matchings ``M`` of ``n_p`` pairs.  The centroids no longer fix ``t``,
     which is searched with ``R``
-    (:func:`morphoalign.registration.partial.align_partial`).  With
+    (:func:`morphoalign.registration.partial.search.align_partial`).  With
     ``method="rpm-htb"`` the same problem is solved by Lian and Zuo's
     branch and bound, and in 2-D for ``transform="similarity"`` or
     ``"affine"`` maps ``x -> A x + t``
-    (:func:`morphoalign.registration.rpm_htb_linear.rpm_htb_linear`).
+    (:func:`morphoalign.registration.rpm_htb.linear.rpm_htb_linear`).
 
     Which solver runs:
 
@@ -150,7 +128,7 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         angle in 2-D; with the translation for partial problems), seeded
         with a local result (the bijective search: the principal-axis
         starts refined on ``SEED_SUBSAMPLE``-point subsamples, see
-        :func:`morphoalign.registration.local.seed_alignment`), certified
+        :func:`morphoalign.registration.bijective.local.seed_alignment`), certified
         to the tolerance.  ``"local"``:
         auto3dgm's principal-axis starts with alternating assignment /
         Procrustes (bijective only; no certificate; ``lower_bound`` is a
@@ -159,7 +137,7 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         when its gap closes).
     bound : {"tight", "paper", "lipschitz"}
         Cube bound for the bijective qBnB (see
-        :mod:`morphoalign.registration.bounds`); partial searches have their
+        :mod:`morphoalign.registration.bijective.bounds`); partial searches have their
         own bound and refuse another value than the default.
     rtol, atol : float
         The result is certified when ``energy - lower_bound <= max(atol,
@@ -266,15 +244,60 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     if correspondence not in CORRESPONDENCES:
         raise ParameterError("correspondence", f"must be one of {', '.join(CORRESPONDENCES)}, not {correspondence!r}")
     k = _matched_count(matches, overlap, len(P), len(Q))
+    problem = problem_of(method, transform, correspondence, k, len(P), len(Q))
+    check_compatible(problem, P, Q, matches=k, method=method, bound=bound, transform=transform, max_depth=max_depth,
+                     initial_rotation=initial_rotation, workers=workers, reflection=reflection,
+                     given="overlap" if overlap is not None else "matches")
+    return SOLVERS[problem](P, Q, start, matches=k, method=method, bound=bound, rtol=rtol, atol=atol,
+                            reflection=reflection, max_evaluations=max_evaluations, time_limit=time_limit,
+                            deadline=deadline, max_boxes=max_boxes, initial_rotation=initial_rotation,
+                            workers=workers, transform=transform, max_depth=max_depth)
+
+
+#: The problems :func:`align_pair` tells apart, each solved by one entry of :data:`SOLVERS`.
+PROBLEMS = ("bijective", "given", "partial", "rpm-htb rigid", "rpm-htb linear")
+
+
+def problem_of(method: str, transform: str, correspondence: str, matches: int | None, n: int, m: int) -> str:
+    """Which of :data:`PROBLEMS` a request is (the table of :func:`align_pair`)."""
     if correspondence == "given":
-        return _align_given(P, Q, k, start, method=method, rtol=rtol, atol=atol, reflection=reflection,
-                            transform=transform, max_depth=max_depth)
-    if method == "rpm-htb" or transform != "rigid" or (k is not None and k < len(P)) or \
-            (k is not None and len(P) != len(Q)):
-        return _align_partial(P, Q, k, start, method=method, bound=bound, rtol=rtol, atol=atol,
-                              reflection=reflection, max_evaluations=max_evaluations, time_limit=time_limit,
-                              max_boxes=max_boxes, initial_rotation=initial_rotation, transform=transform,
-                              max_depth=max_depth, given="overlap" if overlap is not None else "matches")
+        return "given"
+    if method == "rpm-htb" or transform != TRANSFORMS[0]:
+        return "rpm-htb linear" if transform != TRANSFORMS[0] else "rpm-htb rigid"
+    if matches is not None and (matches < n or n != m):
+        return "partial"
+    return "bijective"
+
+
+def check_compatible(problem: str, P, Q, *, matches, method, bound, transform, max_depth, initial_rotation, workers,
+                     reflection, given) -> None:
+    """Refuse the options that do not go with ``problem`` (each error names its parameter), once."""
+    d = P.shape[1]
+    if problem in ("partial", "rpm-htb rigid", "rpm-htb linear"):
+        if method == "local":
+            raise ParameterError("method", "'local' solves the bijective problem only (every point matched); "
+                                           "use 'qbnb' or 'rpm-htb' for a partial matching")
+        if transform != "rigid" and method != "rpm-htb":
+            raise ParameterError("transform", f"{transform!r} is solved by method 'rpm-htb' only, not {method!r}")
+        if transform != "rigid" and d != 2:
+            raise ParameterError("transform", f"{transform!r} needs 2-D clouds, not {d}-D; in 3-D use 'rigid'")
+        if transform == "rigid" and d != 3:
+            if method == "rpm-htb":
+                raise ParameterError("transform", "method 'rpm-htb' with 'rigid' needs 3-D clouds; in 2-D use "
+                                                  "'similarity' or 'affine'")
+            raise ParameterError(given, "a partial matching by qbnb needs 3-D clouds; in 2-D use method 'rpm-htb' "
+                                        "with transform 'similarity' or 'affine'")
+        if bound != BOUND_NAMES[0]:
+            raise ParameterError("bound", f"applies to the bijective qbnb search only; partial searches use their "
+                                          f"own bound, not {bound!r}")
+        if initial_rotation is not None:
+            raise ParameterError("initial_rotation", "is used by the bijective searches only (every point matched)")
+        if max_depth is not None and method != "rpm-htb":
+            raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
+        return
+    if problem == "given":
+        _check_given(P, Q, matches=matches, method=method, transform=transform, max_depth=max_depth)
+        return
     if len(P) != len(Q):
         raise ValueError(f"P and Q must have the same number of points, got {len(P)} and {len(Q)}; "
                          "give matches or overlap to match only some of them")
@@ -292,6 +315,12 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
         if not reflection and np.linalg.det(initial_rotation) < 0:
             raise ValueError("initial_rotation is a reflection but reflection=False")
 
+
+def _bijective(P, Q, start, *, method, bound, rtol, atol, reflection, max_evaluations, deadline, max_boxes,
+               initial_rotation, workers, **_) -> PairAlignment:
+    """The rigid-bijective problem: certified qBnB over rotations (or the local method), from a local seed."""
+    if initial_rotation is not None:
+        initial_rotation = np.asarray(initial_rotation, dtype=np.float64)
     d = P.shape[1]
     n = len(P)
     centroid_p = P.mean(axis=0)
@@ -351,7 +380,21 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
                    per_depth, history, stop_reason, start, certified=gap_n <= max(atol_n, rtol * energy_n))
 
 
-def _align_given(P, Q, k, start, *, method, rtol, atol, reflection, transform, max_depth) -> PairAlignment:
+def _check_given(P, Q, *, method, transform, max_depth, matches=None) -> None:
+    """What a given correspondence refuses: clouds of different sizes, a partial matching, RPM-HTB."""
+    n = len(P)
+    if len(Q) != n:
+        raise ParameterError("correspondence", f"'given' pairs point i of P with point i of Q, so both need the same "
+                                               f"number of points, not {n} and {len(Q)}")
+    if matches is not None and matches < n:
+        raise ParameterError("correspondence", "'given' matches every point in order; it does not go with a "
+                                               "partial matching (matches or overlap below 1)")
+    if method == "rpm-htb" or transform != TRANSFORMS[0] or max_depth is not None:
+        raise ParameterError("correspondence", "'given' fits a rigid map (method qbnb or local, transform rigid); "
+                                               "use 'search' for rpm-htb and its transforms")
+
+
+def _align_given(P, Q, start, *, rtol, atol, reflection, **_) -> PairAlignment:
     """Ordinary Procrustes for the given correspondence ``p_i <-> q_i`` (see :func:`align_pair`).
 
     The optimal ``t`` matches the centroids, and for the centred clouds the
@@ -360,15 +403,6 @@ def _align_given(P, Q, k, start, *, method, rtol, atol, reflection, transform, m
     of the two is returned, ties to the rotation.  ``O(n d^2)``.
     """
     n = len(P)
-    if len(Q) != n:
-        raise ParameterError("correspondence", f"'given' pairs point i of P with point i of Q, so both need the same "
-                                               f"number of points, not {n} and {len(Q)}")
-    if k is not None and k < n:
-        raise ParameterError("correspondence", "'given' matches every point in order; it does not go with a "
-                                               "partial matching (matches or overlap below 1)")
-    if method == "rpm-htb" or transform != TRANSFORMS[0] or max_depth is not None:
-        raise ParameterError("correspondence", "'given' fits a rigid map (method qbnb or local, transform rigid); "
-                                               "use 'search' for rpm-htb and its transforms")
     d = P.shape[1]
     centroid_p, centroid_q = P.mean(axis=0), Q.mean(axis=0)
     Pc, Qc = P - centroid_p, Q - centroid_q
@@ -415,8 +449,6 @@ def _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy, lower, 
 
 def _matched_count(matches, overlap, n: int, m: int) -> int | None:
     """``n_p`` from ``matches`` or ``overlap`` (None when neither is given), or a ParameterError naming it."""
-    from morphoalign.registration.partial import matches_for
-
     if matches is not None and overlap is not None:
         raise ParameterError("overlap", "give matches or overlap, not both")
     if overlap is not None:
@@ -432,52 +464,31 @@ def _matched_count(matches, overlap, n: int, m: int) -> int | None:
     return None
 
 
-def _align_partial(P, Q, k, start, *, method, bound, rtol, atol, reflection, max_evaluations, time_limit, max_boxes,
-                   initial_rotation, transform, max_depth, given) -> PairAlignment:
-    """The partial problems of :func:`align_pair`: refuse what does not go together, then dispatch."""
-    d = P.shape[1]
-    if method == "local":
-        raise ParameterError("method", "'local' solves the bijective problem only (every point matched); "
-                                       "use 'qbnb' or 'rpm-htb' for a partial matching")
-    if transform != "rigid" and method != "rpm-htb":
-        raise ParameterError("transform", f"{transform!r} is solved by method 'rpm-htb' only, not {method!r}")
-    if transform != "rigid" and d != 2:
-        raise ParameterError("transform", f"{transform!r} needs 2-D clouds, not {d}-D; in 3-D use 'rigid'")
-    if transform == "rigid" and d != 3:
-        if method == "rpm-htb":
-            raise ParameterError("transform", "method 'rpm-htb' with 'rigid' needs 3-D clouds; in 2-D use "
-                                              "'similarity' or 'affine'")
-        raise ParameterError(given, "a partial matching by qbnb needs 3-D clouds; in 2-D use method 'rpm-htb' "
-                                    "with transform 'similarity' or 'affine'")
-    if bound != BOUND_NAMES[0]:
-        raise ParameterError("bound", f"applies to the bijective qbnb search only; partial searches use their own "
-                                      f"bound, not {bound!r}")
-    if initial_rotation is not None:
-        raise ParameterError("initial_rotation", "is used by the bijective searches only (every point matched)")
-    if max_depth is not None and method != "rpm-htb":
-        raise ParameterError("max_depth", f"applies to method 'rpm-htb' only, not {method!r}")
-    if transform == "rigid":
-        from morphoalign.registration.partial import align_partial
-
-        return align_partial(P, Q, matches=k if k is not None else min(len(P), len(Q)), method=method, rtol=rtol,
-                             atol=atol, reflection=reflection, max_evaluations=max_evaluations,
-                             time_limit=time_limit, max_boxes=max_boxes, max_depth=max_depth)
-    return _linear_result(P, Q, k, start, transform=transform, rtol=rtol, atol=atol, max_depth=max_depth,
-                          max_evaluations=max_evaluations, time_limit=time_limit)
+def _partial(P, Q, start, *, matches, rtol, atol, reflection, max_evaluations, time_limit, max_boxes,
+             **_) -> PairAlignment:
+    """A rigid partial matching by the certified qBnB (:func:`~morphoalign.registration.partial.search.align_partial`)."""
+    return align_partial(P, Q, matches=matches if matches is not None else min(len(P), len(Q)), rtol=rtol, atol=atol,
+                         reflection=reflection, max_evaluations=max_evaluations, time_limit=time_limit,
+                         max_boxes=max_boxes)
 
 
-def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_evaluations, time_limit) -> PairAlignment:
+def _rpm_htb_rigid(P, Q, start, *, matches, rtol, atol, reflection, max_evaluations, time_limit, max_depth,
+                   **_) -> PairAlignment:
+    """A rigid partial matching by RPM-HTB (:func:`~morphoalign.registration.rpm_htb.rigid.align_rpm_htb`)."""
+    return align_rpm_htb(P, Q, matches=matches if matches is not None else min(len(P), len(Q)), rtol=rtol, atol=atol,
+                         reflection=reflection, max_evaluations=max_evaluations, time_limit=time_limit,
+                         max_depth=max_depth)
+
+
+def _linear_result(P, Q, start, *, matches, transform, rtol, atol, max_depth, max_evaluations, time_limit,
+                   **_) -> PairAlignment:
     """RPM-HTB case one (2-D similarity or affine) as a :class:`PairAlignment`; ``rotation`` is the polar factor
     of the linear part, with its sign of the determinant."""
-    from morphoalign.registration.procrustes import procrustes_rotation
-    from morphoalign.registration.rpm_htb import MAX_DEPTH
-    from morphoalign.registration.rpm_htb_linear import rpm_htb_linear
-
     if atol is None:
         # The resolution floor of the bijective search, in the units of E (those of Q: the map carries the scale).
         Qc = Q - Q.mean(axis=0)
         atol = RESOLUTION * float(np.sum(Qc * Qc))
-    found = rpm_htb_linear(P, Q, transform=transform, matches=k, max_depth=MAX_DEPTH if max_depth is None else max_depth,
+    found = rpm_htb_linear(P, Q, transform=transform, matches=matches, max_depth=MAX_DEPTH if max_depth is None else max_depth,
                            rtol=rtol, atol=atol, max_evaluations=max_evaluations,
                            time_limit=time_limit)
     linear = found.linear
@@ -495,3 +506,14 @@ def _linear_result(P, Q, k, start, *, transform, rtol, atol, max_depth, max_eval
         method="rpm-htb", bound="envelopes", history=list(found.history),
         stop_reason="certified" if certified else found.stop_reason, tolerance=tolerance,
         reflection_allowed=transform == "affine", target_size=len(Q), linear=linear, transform=transform)
+
+
+#: The solver of each of :data:`PROBLEMS`: ``solver(P, Q, start, **options)`` (the options of :func:`align_pair`,
+#: ``matches`` for the matched count, ``deadline`` for ``time_limit`` from ``start``).
+SOLVERS = {
+    "bijective": _bijective,
+    "given": _align_given,
+    "partial": _partial,
+    "rpm-htb rigid": _rpm_htb_rigid,
+    "rpm-htb linear": _linear_result,
+}

@@ -194,7 +194,7 @@ def _load_surface(result: CollectionResult, out_dir: Path, sid: str) -> tuple[np
     ``aligned/ID.ply`` (common frame, original size, already wound); failing
     both, the sampled cloud is drawn as points.
     """
-    from morphoalign.io import load_mesh
+    from morphoalign.io.meshes import load_mesh
 
     scale = float(result.scales[sid])
     expected = result.parameters.get("sha256", {}) if isinstance(result.parameters.get("sha256"), dict) else {}
@@ -852,7 +852,7 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
         limit = p.pop("time_limit")
         said["time limit"] = "none" if limit is None else f"{limit:g} s per pair"
     if overlap < 1.0:
-        from morphoalign.registration.partial import matches_for
+        from morphoalign.registration.partial.align import matches_for
 
         points = len(next(iter(result.clouds.values()))) if result.clouds else 0
         said["matched fraction (overlap)"] = (f"{overlap:g}: {matches_for(overlap, points)} of {points} points matched "

@@ -13,7 +13,7 @@ import io
 
 import numpy as np
 
-from morphoalign.io import atomic_write_bytes
+from morphoalign.io.meshes import atomic_write_bytes
 from morphoalign.report.geometry import principal_frame, standard_views
 from morphoalign.report.style import FLAG_COLOUR, FigureStyle, new_figure, report_rc, save_figure
 

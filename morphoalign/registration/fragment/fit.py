@@ -18,7 +18,7 @@ cube by an inner qBnB over translations under the cube's centre rotation.
 The inner searches of a chunk of rotation cubes run together as the groups
 of one :func:`morphoalign.registration.search.search` call, and the outer
 search is another call of the same engine.  The bounds are those of
-:mod:`morphoalign.registration.fragment_bounds`: an inner box gets the
+:mod:`morphoalign.registration.fragment.bounds`: an inner box gets the
 largest of ``F(R_c, x) - k rho^2 - cross``, the Lipschitz bound over the box
 and the joint (Go-ICP) bound over the rotation cube times the box plus
 ``Delta_R(h)``; an outer cube gets the inner search's lower bound minus
@@ -54,7 +54,7 @@ result with all points: the seed's starts and each round's polish), more
 than :data:`DISTINCT_ANGLE` degrees apart, so that a fit whose answer is one
 of several nearly equal poses shows it.
 
-Closest points (:mod:`morphoalign.closest`).  With a distance grid every
+Closest points (:mod:`morphoalign.registration.fragment.closest`).  With a distance grid every
 point's distance is first bracketed ``l_i <= d_i <= u_i`` from the grid
 (``O(1)``); the box's bounds use the ``l_i`` and its value the ``u_i``, so both
 hold for exact distances.  When the bracket is too wide to decide the box and
@@ -81,26 +81,26 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from morphoalign.closest import (
-    GRID_SIZE,
-    ModelIndex,
-    build_model_index,
-    exact_distances,
-    nearest_nb,
-)
-from morphoalign.registration.bounds import cube_angle
-from morphoalign.registration.evaluate import _pool
-from morphoalign.registration.fragment_bounds import (
+from morphoalign.registration.bijective.bounds import cube_angle
+from morphoalign.registration.bijective.evaluate import _pool
+from morphoalign.registration.bijective.local import principal_axis_starts
+from morphoalign.registration.bijective.qbnb import grid_rotations, rotations_from_exponential
+from morphoalign.registration.fragment.bounds import (
     outlier_norm_sum,
     rotation_constant,
     rotation_delta,
     translation_box,
     translation_delta,
 )
+from morphoalign.registration.fragment.closest import (
+    GRID_SIZE,
+    ModelIndex,
+    build_model_index,
+    exact_distances,
+    nearest_nb,
+)
 from morphoalign.registration.geometry import angle_between
-from morphoalign.registration.local import principal_axis_starts
 from morphoalign.registration.procrustes import procrustes_rotation
-from morphoalign.registration.qbnb import grid_rotations, rotations_from_exponential
 from morphoalign.registration.result import verdict
 from morphoalign.registration.search import Boxes, Evaluation, search
 from morphoalign.sampling import farthest_point_sampling
@@ -765,7 +765,7 @@ def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
 
 
 def seed_rotations(reflection: bool) -> np.ndarray:
-    """Rotation starts of the seed: :func:`~morphoalign.registration.qbnb.grid_rotations` of :data:`SEED_GRIDS`."""
+    """Rotation starts of the seed: :func:`~morphoalign.registration.bijective.qbnb.grid_rotations` of :data:`SEED_GRIDS`."""
     return grid_rotations(SEED_GRIDS, reflection=reflection)
 
 
@@ -863,10 +863,10 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
         small fraction of a second plus one final exact evaluation.
     grid_size : int or None
         Nodes per axis of the certified distance grid
-        (:func:`morphoalign.closest.build_distance_grid`); ``None`` evaluates
+        (:func:`morphoalign.registration.fragment.closest.build_distance_grid`); ``None`` evaluates
         every box with exact closest points.
     index : ModelIndex, optional
-        A prebuilt :func:`morphoalign.closest.build_model_index` of ``model``
+        A prebuilt :func:`morphoalign.registration.fragment.closest.build_model_index` of ``model``
         (reused across fragments); ``grid_size`` is then ignored.
     workers : int
         Threads sharing the translation boxes of each round (the results do

@@ -43,7 +43,7 @@ vanishing derivatives and Rodrigues' ``S - I = sin(theta)[w] + (1 - cos theta)[w
 
 Cubes.  A rotation cube of half-edge ``h`` in exponential coordinates has every
 point within angle ``theta(h) = min(sqrt(3) h, pi)`` of its centre
-(:func:`morphoalign.registration.bounds.cube_angle`), a translation box of
+(:func:`morphoalign.registration.bijective.bounds.cube_angle`), a translation box of
 half-widths ``h_t`` within ``rho = ||h_t||`` (``sqrt(3) h_t`` for a cube).  The two bounds of the nested search
 are the theorem at ``delta_2 = 0`` and ``delta_1 = 0``:
 
@@ -89,7 +89,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from morphoalign.registration.bounds import cube_angle
+from morphoalign.registration.bijective.bounds import cube_angle
 
 
 def rotation_constant(P: np.ndarray) -> float:

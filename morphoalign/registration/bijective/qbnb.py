@@ -23,7 +23,7 @@ Algorithm.  The search is :func:`morphoalign.registration.search.search`
 (breadth first, one round per depth ``g``, cubes of half-edge
 ``h = pi / 2^g``) over :class:`RigidBijectiveProblem`: for each live cube
 with centre ``c`` it computes ``F(c)`` and the quasi-lower bound
-``qlb = F(c) - Delta(h)`` (:mod:`morphoalign.registration.bounds`); the
+``qlb = F(c) - Delta(h)`` (:mod:`morphoalign.registration.bijective.bounds`); the
 engine keeps the incumbent, the certified lower bound ``min qlb``, discards
 cubes with ``qlb > ub``, parks cubes within the tolerance and splits the
 rest into ``2^D`` children.  The search stops when
@@ -39,7 +39,7 @@ replaced by any certified lower bound ``L(c) <= F(c)``, and the incumbent
 needs only a feasible permutation, whose energy is recomputed directly from
 ``(R, pi)`` (``sum ||R p - q||^2``, not ``||P||^2 + ||Q||^2 - 2 <.,.>``,
 which loses all precision near zero).  So each centre is evaluated by
-:func:`morphoalign.registration.evaluate.evaluate_cubes`: a child is first
+:func:`morphoalign.registration.bijective.evaluate.evaluate_cubes`: a child is first
 screened with the dual bound of its parent's auction prices (``O(n^2)``, no
 solve); otherwise an integer auction warm-started from the parent runs only
 until its certified bracket decides the discard test, or until it is
@@ -64,20 +64,19 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from morphoalign.registration.bounds import CubeBound, make_bound
-from morphoalign.registration.evaluate import (
+from morphoalign.assignment import SCREENED, SOLVED
+from morphoalign.registration.bijective.bounds import CubeBound, make_bound
+from morphoalign.registration.bijective.evaluate import (
     DECIDE,
     SCREEN,
-    SCREENED,
-    SOLVED,
     STOP_WHEN_KEPT,
     WARM,
     evaluate_cubes,
     max_inner_assignment,
     sum_sq_of,
 )
+from morphoalign.registration.bijective.local import refine
 from morphoalign.registration.geometry import embed_3d, embed_rotation, matched_energy
-from morphoalign.registration.local import refine
 from morphoalign.registration.search import Boxes, Evaluation, search
 
 #: Cubes evaluated between two checks of the budget and of the incumbent.

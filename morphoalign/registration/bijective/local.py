@@ -26,7 +26,7 @@ from itertools import product
 
 import numpy as np
 
-from morphoalign.registration.evaluate import max_inner_assignment
+from morphoalign.registration.bijective.evaluate import max_inner_assignment
 from morphoalign.registration.geometry import embed_3d
 from morphoalign.registration.procrustes import procrustes_rotation
 from morphoalign.sampling import farthest_point_sampling

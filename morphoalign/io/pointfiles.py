@@ -38,7 +38,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 import numpy as np
 
 from morphoalign.errors import MorphoalignError, PointFileError
-from morphoalign.io import atomic_write_text
+from morphoalign.io.meshes import atomic_write_text
 
 #: File extensions recognised as point-set specimens (lower case, with the dot).
 POINT_EXTENSIONS = (".tps", ".csv", ".txt")
@@ -471,7 +471,7 @@ def load_point_specimens(path, *, recursive: bool = False, strict: bool = False,
                          curves: str = "ignore") -> PointLoadReport:
     """Load the specimens of one point file or of every point file in a folder.
 
-    As :func:`morphoalign.io.load_specimens` does for meshes: a folder run
+    As :func:`morphoalign.io.meshes.load_specimens` does for meshes: a folder run
     skips bad files (each returned in ``problems`` and warned about) and fails
     only when fewer than two specimens remain; ``strict`` makes any bad file
     fatal.  A specimen with fewer than ``min_points`` points refuses its file.

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from morphoalign.synthetic import random_rotation
+from morphoalign.synthetic.crowns import random_rotation
 
 __all__ = [
     "OUTLIER_KINDS",

@@ -2,7 +2,7 @@ r"""RPM-HTB for 3D rigid motions (Lian & Zuo, "Hybrid Trilinear and Bilinear Pro
 
 Problem
 -------
-The partial energy of :mod:`morphoalign.registration.partial`, written with
+The partial energy of :mod:`morphoalign.registration.partial.search`, written with
 a correspondence matrix ``P`` (``n_x x n_y``, ``0/1``, row and column sums
 ``<= 1``, ``k`` ones in all; its convex hull ``Omega`` has integral vertices)
 and ``R = exp([r])``:
@@ -18,11 +18,11 @@ With ``Z_ab = (-2 X^T P Y)_{ba}``, ``U_a = (-2 Y^T P^T 1)_a`` and
 bilinear monomials ``R_ab Z_ab`` and ``t_a U_a`` and the trilinear monomials
 ``t_a R_ab V_b``.  Over ``Omega`` the ``Z``, ``U``, ``V`` lie in fixed ranges
 (Eqs. 20-22): ``min / max_P Z_ab`` are ``k``-cardinality assignments on the
-rank-one costs ``-/+ 2 x_ib y_ja`` (:mod:`morphoalign.partial_assignment`,
+rank-one costs ``-/+ 2 x_ib y_ja`` (:mod:`morphoalign.assignment.partial`,
 their certified bounds), and ``U``, ``V`` are sums of ``k`` distinct
 coordinates, whose extremes are the sums of the ``k`` smallest / largest.
 Every monomial is replaced by the average of its convex-envelope facets
-(:mod:`morphoalign.registration.envelopes`), an affine function below it on
+(:mod:`morphoalign.registration.rpm_htb.envelopes`), an affine function below it on
 the box; so ``E >= E_l`` with
 
 .. math:: E_l = k \|t\|^2 + g_0^T t + \operatorname{tr}(G_1^T P)
@@ -46,7 +46,7 @@ of ``R_ab`` over the box need not lie on grid points.  Here it is widened
 into one.  Every entry is 1-Lipschitz in ``r``: ``|R_ab(r) - R_ab(g)| <=
 ||R(r) - R(g)||_2 = 2 sin(theta/2) <= ||r - g||`` (``theta`` the angle of
 ``R(g)^T R(r)``, at most ``||r - g||`` by the angle lemma of
-:mod:`morphoalign.registration.bounds`).  If along axis ``a`` the box
+:mod:`morphoalign.registration.bijective.bounds`).  If along axis ``a`` the box
 ``[lo_a, hi_a]`` holds the grid coordinates ``g_first .. g_last`` with step
 ``s_a``, each point of the box is within ``e_a = max(g_first - lo_a, hi_a -
 g_last, s_a / 2)`` of one of them, hence within ``e = ||(e_1, e_2, e_3)||``
@@ -63,7 +63,7 @@ inside) and with ``[-1, 1]``.  The stored entries are float32 (rounding
 Upper bound (Sec. 5.3)
 ----------------------
 The lower bound's ``P`` with ``R`` and ``t`` eliminated (Eq. 27): the
-closed-form fit of that matching (:func:`morphoalign.registration.partial.fit_matched`).
+closed-form fit of that matching (:func:`morphoalign.registration.partial.fit.fit_matched`).
 
 Search (Algorithm 1, Sec. 5.6)
 ------------------------------
@@ -100,9 +100,13 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from morphoalign.partial_assignment import partial_assignment_nb
-from morphoalign.registration.envelopes import minorant_nb
-from morphoalign.registration.partial import PartialSearch, matched_fit_nb, refine_partial
+from morphoalign.assignment.partial import partial_assignment_nb
+from morphoalign.registration.partial.align import solve_partial
+from morphoalign.registration.partial.fit import matched_fit_nb
+from morphoalign.registration.partial.search import PartialSearch
+from morphoalign.registration.partial.seed import refine_partial
+from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.rpm_htb.envelopes import minorant_nb
 from morphoalign.registration.search import Boxes, Evaluation
 
 __all__ = [
@@ -642,3 +646,38 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
                          evaluations=result.evaluations, screened=0,
                          evaluations_per_round=list(result.evaluations_per_round),
                          history=[(e, float(u[0]) * unit, float(lo[0]) * unit) for e, u, lo in result.history])
+
+
+def align_rpm_htb(P, Q, *, matches: int | None = None, overlap: float | None = None, rtol: float = 1e-4,
+                  atol: float | None = None, reflection: bool = True, max_evaluations: int | None = None,
+                  time_limit: float | None = None, max_depth: int | None = None, grid_points: int | None = None,
+                  rotation_box=None, translation_box=None) -> PairAlignment:
+    """Rigid partial alignment of two clouds by Lian and Zuo's RPM-HTB (:func:`rpm_htb_search`).
+
+    The problem of :func:`morphoalign.registration.partial.search.align_partial`,
+    searched by branch and bound on convex envelopes, stopped at ``max_depth``
+    (default :data:`MAX_DEPTH`) or when the gap meets ``max(atol, rtol *
+    energy)``; its ``lower_bound`` is a true lower bound over the initial box
+    (the default box holds every optimum, see the module docstring).
+
+    Parameters
+    ----------
+    P, Q, matches, overlap, rtol, atol, reflection, max_evaluations, time_limit
+        As :func:`~morphoalign.registration.partial.search.align_partial`.
+    max_depth, grid_points, rotation_box, translation_box
+        Options of :func:`rpm_htb_search`; ``translation_box`` in unit-sized
+        coordinates.
+
+    Returns
+    -------
+    PairAlignment
+    """
+    def solver(Pn, Qn, k, atol_n, deadline):
+        return rpm_htb_search(Pn, Qn, k, rotation_box=rotation_box, translation_box=translation_box,
+                              max_depth=MAX_DEPTH if max_depth is None else max_depth, rtol=rtol, atol=atol_n,
+                              reflection=reflection, grid_points=GRID_POINTS if grid_points is None else grid_points,
+                              max_evaluations=max_evaluations, deadline=deadline)
+
+    return solve_partial(P, Q, solver, matches=matches, overlap=overlap, rtol=rtol, atol=atol, reflection=reflection,
+                         time_limit=time_limit, method="rpm-htb", bound="envelopes", max_evaluations=max_evaluations,
+                         max_depth=max_depth)

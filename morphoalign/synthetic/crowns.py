@@ -605,7 +605,7 @@ def make_collection(
     ``O(N V)`` time for ``N`` specimens of ``V`` vertices; a fraction of a
     second for the default ten.
     """
-    from morphoalign.io import MESH_EXTENSIONS, atomic_write_text, write_ply
+    from morphoalign.io.meshes import MESH_EXTENSIONS, atomic_write_text, write_ply
 
     counts = _check_counts(n_per_species)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:

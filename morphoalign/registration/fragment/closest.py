@@ -2,7 +2,7 @@ r"""Closest points on a model cloud: exact queries and a certified distance tran
 
 For a model cloud ``Q = {q_1, ..., q_m}`` (rows of an ``m x 3`` array) the
 closest-point distance of a query ``y`` is ``d(y) = min_j ||y - q_j||``.  The
-rigid closest-point energy of :mod:`morphoalign.registration.fragment` sums
+rigid closest-point energy of :mod:`morphoalign.registration.fragment.fit` sums
 ``d^2`` over the transformed fragment, so every evaluation is ``n`` queries.
 
 Two structures, both built once per model (:func:`build_model_index`):
@@ -38,7 +38,7 @@ one seeded exact query per node, visited in raster order so that the previous
 node's closest point seeds the next (``O(size^3 log m)``; measured in
 ``benchmarks/bench_closest_point.py``).
 
-Numba use follows :mod:`morphoalign.assignment`: ``@njit(cache=True,
+Numba use follows :mod:`morphoalign.assignment.square`: ``@njit(cache=True,
 nogil=True)`` kernels on C-contiguous float64 / int64 arrays; the ``*_nb``
 functions can be called from other jitted code.
 """

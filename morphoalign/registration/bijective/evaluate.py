@@ -1,4 +1,4 @@
-"""Evaluation of ``F(R) = min_pi E(R, pi)``: the one place that calls a linear-assignment solver.
+"""Evaluation of ``F(R) = min_pi E(R, pi)``: the bijective search's one way to its assignment kernel.
 
 For centred clouds ``P`` and ``Q`` (``n`` points each) and an orthogonal ``R``,
 
@@ -10,11 +10,15 @@ so minimising ``E`` over permutations is maximising the benefit
 ``sum_i <x_i, y_pi(i)>`` with ``x_i = R p_i`` and ``y_j = q_j``: a linear
 assignment problem on the ``n x n`` benefit matrix ``X Y^T``.
 
-Every solver in :mod:`morphoalign.registration` goes through this module
-(:func:`max_inner_assignment` for single solves, :func:`evaluate_cubes` for
-the cubes of one qBnB depth), so the choice of assignment kernel is made here
-only: the integer auction of :mod:`morphoalign.assignment`, with
+The bijective solvers of :mod:`morphoalign.registration.bijective` go through
+this module (:func:`max_inner_assignment` for single solves,
+:func:`evaluate_cubes` for the cubes of one qBnB depth), so their choice of
+kernel is made here only: the integer auction of
+:mod:`morphoalign.assignment.square`, with
 ``scipy.optimize.linear_sum_assignment`` kept as an independent reference.
+Every solver reaches an assignment kernel through :mod:`morphoalign.assignment`
+alone (square, partial, and the choice among them,
+:func:`morphoalign.assignment.matching.best_partial_matching`).
 """
 
 from __future__ import annotations
@@ -26,7 +30,8 @@ import numpy as np
 from numba import njit
 from scipy.optimize import linear_sum_assignment
 
-from morphoalign.assignment import (
+from morphoalign.assignment import DISCARDED, SCREENED, SOLVED
+from morphoalign.assignment.square import (
     PRECISIONS,
     STOP_DISCARD,
     assign_inner_product,
@@ -97,7 +102,7 @@ def max_inner_assignment(X: np.ndarray, Y: np.ndarray, *, warm: InnerMatch | Non
     Notes
     -----
     Integer auction with epsilon scaling; the permutation is optimal to
-    about ``1e-9 (max B - min B)`` in benefit (see :mod:`morphoalign.assignment`),
+    about ``1e-9 (max B - min B)`` in benefit (see :mod:`morphoalign.assignment.square`),
     and ``upper`` is a certified upper bound.  ``O(n^2)`` per scaling phase.
     """
     if warm is not None and warm.prices is not None:
@@ -112,10 +117,6 @@ def max_inner_assignment(X: np.ndarray, Y: np.ndarray, *, warm: InnerMatch | Non
 # batch evaluation of the cubes of one qBnB depth
 # ---------------------------------------------------------------------------
 
-#: Status of a cube after :func:`evaluate_cubes`.
-SCREENED = 0  #: discarded by the dual bound of the parent's prices, no solve
-DISCARDED = 1  #: discarded by an early-stopped solve (upper bound decided it)
-SOLVED = 2  #: solved (exactly, to the target gap, or until it could not be discarded)
 
 #: Bit flags of :func:`evaluate_cubes` (what a cube evaluation may use).
 SCREEN = 1  #: try the parent's dual bound before solving
@@ -250,13 +251,13 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
 
     1. first (flag :data:`SCREEN`), without solving, from the dual bound of
        the parent's prices and, when that fails, of one dual sweep
-       (``O(n^2)`` each; :func:`morphoalign.assignment.dual_bounds_nb`, in
+       (``O(n^2)`` each; :func:`morphoalign.assignment.square.dual_bounds_nb`, in
        float32 when :func:`screen_in_single` allows);
     2. with ``subsample`` (the default) and a cube bound large enough for
        ``n`` (:func:`subsample_size`: the coarse depths at ``n >= 200``), by the dual bound of prices solved on ``m``
        farthest-point samples of ``P`` and ``Q`` at the cube's own rotation
        and extended to all columns
-       (:func:`morphoalign.assignment.subsample_prices_nb`): ``O(m^2)``
+       (:func:`morphoalign.assignment.square.subsample_prices_nb`): ``O(m^2)``
        auction plus ``O(n m + n^2)``, no feasible value (``value = inf``)
        and no permutation (its row is ``-1``) for the children, who then
        solve cold;
@@ -306,7 +307,7 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
         solves (children of coarse cubes start cold).
     precision : {"auto", "int32", "int64"}
         Integer kernels of the auctions of step 3
-        (:func:`morphoalign.assignment.assign_inner_product`): ``"auto"``
+        (:func:`morphoalign.assignment.square.assign_inner_product`): ``"auto"``
         takes the 32-bit ones when ``target_gap`` is at least 16 times their
         resolution.
 
@@ -389,7 +390,7 @@ SINGLE_SCREEN_FRACTION = 1e-3
 def screen_in_single(P: np.ndarray, Q: np.ndarray, parent_prices: np.ndarray, delta: float) -> bool:
     """Whether float32 dual bounds are accurate enough to screen cubes with bound ``delta``.
 
-    Their rounding allowance (:func:`morphoalign.assignment.dual_bounds_nb`)
+    Their rounding allowance (:func:`morphoalign.assignment.square.dual_bounds_nb`)
     is about ``8 n 2^-24 (sqrt(3) max|p| max|q| + max|v|)`` per bound, with
     prices of spread at most about twice the benefit range; next to a
     cube bound ``delta`` at least 1,000 times larger it costs nothing
