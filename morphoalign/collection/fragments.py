@@ -40,7 +40,7 @@ from typing import Callable
 import numpy as np
 
 from morphoalign.collection.export import write_records_csv
-from morphoalign.errors import MeshError, MorphoalignError, PointFileError
+from morphoalign.errors import MeshError, MorphoalignError, ParameterError, PointFileError
 from morphoalign.io.meshes import MESH_EXTENSIONS, atomic_write_text, load_mesh, write_ply
 from morphoalign.io.pointfiles import POINT_EXTENSIONS, read_point_file
 from morphoalign.registration.fragment.fit import (
@@ -51,6 +51,7 @@ from morphoalign.registration.fragment.fit import (
     fit_fragment,
     inlier_count,
 )
+from morphoalign.registration.search import check_search_options
 from morphoalign.sampling import DENSE_SURFACE_POINTS, check_sample_size, dense_surface_sample, sample_surface
 
 #: Files written for each fragment ``ID`` in the output folder: the fragment's
@@ -263,22 +264,14 @@ def fit_document(fragment: Shape, model: Shape, model_points: int, fit: Fragment
 
 def _check_options(points: int, trim: float, rtol: float, mse_atol: float, time_limit: float | None,
                    max_lookups: int | None, workers: int) -> None:
-    from morphoalign.errors import ParameterError
 
     if points < 4:
         raise ParameterError("points", f"must be at least 4, not {points}")
     if not 0 <= trim < 1:
         raise ParameterError("trim", f"must be in [0, 1), not {trim}")
-    if not rtol >= 0:
-        raise ParameterError("rtol", f"must be non-negative, not {rtol}")
+    check_search_options(rtol=rtol, max_lookups=max_lookups, time_limit=time_limit, workers=workers)
     if not mse_atol >= 0:
         raise ParameterError("mse_atol", f"must be non-negative, not {mse_atol}")
-    if max_lookups is not None and max_lookups < 1:
-        raise ParameterError("max_lookups", f"must be at least 1, not {max_lookups}")
-    if time_limit is not None and not time_limit > 0:
-        raise ParameterError("time_limit", f"must be positive, not {time_limit}")
-    if workers < 1:
-        raise ParameterError("workers", f"must be at least 1, not {workers}")
 
 
 def _stored(path: Path, fragment: Shape, model: Shape, options: dict) -> FragmentFit | None:
@@ -376,7 +369,6 @@ def fit_fragments(source, model, *, out=None, points: int = FIT_POINTS, trim: fl
         points coincide, a fragment on one line) before the first fit, so a
         bad one stops the run before anything is written.
     """
-    from morphoalign.errors import ParameterError
     from morphoalign.registration.fragment.closest import build_model_index
 
     _check_options(points, trim, rtol, mse_atol, time_limit, max_lookups, workers)

@@ -97,6 +97,8 @@ _OPTION_RULES = {
     "batch": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
     "chunk": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
     "max_depth": (lambda v: v >= 0 and v == int(v), "a whole number at least 0"),
+    "max_lookups": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
+    "workers": (lambda v: v >= 1 and v == int(v), "a whole number at least 1"),
 }
 
 #: The parameter an internal rule speaks for.

@@ -102,7 +102,7 @@ from morphoalign.registration.fragment.closest import (
 from morphoalign.registration.geometry import angle_between
 from morphoalign.registration.procrustes import procrustes_rotation
 from morphoalign.registration.result import verdict
-from morphoalign.registration.search import Boxes, Evaluation, search
+from morphoalign.registration.search import Boxes, Evaluation, check_search_options, search
 from morphoalign.sampling import farthest_point_sampling
 
 #: Rotation cubes whose inner searches run together (one engine call).
@@ -886,18 +886,10 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
 
     start = time.perf_counter()
     P0, Q = check_clouds(fragment, model)
-    if not (rtol >= 0 and atol >= 0):
-        raise ParameterError("rtol" if not rtol >= 0 else "atol", f"must be non-negative, got rtol={rtol}, atol={atol}")
+    check_search_options(rtol=rtol, atol=atol, max_evaluations=max_evaluations, max_lookups=max_lookups,
+                         time_limit=time_limit, workers=workers)
     if not 0 <= trim < 1:
         raise ParameterError("trim", f"must be in [0, 1), got {trim}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ParameterError("max_evaluations", f"must be at least 1, got {max_evaluations}")
-    if max_lookups is not None and max_lookups < 1:
-        raise ParameterError("max_lookups", f"must be at least 1, got {max_lookups}")
-    if time_limit is not None and not time_limit > 0:
-        raise ParameterError("time_limit", f"must be positive, got {time_limit}")
-    if workers < 1:
-        raise ParameterError("workers", f"must be at least 1, got {workers}")
     if grid_size is not None and grid_size < 2:
         raise ParameterError("grid_size", f"must be at least 2 or None, got {grid_size}")
     if index is None:
