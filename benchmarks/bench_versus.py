@@ -45,7 +45,10 @@ RESULTS = ROOT / "benchmarks" / "results" / "versus.txt"
 SERVER = textwrap.dedent("""
     import functools, json, sys, time
     import numpy as np
-    from morphoalign.registration.bijective import evaluate, qbnb
+    try:
+        from morphoalign.registration.bijective import evaluate, qbnb
+    except ImportError:  # a tree from before registration was grouped by family
+        from morphoalign.registration import evaluate, qbnb
     from morphoalign.registration.pair import align_pair
     options = json.loads(sys.argv[1])
     if options.pop("single_screen", True) is False:
