@@ -787,7 +787,7 @@ def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflectio
         f = result.fit
         state = "certified" if f.certified else f.verdict
         click.echo(f"  {result.id}: rmse {f.rmse:.4g}, gap {f.gap:.3g}, {state}"
-                   + (", mirrored" if f.reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
+                   + (", mirrored" if f.is_reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
 
     summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol, mse_atol=mse_atol,
                             reflection=not no_reflection, time_limit=time_limit,
@@ -819,11 +819,11 @@ def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflectio
         click.echo(f"  gap         {f.gap:.3g} (lower bound {f.lower_bound:.6g})")
         click.echo(f"  certified   {'yes' if f.certified else 'no (' + f.stop_reason + ')'}")
         click.echo(f"  verdict     {f.verdict}")
-        click.echo(f"  reflection  {'yes' if f.reflection else 'no'}")
+        click.echo(f"  reflection  {'yes' if f.is_reflection else 'no'}")
         for j, pose in enumerate(f.alternatives, start=1):
             click.echo(f"  other pose {j}: rmse {pose.rmse:.6g} (energy {pose.energy:.6g}), {pose.angle:.0f} degrees "
-                       f"from this one" + (", mirrored" if pose.reflection else ""))
-        click.echo(f"  evaluations {f.inner_evaluations} translation boxes, {f.outer_evaluations} rotation cubes")
+                       f"from this one" + (", mirrored" if pose.is_reflection else ""))
+        click.echo(f"  evaluations {f.evaluations} translation boxes, {f.outer_evaluations} rotation cubes")
         click.echo(f"  seconds     {f.seconds + summary.index_seconds:.3f} "
                    f"(model index {summary.index_seconds:.3f})")
     if json_path:

@@ -223,16 +223,16 @@ def test_matching_for_fixed_parameters_is_the_nearest_assignment():
 
 
 def _energy_of(result, X, Y):
-    matched = result.correspondence >= 0
-    diff = Y[result.correspondence[matched]] - result.transform_points(X[matched])
+    matched = result.permutation >= 0
+    diff = Y[result.permutation[matched]] - result.apply(X[matched])
     return float(np.sum(diff * diff))
 
 
 def _is_its_energy(result, X, Y):
     """The reported energy is the direct one of the returned map, to rounding (:func:`energy_rounding_bound`)."""
-    matched = result.correspondence >= 0
+    matched = result.permutation >= 0
     direct = _energy_of(result, X, Y)
-    bound = energy_rounding_bound(direct, X[matched], Y[result.correspondence[matched]],
+    bound = energy_rounding_bound(direct, X[matched], Y[result.permutation[matched]],
                                   linear_norm=float(np.linalg.norm(result.matrix[:2, :2], 2)))
     return abs(result.energy - direct) <= bound
 
@@ -252,8 +252,8 @@ def test_search_against_brute_force(transform, matches, seed):
     assert result.energy == pytest.approx(optimum, rel=1e-7, abs=1e-10)
     assert _is_its_energy(result, X, Y)
     assert result.gap == pytest.approx(result.energy - result.lower_bound)
-    assert np.count_nonzero(result.correspondence >= 0) == matches
-    matched = result.correspondence[result.correspondence >= 0]
+    assert np.count_nonzero(result.permutation >= 0) == matches
+    matched = result.permutation[result.permutation >= 0]
     assert len(set(matched.tolist())) == matches
     np.testing.assert_allclose(result.matrix[2], [0.0, 0.0, 1.0])
     assert result.stop_reason == "max depth" and not result.certified
@@ -267,13 +267,21 @@ def test_search_history_and_determinism():
     a = rpm_htb_linear(X, Y, matches=3, max_depth=7)
     b = rpm_htb_linear(X, Y, matches=3, max_depth=7)
     np.testing.assert_array_equal(a.matrix, b.matrix)
-    np.testing.assert_array_equal(a.correspondence, b.correspondence)
+    np.testing.assert_array_equal(a.permutation, b.permutation)
     assert a.energy == b.energy and a.lower_bound == b.lower_bound and a.evaluations == b.evaluations
     uppers = [u for _, u, _ in a.history]
     lowers = [low for _, _, low in a.history]
     assert all(v >= w for v, w in zip(uppers, uppers[1:])) and all(v <= w for v, w in zip(lowers, lowers[1:]))
-    assert [k for k, _, _ in a.history] == list(range(1, a.iterations + 1))
-    assert a.energy <= uppers[-1] and a.lower_bound >= lowers[-1] - 1e-12
+    # history counts evaluations (the seed's 2 m first), one entry per round, as PairAlignment documents
+    assert len(a.history) == a.iterations == len(a.evaluations_per_round)
+    assert [e for e, _, _ in a.history] == list(a.seed_evaluations + np.cumsum(a.evaluations_per_round))
+    assert a.seed_evaluations + sum(a.evaluations_per_round) + a.final_evaluations == a.evaluations
+    assert a.energy <= uppers[-1] and a.box_lower_bound >= lowers[-1] - 1e-12
+    assert a.lower_bound == (a.box_lower_bound if a.box_proven else 0.0)
+    pair = align_pair(X, Y, method="rpm-htb", transform="similarity", matches=3, max_depth=7)
+    assert len(pair.evaluations_per_depth) == len(pair.history) > 1
+    assert pair.seed_evaluations + sum(pair.evaluations_per_depth) + pair.final_evaluations == pair.evaluations
+    assert [e for e, _, _ in pair.history] == list(pair.seed_evaluations + np.cumsum(pair.evaluations_per_depth))
 
 
 @pytest.mark.parametrize("transform", ["similarity", "affine"])
@@ -293,7 +301,7 @@ def test_search_recovers_a_map_with_clutter_away_from_the_shape(transform):
     np.testing.assert_allclose(result.linear, A, atol=1e-6)
     np.testing.assert_allclose(result.translation, t, atol=1e-6)
     assert result.energy < 1e-12 * np.sum(Y * Y)
-    np.testing.assert_allclose(Y[result.correspondence], X @ A.T + t, atol=1e-6)
+    np.testing.assert_allclose(Y[result.permutation], X @ A.T + t, atol=1e-6)
 
 
 @pytest.mark.parametrize("kwargs, fragment", [
@@ -348,7 +356,7 @@ def test_occlusion_at_the_true_count_recovers_the_map(shared_data, level):
     """Scene = part of the deformed model: every scene point ends near the mapped model."""
     model, scene, _ = _rpm2d(shared_data, "chinese", "occlusion", level)
     result = rpm_htb_linear(model, scene, matches=len(scene), max_depth=8)
-    mapped = result.transform_points(model)
+    mapped = result.apply(model)
     nearest = np.min(np.sum((scene[:, None, :] - mapped[None]) ** 2, axis=2), axis=1)
     assert np.sqrt(np.mean(nearest)) < 0.5 * _rms_radius(model)
     # the map is a similarity of about the scene's scale (no collapse onto a few points)
@@ -373,7 +381,7 @@ def test_outlier_tests_at_the_true_count_never_lose_to_the_ground_truth(shared_d
     assert result.lower_bound <= result.energy
     if level == 1:
         truth_map = SIMILARITY.apply(truth_theta, model)
-        assert np.max(np.abs(result.transform_points(model) - truth_map)) < 1e-6 * _rms_radius(model)
+        assert np.max(np.abs(result.apply(model) - truth_map)) < 1e-6 * _rms_radius(model)
 
 
 def test_budgets_end_the_search_with_a_feasible_result():

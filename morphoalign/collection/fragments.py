@@ -232,8 +232,8 @@ class FragmentResult:
         for j, pose in enumerate(f.alternatives, start=1):
             others.update({f"alt{j}_energy": pose.energy, f"alt{j}_rmse": pose.rmse, f"alt{j}_angle": pose.angle})
         return FitRecord(fragment=self.id, energy=f.energy, rmse=f.rmse, lower_bound=f.lower_bound, gap=f.gap,
-                         certified=f.certified, reflection=f.reflection, inliers=len(f.inliers),
-                         outer_evaluations=f.outer_evaluations, evaluations=f.inner_evaluations, seconds=f.seconds,
+                         certified=f.certified, reflection=f.is_reflection, inliers=len(f.inliers),
+                         outer_evaluations=f.outer_evaluations, evaluations=f.evaluations, seconds=f.seconds,
                          stop_reason=f.stop_reason, verdict=f.verdict, alternatives=len(f.alternatives), **others)
 
 
@@ -252,11 +252,11 @@ def fit_document(fragment: Shape, model: Shape, model_points: int, fit: Fragment
         "gap": fit.gap,
         "certified": fit.certified,
         "verdict": fit.verdict,
-        "reflection": fit.reflection,
-        "alternatives": [{"energy": a.energy, "rmse": a.rmse, "angle": a.angle, "reflection": a.reflection}
+        "reflection": fit.is_reflection,
+        "alternatives": [{"energy": a.energy, "rmse": a.rmse, "angle": a.angle, "reflection": a.is_reflection}
                          for a in fit.alternatives],
         "matrix": fit.matrix.tolist(),
-        "evaluations": fit.inner_evaluations,
+        "evaluations": fit.evaluations,
         "seconds": fit.seconds,
         "fit": fit.to_dict(),
     }

@@ -11,7 +11,7 @@ import numpy as np
 
 from morphoalign.errors import MorphoalignError
 from morphoalign.registration.bijective.qbnb import RESOLUTION
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, tolerance_of
 
 if TYPE_CHECKING:
     from morphoalign.collection.execution import PairOptions
@@ -94,7 +94,7 @@ def restate(alignment: PairAlignment, rtol: float, atol: float | None) -> PairAl
     for a looser one as it stands; one solved under a looser request is
     certified for a tighter one only when its gap already meets it.
     """
-    tolerance = max(effective_atol(atol), float(rtol) * float(alignment.energy))
+    tolerance = tolerance_of(float(alignment.energy), float(rtol), effective_atol(atol))
     certified = bool(alignment.gap <= tolerance)
     stop = "certified" if certified and alignment.method != "local" else alignment.stop_reason
     return dataclasses.replace(alignment, tolerance=tolerance, certified=certified, stop_reason=stop)

@@ -14,10 +14,10 @@ from morphoalign.registration.geometry import matched_energy, normalising_scale
 from morphoalign.registration.partial.align import matches_for
 from morphoalign.registration.partial.search import align_partial
 from morphoalign.registration.procrustes import best_orthogonal_fit, procrustes_rotation
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, SolverResult, certify
 from morphoalign.registration.rpm_htb.linear import rpm_htb_linear
 from morphoalign.registration.rpm_htb.rigid import MAX_DEPTH, align_rpm_htb
-from morphoalign.registration.search import check_search_options
+from morphoalign.registration.search import Budget, check_search_options
 
 #: Pairwise methods of :func:`align_pair` (the first is the default).
 METHODS = ("qbnb", "local", "rpm-htb")
@@ -230,7 +230,7 @@ def align_pair(P, Q, *, method: str = "qbnb", bound: str = "tight", rtol: float 
     ``benchmarks/results/partial.txt``).
     """
     start = time.perf_counter()
-    deadline = None if time_limit is None else start + time_limit
+    deadline = Budget.start(time_limit=time_limit, now=start).deadline
     P = _check_cloud("P", P)
     Q = _check_cloud("Q", Q)
     if P.shape[1] != Q.shape[1]:
@@ -331,8 +331,9 @@ def _bijective(P, Q, start, *, method, bound, rtol, atol, reflection, max_evalua
     if scale == 0.0:
         # Every point at its centroid: every map is optimal, with energy 0.
         rotation, permutation = np.eye(d), np.arange(n, dtype=np.int64)
-        return _result(P, Q, centroid_p, centroid_q, rotation, permutation, 0.0, 0.0, atol or 0.0, rtol, reflection,
-                       method, "none" if method == "local" else bound, 0, [0], [(0, 0.0, 0.0)], "certified", start)
+        found = certify(None, 0.0, lower=0.0, rtol=rtol, atol=atol or 0.0, stop_reason="certified", per_round=[0])
+        return _result(P, Q, centroid_p, centroid_q, rotation, permutation, found, 1.0, reflection,
+                       method, "none" if method == "local" else bound, [(0, 0.0, 0.0)], start)
     Pn, Qn = Pc / scale, Qc / scale
     energy_unit = scale * scale
     floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
@@ -349,8 +350,7 @@ def _bijective(P, Q, start, *, method, bound, rtol, atol, reflection, max_evalua
     if method == "local":
         rotation, permutation = local.rotation, local.permutation
         lower = invariant
-        evaluations = local.evaluations
-        per_depth = [local.evaluations]
+        seed_evaluations, final_evaluations, per_round = 0, 0, [local.evaluations]
         history = None
         stop_reason = "local"
         bound_name = "none"
@@ -363,21 +363,21 @@ def _bijective(P, Q, start, *, method, bound, rtol, atol, reflection, max_evalua
         else:
             rotation, permutation = local.rotation, local.permutation
         lower = max(search.lower_bound, invariant)
-        evaluations = local.evaluations + search.evaluations
-        per_depth = list(search.evaluations_per_depth)
+        # The local seed and the search's incumbent come before the first round.
+        seed_evaluations = local.evaluations + search.seed_evaluations
+        final_evaluations = search.final_evaluations
+        per_round = list(search.evaluations_per_round)
         history = [(local.evaluations + e, upper * energy_unit, low * energy_unit) for e, upper, low in search.history]
         stop_reason = search.stop_reason
         bound_name = bound
     energy_n = float(matched_energy(Pn, Qn, np.asarray(rotation)[None], np.asarray(permutation)[None])[0])
-    lower_n = min(lower, energy_n)
+    # In the normalised units (energy_unit is a power of two: stating the result in the input's units is exact).
+    found = certify(None, energy_n, lower=lower, rtol=rtol, atol=atol_n, stop_reason=stop_reason, per_round=per_round,
+                    seed_evaluations=seed_evaluations, final_evaluations=final_evaluations)
     if history is None:
-        history = [(evaluations, energy_n * energy_unit, lower_n * energy_unit)]
-    gap_n = max(energy_n - lower_n, 0.0)
-    if gap_n <= max(atol_n, rtol * energy_n) and method == "qbnb":
-        stop_reason = "certified"
-    return _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy_n * energy_unit,
-                   lower_n * energy_unit, atol_n * energy_unit, rtol, reflection, method, bound_name, evaluations,
-                   per_depth, history, stop_reason, start, certified=gap_n <= max(atol_n, rtol * energy_n))
+        history = [(found.evaluations, energy_n * energy_unit, found.lower_bound * energy_unit)]
+    return _result(P, Q, centroid_p, centroid_q, rotation, permutation, found, energy_unit, reflection, method,
+                   bound_name, history, start)
 
 
 def _check_given(P, Q, *, method, transform, max_depth, matches=None) -> None:
@@ -409,8 +409,9 @@ def _align_given(P, Q, start, *, rtol, atol, reflection, **_) -> PairAlignment:
     identity = np.arange(n, dtype=np.int64)
     scale = normalising_scale(Pc, Qc)
     if scale == 0.0:
-        return _result(P, Q, centroid_p, centroid_q, np.eye(d), identity, 0.0, 0.0, atol or 0.0, rtol, reflection,
-                       "procrustes", "none", 1, [1], [(1, 0.0, 0.0)], "certified", start)
+        found = certify(None, 0.0, lower=0.0, rtol=rtol, atol=atol or 0.0, stop_reason="certified", per_round=[1])
+        return _result(P, Q, centroid_p, centroid_q, np.eye(d), identity, found, 1.0, reflection, "procrustes", "none",
+                       [(1, 0.0, 0.0)], start)
     Pn, Qn = Pc / scale, Qc / scale
     rotation = best_orthogonal_fit(Pn, Qn, reflection=reflection).rotation
     energy_n = float(matched_energy(Pn, Qn, rotation[None], identity[None])[0])
@@ -418,32 +419,36 @@ def _align_given(P, Q, start, *, rtol, atol, reflection, **_) -> PairAlignment:
     atol_n = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn)) if atol is None else atol / energy_unit
     energy = energy_n * energy_unit
     # Closed form: the energy reached is the minimum (to rounding), so the bound is the energy itself.
-    return _result(P, Q, centroid_p, centroid_q, rotation, identity, energy, energy, atol_n * energy_unit, rtol,
-                   reflection, "procrustes", "none", 1, [1], [(1, energy, energy)], "certified", start)
+    found = certify(None, energy_n, lower=energy_n, rtol=rtol, atol=atol_n, stop_reason="certified", per_round=[1])
+    return _result(P, Q, centroid_p, centroid_q, rotation, identity, found, energy_unit, reflection, "procrustes",
+                   "none", [(1, energy, energy)], start)
 
 
-def _result(P, Q, centroid_p, centroid_q, rotation, permutation, energy, lower, atol, rtol, reflection, method,
-            bound_name, evaluations, per_depth, history, stop_reason, start, certified=True) -> PairAlignment:
+def _result(P, Q, centroid_p, centroid_q, rotation, permutation, found: SolverResult, unit: float, reflection,
+            method, bound_name, history, start) -> PairAlignment:
+    """The :class:`PairAlignment` of a rigid map and a certificate ``found`` stated in units of ``unit`` (a power
+    of two: exact)."""
     rotation = np.asarray(rotation, dtype=np.float64)
-    gap = max(energy - lower, 0.0)
     return PairAlignment(
         rotation=rotation,
         translation=centroid_q - rotation @ centroid_p,
         permutation=np.asarray(permutation, dtype=np.int64),
-        energy=float(energy),
-        lower_bound=float(lower),
-        gap=float(gap),
-        certified=bool(certified),
+        energy=float(found.energy * unit),
+        lower_bound=float(found.lower_bound * unit),
+        gap=float(found.gap * unit),
+        certified=bool(found.certified),
         is_reflection=bool(np.linalg.det(rotation) < 0),
-        evaluations=int(evaluations),
-        evaluations_per_depth=[int(x) for x in per_depth],
+        evaluations=int(found.evaluations),
+        evaluations_per_depth=[int(x) for x in found.evaluations_per_round],
         seconds=time.perf_counter() - start,
         method=method,
         bound=bound_name,
         history=[(int(e), float(u), float(lo)) for e, u, lo in history],
-        stop_reason=stop_reason,
-        tolerance=float(max(atol, rtol * energy)),
+        stop_reason=found.stop_reason,
+        tolerance=float(found.tolerance * unit),
         reflection_allowed=bool(reflection),
+        seed_evaluations=found.seed_evaluations,
+        final_evaluations=found.final_evaluations,
     )
 
 
@@ -492,20 +497,16 @@ def _linear_result(P, Q, start, *, matches, transform, rtol, atol, max_depth, ma
                            rtol=rtol, atol=atol, max_evaluations=max_evaluations,
                            time_limit=time_limit)
     linear = found.linear
-    negative = bool(np.linalg.det(linear) < 0)
+    negative = found.is_reflection
     rotation = procrustes_rotation(np.eye(2), linear.T, -1 if negative else 1)
-    # E >= 0 whatever the envelopes say; a bound over a box not proven to hold an optimum bounds nothing more
-    lower = max(found.lower_bound, 0.0) if found.box_proven else 0.0
-    tolerance = float(max(atol, rtol * found.energy))
-    # (the bound E >= 0 certifies a near-exact fit that the envelopes cannot)
-    certified = bool(found.certified) or found.energy - lower <= tolerance
     return PairAlignment(
-        rotation=rotation, translation=found.translation, permutation=found.correspondence, energy=found.energy,
-        lower_bound=lower, gap=max(found.energy - lower, 0.0), certified=certified, is_reflection=negative,
-        evaluations=found.evaluations, evaluations_per_depth=[found.evaluations], seconds=time.perf_counter() - start,
-        method="rpm-htb", bound="envelopes", history=list(found.history),
-        stop_reason="certified" if certified else found.stop_reason, tolerance=tolerance,
-        reflection_allowed=transform == "affine", target_size=len(Q), linear=linear, transform=transform)
+        rotation=rotation, translation=found.translation, permutation=found.permutation, energy=found.energy,
+        lower_bound=found.lower_bound, gap=found.gap, certified=found.certified, is_reflection=negative,
+        evaluations=found.evaluations, evaluations_per_depth=list(found.evaluations_per_round),
+        seconds=time.perf_counter() - start, method="rpm-htb", bound="envelopes", history=list(found.history),
+        stop_reason=found.stop_reason, tolerance=found.tolerance, reflection_allowed=transform == "affine",
+        target_size=len(Q), linear=linear, transform=transform, seed_evaluations=found.seed_evaluations,
+        final_evaluations=found.final_evaluations)
 
 
 #: The solver of each of :data:`PROBLEMS`: ``solver(P, Q, start, **options)`` (the options of :func:`align_pair`,

@@ -10,10 +10,15 @@ relative gap (:func:`relative_gap`), the inverse of a (partial) permutation
 from __future__ import annotations
 
 import json
+import math
+import warnings
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from morphoalign.registration.search import SearchResult
 
 #: Why a search stopped.  ``"certified"``: the gap met the tolerance;
 #: ``"evaluation budget"``/``"time limit"``/``"box limit"``: a budget ran out
@@ -61,6 +66,111 @@ def verdict(energy: float, lower_bound: float, tolerance: float, stop_reason: st
         return NO_BOUND + why
     return (f"not proven: the global minimum lies in [{float(lower_bound):.6g}, {float(energy):.6g}] "
             f"(gap {100.0 * relative_gap(gap, energy):.3g}% of the energy){why}")
+
+
+def tolerance_of(energy, rtol: float, atol):
+    """``max(atol, rtol * energy)``: the gap a certificate asks for (``inf`` for ``energy = inf``).
+
+    The one place this tolerance is written; scalars or arrays (the engine's groups).
+    """
+    with np.errstate(invalid="ignore"):
+        return np.maximum(atol, rtol * np.asarray(energy, dtype=np.float64)) if np.ndim(energy) or np.ndim(atol) \
+            else max(float(atol), float(rtol) * float(energy))
+
+
+def deprecated_alias(old: str, new: str):
+    """A read-only property ``old`` that warns (:class:`DeprecationWarning`) and returns ``self.new``."""
+    def getter(self):
+        warnings.warn(f"{type(self).__name__}.{old} is deprecated; use {new}", DeprecationWarning, stacklevel=2)
+        return getattr(self, new)
+    getter.__doc__ = f"Deprecated alias of :attr:`{new}` (kept for one release)."
+    return property(getter)
+
+
+@dataclass(kw_only=True)
+class SolverResult:
+    """What every solver reports about its certificate and its work.
+
+    Attributes
+    ----------
+    energy : float
+        The energy reached (an upper bound on the minimum).
+    lower_bound : float
+        Certified lower bound on the minimum, in ``[0, energy]``.
+    gap : float
+        ``energy - lower_bound`` (non-negative).
+    tolerance : float
+        ``max(atol, rtol * energy)`` (:func:`tolerance_of`).
+    certified : bool
+        ``gap <= tolerance`` (finite energies only).
+    stop_reason : str
+        One of :data:`STOP_REASONS`.
+    evaluations : int
+        Evaluations of ``F`` over the whole call:
+        ``seed_evaluations + sum(evaluations_per_round) + final_evaluations``.
+    evaluations_per_round : list of int
+        Evaluations at each round of the search.
+    seed_evaluations : int
+        Evaluations spent before the first round (the seed's incumbent).
+    final_evaluations : int
+        Evaluations spent after the last round (a polish, a final matching).
+    seconds : float
+    """
+
+    energy: float
+    lower_bound: float
+    gap: float
+    tolerance: float
+    certified: bool
+    stop_reason: str
+    evaluations: int
+    evaluations_per_round: list[int] = field(default_factory=list)
+    seed_evaluations: int = 0
+    final_evaluations: int = 0
+    seconds: float = 0.0
+
+    def __post_init__(self) -> None:
+        assert self.evaluations == self.seed_evaluations + sum(self.evaluations_per_round) + self.final_evaluations, \
+            "evaluations must be the seed's, the rounds' and the final ones"
+
+    @property
+    def evaluations_per_depth(self) -> list[int]:
+        """Deprecated alias of :attr:`evaluations_per_round` (kept for one release)."""
+        warnings.warn(f"{type(self).__name__}.evaluations_per_depth is deprecated; use evaluations_per_round",
+                      DeprecationWarning, stacklevel=2)
+        return self.evaluations_per_round
+
+    def solver_fields(self) -> dict[str, Any]:
+        """The :class:`SolverResult` fields of this result (to build a subclass from it)."""
+        return {f.name: getattr(self, f.name) for f in fields(SolverResult)}
+
+
+def certify(engine: "SearchResult | None", energy: float, *, rtol: float, atol: float, lower: float | None = None,
+            stop_reason: str | None = None, per_round: list[int] | None = None, seed_evaluations: int = 0,
+            final_evaluations: int = 0, trust_engine: bool = False, seconds: float = 0.0) -> SolverResult:
+    """The certificate of ``energy``: the one place a lower bound, a gap, a tolerance and a verdict are derived.
+
+    ``lower`` (default: the engine's bound of group 0) is clamped to
+    ``[0, energy]`` (``E >= 0`` whatever the bound says); certified when the
+    energy is finite and ``gap <= max(atol, rtol * energy)``, or, with
+    ``trust_engine``, when the engine certified its group.  The stop reason
+    (default: the engine's) becomes ``"certified"`` when certified, except
+    ``"local"``; it is never demoted.  ``evaluations`` counts the seed's, the
+    rounds' (default: the engine's) and the final ones.
+    """
+    energy = float(energy)
+    bound = float(engine.lower[0]) if lower is None else float(lower)
+    lb = min(max(bound, 0.0), energy)
+    gap = max(energy - lb, 0.0)
+    tol = float(tolerance_of(energy, rtol, atol))
+    certified = bool(math.isfinite(energy) and (gap <= tol or (trust_engine and bool(engine.certified[0]))))
+    reason = stop_reason if stop_reason is not None else str(engine.stop_reason[0])
+    stop = reason if reason == "local" else ("certified" if certified else reason)
+    rounds = [int(x) for x in (engine.evaluations_per_round if per_round is None else per_round)]
+    return SolverResult(energy=energy, lower_bound=lb, gap=gap, tolerance=tol, certified=certified, stop_reason=stop,
+                        evaluations=int(seed_evaluations) + sum(rounds) + int(final_evaluations),
+                        evaluations_per_round=rounds, seed_evaluations=int(seed_evaluations),
+                        final_evaluations=int(final_evaluations), seconds=float(seconds))
 
 
 def inverse_permutation(permutation: np.ndarray, size: int | None = None) -> np.ndarray:
@@ -176,6 +286,13 @@ class PairAlignment:
         General linear part for similarity and affine transforms.
     transform : str
         ``"rigid"``, ``"similarity"`` or ``"affine"``.
+    seed_evaluations : int
+        Evaluations spent before the first round (the seed), not in
+        ``evaluations_per_depth``.
+    final_evaluations : int
+        Evaluations spent after the last round (a polish, a final matching):
+        ``seed_evaluations + sum(evaluations_per_depth) + final_evaluations
+        == evaluations`` for every solver.
     """
 
     rotation: np.ndarray
@@ -198,6 +315,8 @@ class PairAlignment:
     target_size: int | None = None
     linear: np.ndarray | None = None
     transform: str = "rigid"
+    seed_evaluations: int = 0
+    final_evaluations: int = 0
 
     # -- derived quantities -------------------------------------------------
     @property
@@ -220,6 +339,21 @@ class PairAlignment:
     def matches(self) -> int:
         """Number of matched points (``n`` for a bijection)."""
         return int(np.count_nonzero(np.asarray(self.permutation) >= 0))
+
+    @property
+    def evaluations_per_round(self) -> list[int]:
+        """:attr:`evaluations_per_depth`, by the name the solvers use."""
+        return self.evaluations_per_depth
+
+    @property
+    def solver(self) -> SolverResult:
+        """The certificate and the work of this result as a :class:`SolverResult`."""
+        return SolverResult(energy=float(self.energy), lower_bound=float(self.lower_bound), gap=float(self.gap),
+                            tolerance=float(self.tolerance), certified=bool(self.certified),
+                            stop_reason=str(self.stop_reason), evaluations=int(self.evaluations),
+                            evaluations_per_round=list(self.evaluations_per_depth),
+                            seed_evaluations=int(self.seed_evaluations),
+                            final_evaluations=int(self.final_evaluations), seconds=float(self.seconds))
 
     @property
     def linear_part(self) -> np.ndarray:
@@ -285,6 +419,8 @@ class PairAlignment:
             "linear": None if self.linear is None else np.asarray(self.linear, dtype=float).tolist(),
             "transform": str(self.transform),
             "distance": self.distance,
+            "seed_evaluations": int(self.seed_evaluations),
+            "final_evaluations": int(self.final_evaluations),
         }
 
     def to_json(self, **kwargs: Any) -> str:
@@ -319,6 +455,8 @@ class PairAlignment:
             target_size=None if d.get("target_size") is None else int(d["target_size"]),
             linear=None if linear is None else np.asarray(linear, dtype=float).reshape(dim, dim),
             transform=str(d.get("transform", "rigid")),
+            seed_evaluations=int(d.get("seed_evaluations", 0)),
+            final_evaluations=int(d.get("final_evaluations", 0)),
         )
 
     @classmethod
@@ -358,4 +496,6 @@ class PairAlignment:
             reflection_allowed=self.reflection_allowed,
             target_size=None if self.target_size is None else n,
             transform=self.transform,
+            seed_evaluations=self.seed_evaluations,
+            final_evaluations=self.final_evaluations,
         )

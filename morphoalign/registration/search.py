@@ -75,7 +75,7 @@ from typing import Protocol
 import numpy as np
 
 from morphoalign.errors import ParameterError
-from morphoalign.registration.result import STOP_REASONS
+from morphoalign.registration.result import STOP_REASONS, tolerance_of
 
 SELECTIONS = ("breadth", "best")
 SPLITS = ("all", "longest")
@@ -225,6 +225,47 @@ class Problem(Protocol):
 
 
 @dataclass
+class Budget:
+    """What a search may spend: evaluations (in the problem's unit) and time (a ``time.perf_counter()`` deadline).
+
+    :meth:`start` is the one place a ``time_limit`` becomes a deadline; a
+    solver that searches in several steps (a seed, the search, an inner
+    search per box) shares one budget between them.  Once spent it stays
+    spent (:attr:`reason`), the evaluation budget checked before the time.
+    """
+
+    max_evaluations: int | None = None
+    deadline: float | None = None
+    spent: int = 0
+    reason: str = ""
+
+    @classmethod
+    def start(cls, *, time_limit: float | None = None, deadline: float | None = None,
+              max_evaluations: int | None = None, now: float | None = None) -> "Budget":
+        """A budget of ``max_evaluations`` ending at ``now + time_limit`` or ``deadline``, the earlier."""
+        if time_limit is not None:
+            now = time.perf_counter() if now is None else now
+            deadline = now + time_limit if deadline is None else min(deadline, now + time_limit)
+        return cls(max_evaluations=max_evaluations, deadline=deadline)
+
+    def spend(self, evaluations: int) -> None:
+        self.spent += int(evaluations)
+
+    def left(self) -> int | None:
+        """Evaluations left (None: no evaluation budget)."""
+        return None if self.max_evaluations is None else max(self.max_evaluations - self.spent, 0)
+
+    def exhausted(self) -> bool:
+        """True once the evaluation budget is spent or the deadline passed (and from then on)."""
+        if not self.reason:
+            if self.max_evaluations is not None and self.spent >= self.max_evaluations:
+                self.reason = "evaluation budget"
+            elif self.deadline is not None and time.perf_counter() > self.deadline:
+                self.reason = "time limit"
+        return bool(self.reason)
+
+
+@dataclass
 class SearchResult:
     """Outcome of :func:`search`, per group (arrays of length ``G``).
 
@@ -274,12 +315,8 @@ class SearchResult:
     frontier: Boxes | None = None
     frontier_lower: np.ndarray | None = None
     frontier_state: dict[str, np.ndarray] = field(default_factory=dict)
-
-
-def tolerance_of(upper: np.ndarray, rtol: float, atol: np.ndarray) -> np.ndarray:
-    """``max(atol, rtol * upper)``: the gap at which a group is certified (``inf`` for ``upper = inf``)."""
-    with np.errstate(invalid="ignore"):
-        return np.maximum(atol, rtol * upper)
+    #: What each round spent of the budget (the problem's own spending for a ``spends_budget`` problem).
+    spent_per_round: list[int] = field(default_factory=list)
 
 
 def split_boxes(boxes: Boxes, rule: str) -> Boxes:
@@ -426,7 +463,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
            max_depth: int | None = None, min_half_width: float = 0.0, selection: str = "breadth",
            split: str = "all", batch: int = 1, chunk: int = 256, park: bool = True, resolution=0.0,
            stop_above=None,
-           incumbent=None, incumbent_state: dict[str, np.ndarray] | None = None) -> SearchResult:
+           incumbent=None, incumbent_state: dict[str, np.ndarray] | None = None,
+           budget: Budget | None = None) -> SearchResult:
     """Minimise a problem's ``F`` by branch and bound over boxes (see the module docstring).
 
     Parameters
@@ -472,6 +510,12 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     incumbent : float or ndarray, shape (G,), optional
         Known values of ``F`` (upper bounds) to start from; with
         ``incumbent_state`` holding their state rows (leading dimension ``G``).
+    budget : Budget, optional
+        A budget shared with the caller, instead of ``max_evaluations``,
+        ``time_limit`` and ``deadline``.  A problem with ``spends_budget =
+        True`` spends it itself (its evaluations are in another unit) and
+        keeps every box's bound when it runs out: the search then neither
+        spends, cuts nor stops on it, and only reports its reason.
 
     Returns
     -------
@@ -491,8 +535,11 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
     start = time.perf_counter()
-    if time_limit is not None:
-        deadline = start + time_limit if deadline is None else min(deadline, start + time_limit)
+    if budget is None:
+        budget = Budget.start(time_limit=time_limit, deadline=deadline, max_evaluations=max_evaluations, now=start)
+    deadline = budget.deadline
+    # A problem that spends the budget itself is neither cut nor stopped by it here.
+    engine_spends = not getattr(problem, "spends_budget", False)
     G = int(problem.groups)
     D = int(problem.dimension)
     atol = np.broadcast_to(np.asarray(atol, dtype=np.float64), (G,)).copy()
@@ -514,6 +561,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     evaluations = 0
     screened = 0
     per_round: list[int] = []
+    spent_per_round: list[int] = []
     history: list[tuple[int, np.ndarray, np.ndarray]] = []
     budget_reason = ""
     seconds_per_box = 0.0  # of the last chunk: cuts a chunk that would overrun the deadline
@@ -555,17 +603,15 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         chunk_states: list[dict[str, np.ndarray]] = []
         evaluated = 0
         round_evaluations = 0
+        spent_before = budget.spent
         while evaluated < m:
-            if max_evaluations is not None and evaluations >= max_evaluations:
-                budget_reason = "evaluation budget"
-                break
-            if deadline is not None and time.perf_counter() > deadline:
-                budget_reason = "time limit"
+            if engine_spends and budget.exhausted():
+                budget_reason = budget.reason
                 break
             size = min(chunk, m - evaluated)
-            if max_evaluations is not None:
-                size = min(size, max_evaluations - evaluations)
-            if deadline is not None and seconds_per_box > 0.0:
+            if engine_spends and budget.max_evaluations is not None:
+                size = min(size, budget.left())
+            if engine_spends and deadline is not None and seconds_per_box > 0.0:
                 # A chunk that would run past the deadline is cut to what fits (one box at least).
                 fits = int((deadline - time.perf_counter()) / seconds_per_box)
                 size = max(1, min(size, fits))
@@ -581,6 +627,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             chunk_states.append(result.state)
             evaluations += int(result.evaluations)
             round_evaluations += int(result.evaluations)
+            if engine_spends:
+                budget.spend(result.evaluations)
             screened += int(result.screened)
             adopt(result.value, result.state, boxes)
             evaluated += size
@@ -596,8 +644,11 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
                     p_values, p_state, p_evaluations = polished
                     evaluations += int(p_evaluations)
                     round_evaluations += int(p_evaluations)
+                    if engine_spends:
+                        budget.spend(p_evaluations)
                     adopt(np.asarray(p_values, dtype=np.float64), p_state, pending.take(best_rows))
         per_round.append(round_evaluations)
+        spent_per_round.append(budget.spent - spent_before)
         frontier.tidy()
         frontier.append(pending, new_lower, new_split, np.arange(m) < evaluated, new_state)
 
@@ -665,6 +716,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         frontier.remove(selected)
         pending = children
 
+    if not engine_spends:
+        budget_reason = budget_reason or budget.reason
     for g in range(G):
         if not done[g]:
             reasons[g] = budget_reason or "resolution"
@@ -677,7 +730,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
                         evaluations=evaluations, screened=screened, evaluations_per_round=per_round,
                         history=history, rounds=len(per_round), live_boxes=len(rows),
                         frontier=frontier.boxes(rows), frontier_lower=frontier.lower[rows],
-                        frontier_state=frontier.take_state(rows))
+                        frontier_state=frontier.take_state(rows), spent_per_round=spent_per_round)
 
 
 def _stack_states(chunks: list[dict[str, np.ndarray]], missing: int) -> dict[str, np.ndarray]:

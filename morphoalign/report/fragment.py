@@ -82,7 +82,7 @@ def fragment_figure(model, model_points: np.ndarray, placed: np.ndarray, fit, pa
             ax.tick_params(labelsize=7)
         state = "certified" if fit.certified else (
             "no bound yet, best found" if fit.lower_bound <= 0 else f"not proven, gap {fit.gap:.3g}")
-        mirrored = ", mirrored" if fit.reflection else ""
+        mirrored = ", mirrored" if fit.is_reflection else ""
         drawn = "surface" if images is not None else "points"
         fig.suptitle(f"fragment over the model ({drawn}): RMSE {fit.rmse:.4g} model units, {state}{mirrored}")
         buffer = io.BytesIO()

@@ -77,7 +77,8 @@ from morphoalign.registration.bijective.evaluate import (
 )
 from morphoalign.registration.bijective.local import refine
 from morphoalign.registration.geometry import embed_3d, embed_rotation, matched_energy
-from morphoalign.registration.search import Boxes, Evaluation, search
+from morphoalign.registration.result import SolverResult, certify
+from morphoalign.registration.search import Boxes, Budget, Evaluation, search
 
 #: Cubes evaluated between two checks of the budget and of the incumbent.
 _CHUNK = 256
@@ -139,9 +140,9 @@ class SearchOptions:
 
 
 
-@dataclass
-class QbnbSearch:
-    """Result of :func:`qbnb_search`.
+@dataclass(kw_only=True)
+class QbnbSearch(SolverResult):
+    """Result of :func:`qbnb_search`: a :class:`~morphoalign.registration.result.SolverResult` and the pose.
 
     Attributes
     ----------
@@ -159,8 +160,9 @@ class QbnbSearch:
     tolerance : float
         ``max(atol, rtol * energy)`` with the ``atol`` used.
     evaluations : int
-        Assignment problems solved (the seed's included).
-    evaluations_per_depth : list of int
+        Assignment problems solved: the incumbent's (``seed_evaluations``),
+        the rounds' and the final polish's (``final_evaluations``).
+    evaluations_per_round : list of int
     history : list of (int, float, float)
         ``(evaluations so far, upper, lower)`` after each depth.
     stop_reason : str
@@ -173,15 +175,8 @@ class QbnbSearch:
 
     rotation: np.ndarray
     permutation: np.ndarray
-    energy: float
-    lower_bound: float
-    certified: bool
-    evaluations: int
-    evaluations_per_depth: list[int] = field(default_factory=list)
     history: list[tuple[int, float, float]] = field(default_factory=list)
-    stop_reason: str = "certified"
     screened: int = 0
-    tolerance: float = 0.0
     live_boxes: int = 0
 
 
@@ -476,9 +471,7 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
             incumbent = matched_energy(P3, Q3, R0[None], match.permutation[None])
             incumbent_state = {"prices": np.zeros((1, n)), "permutation": match.permutation[None],
                                "rotation": R0[None]}
-    if time_limit is not None:
-        now = time.perf_counter()
-        deadline = now + time_limit if deadline is None else min(deadline, now + time_limit)
+    deadline = Budget.start(time_limit=time_limit, deadline=deadline).deadline
     result = search(problem, rtol=rtol, atol=atol, max_evaluations=None if max_evaluations is None else
                     max(max_evaluations - seeded, 0), deadline=deadline,
                     max_boxes=default_max_boxes(n) if max_boxes is None else max_boxes,
@@ -490,11 +483,9 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         permutation = result.best_state["permutation"][0].copy()
     else:
         rotation, permutation = np.eye(3), np.arange(n, dtype=np.int64)
-    lower = float(min(max(result.lower[0], 0.0), energy))
-    certified = bool(result.certified[0])
-    stop_reason = result.stop_reason[0]
-    evaluations = seeded + result.evaluations
-    if np.isfinite(energy) and energy - lower > rtol * energy and stop_reason != "evaluation budget":
+    polished_evaluations = 0
+    lower = min(max(float(result.lower[0]), 0.0), energy)
+    if np.isfinite(energy) and energy - lower > rtol * energy and result.stop_reason[0] != "evaluation budget":
         # Not certified, or certified only by the absolute floor: the bounds
         # cannot close the gap further (or a budget ran out), and the
         # incumbent may still sit in a slightly worse basin than the best.
@@ -503,18 +494,14 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         # that closes the gap exactly, since the lower bound is then 0.  (An
         # evaluation budget is a budget: nothing runs beyond it.)
         polished = _polish_frontier(problem, result, rotation, deadline)
-        evaluations += polished[3]
+        polished_evaluations = polished[3]
         if polished[0] < energy:
             energy, rotation, permutation = polished[0], polished[1], polished[2]
-            if energy - lower <= max(atol, rtol * energy):
-                certified, stop_reason = True, "certified"
+    found = certify(result, energy, rtol=rtol, atol=atol, trust_engine=True, seed_evaluations=seeded,
+                    final_evaluations=polished_evaluations)
     history = [(seeded + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
-    return QbnbSearch(rotation=rotation[:d, :d].copy(), permutation=permutation, energy=energy,
-                      lower_bound=min(lower, energy), certified=certified, evaluations=evaluations,
-                      evaluations_per_depth=list(result.evaluations_per_round), history=history,
-                      stop_reason=stop_reason, screened=result.screened,
-                      tolerance=max(atol, rtol * energy) if np.isfinite(energy) else np.inf,
-                      live_boxes=result.live_boxes)
+    return QbnbSearch(**found.solver_fields(), rotation=rotation[:d, :d].copy(), permutation=permutation,
+                      history=history, screened=result.screened, live_boxes=result.live_boxes)
 
 
 #: Live cubes refined after a search that stopped uncertified.

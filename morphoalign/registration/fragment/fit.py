@@ -75,7 +75,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -101,8 +101,8 @@ from morphoalign.registration.fragment.closest import (
 )
 from morphoalign.registration.geometry import angle_between
 from morphoalign.registration.procrustes import procrustes_rotation
-from morphoalign.registration.result import verdict
-from morphoalign.registration.search import Boxes, Evaluation, check_search_options, search
+from morphoalign.registration.result import certify, deprecated_alias, verdict
+from morphoalign.registration.search import Boxes, Budget, Evaluation, check_search_options, search
 from morphoalign.sampling import farthest_point_sampling
 
 #: Rotation cubes whose inner searches run together (one engine call).
@@ -328,6 +328,8 @@ class _Context:
     use_grid: bool
     norms: np.ndarray
     workers: int = 1
+    #: The fit's budget: translation boxes (spent here) and the deadline.
+    budget: Budget = field(default_factory=Budget)
     inner_evaluations: int = 0
     exact_evaluations: int = 0
     exact_queries: int = 0
@@ -405,6 +407,7 @@ class TranslationSearches:
             queries = sum(f.result() for f in futures)
         if bounds:
             c.inner_evaluations += m
+            c.budget.spend(m)
         c.exact_evaluations += int(np.count_nonzero(exact))
         c.exact_queries += int(queries)
         # A box above its group's threshold is decided: keep its bound, never split it.
@@ -418,22 +421,22 @@ class RotationSearch:
     dimension = 3
     groups = 1
 
-    def __init__(self, context: _Context, *, reflection: bool, max_evaluations: int | None, deadline: float | None):
+    #: The engine neither spends nor cuts by the budget: the evaluations here are rotation cubes, the budget's
+    #: translation boxes, and every box keeps a valid bound when it runs out.
+    spends_budget = True
+
+    def __init__(self, context: _Context, *, reflection: bool):
         self.context = context
         self.reflection = reflection
-        self.max_evaluations = max_evaluations
-        self.deadline = deadline
-        #: Set when a budget ran out: the remaining boxes keep their parents' bounds, unsplit.
-        self.budget_reason = ""
         self.outer_evaluations = 0
 
+    @property
+    def deadline(self) -> float | None:
+        return self.context.budget.deadline
+
     def _out_of_budget(self) -> bool:
-        if not self.budget_reason:
-            if self.max_evaluations is not None and self.context.inner_evaluations >= self.max_evaluations:
-                self.budget_reason = "evaluation budget"
-            elif self.deadline is not None and time.perf_counter() > self.deadline:
-                self.budget_reason = "time limit"
-        return bool(self.budget_reason)
+        # Once out, the remaining boxes keep their parents' bounds, unsplit.
+        return self.context.budget.exhausted()
 
     def roots(self) -> Boxes:
         copies = 2 if self.reflection else 1
@@ -539,7 +542,7 @@ class FragmentPose:
         ``sqrt(energy / k)`` (model units).
     angle : float
         Degrees between this rotation and the returned fit's (:func:`~morphoalign.registration.geometry.angle_between`).
-    reflection : bool
+    is_reflection : bool
         ``det(rotation) < 0``.
     """
 
@@ -548,19 +551,22 @@ class FragmentPose:
     energy: float
     rmse: float
     angle: float
-    reflection: bool
+    is_reflection: bool
+
+    reflection = deprecated_alias("reflection", "is_reflection")
 
     def to_dict(self) -> dict[str, Any]:
         return {"rotation": np.asarray(self.rotation, dtype=float).tolist(),
                 "translation": np.asarray(self.translation, dtype=float).tolist(),
                 "energy": float(self.energy), "rmse": float(self.rmse), "angle": float(self.angle),
-                "reflection": bool(self.reflection)}
+                "reflection": bool(self.is_reflection)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "FragmentPose":
         return cls(rotation=np.asarray(d["rotation"], dtype=float).reshape(3, 3),
                    translation=np.asarray(d["translation"], dtype=float).reshape(3), energy=float(d["energy"]),
-                   rmse=float(d["rmse"]), angle=float(d["angle"]), reflection=bool(d["reflection"]))
+                   rmse=float(d["rmse"]), angle=float(d["angle"]),
+                   is_reflection=bool(d["is_reflection"] if "is_reflection" in d else d["reflection"]))
 
 
 def distinct_poses(best: tuple, poses: list, *, count: int = ALTERNATIVES,
@@ -611,16 +617,18 @@ class FragmentFit:
         ``energy - lower_bound`` (non-negative).
     certified : bool
         True when ``gap <= max(atol, rtol * energy)``.
-    reflection : bool
+    is_reflection : bool
         True when ``det(rotation) < 0``.
     outer_evaluations : int
         Rotation cubes evaluated.
-    inner_evaluations : int
-        Translation boxes evaluated (each ``n`` closest-point queries).
+    evaluations : int
+        Translation boxes evaluated (each ``n`` closest-point queries): what
+        the budget counts.
     exact_evaluations : int
         Translation boxes evaluated with exact closest points.
     evaluations_per_depth : list of int
-        Translation boxes evaluated at each outer depth.
+        The search's work at each outer depth: translation boxes, and one per
+        rotation cube whose inner search its parent's bound made unneeded.
     seconds : float
         Wall-clock time of the fit, the model index build included.
     index_seconds : float
@@ -640,6 +648,12 @@ class FragmentFit:
         :data:`DISTINCT_ANGLE` degrees from the returned rotation and from each
         other.  When one's energy is close to ``energy`` and the fit is not
         certified, the answer may be either.
+    seed_evaluations, final_evaluations : int
+        Translation boxes evaluated before the first and after the last
+        round (0: the seed and the polish run ICP, no boxes).
+    evaluations_per_round : list of int
+        Translation boxes evaluated at each outer depth:
+        ``seed_evaluations + sum(evaluations_per_round) + final_evaluations == evaluations``.
     """
 
     rotation: np.ndarray
@@ -650,9 +664,9 @@ class FragmentFit:
     lower_bound: float
     gap: float
     certified: bool
-    reflection: bool
+    is_reflection: bool
     outer_evaluations: int
-    inner_evaluations: int
+    evaluations: int
     exact_evaluations: int
     evaluations_per_depth: list[int] = field(default_factory=list)
     seconds: float = 0.0
@@ -662,6 +676,12 @@ class FragmentFit:
     tolerance: float = 0.0
     verdict: str = ""
     alternatives: list[FragmentPose] = field(default_factory=list)
+    seed_evaluations: int = 0
+    final_evaluations: int = 0
+    evaluations_per_round: list[int] = field(default_factory=list)
+
+    reflection = deprecated_alias("reflection", "is_reflection")
+    inner_evaluations = deprecated_alias("inner_evaluations", "evaluations")
 
     @property
     def matrix(self) -> np.ndarray:
@@ -676,20 +696,33 @@ class FragmentFit:
         return np.asarray(points, dtype=np.float64) @ np.asarray(self.rotation).T + np.asarray(self.translation)
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["rotation"] = np.asarray(self.rotation, dtype=float).tolist()
-        d["translation"] = np.asarray(self.translation, dtype=float).tolist()
-        d["inliers"] = np.asarray(self.inliers, dtype=np.int64).tolist()
-        d["evaluations_per_depth"] = [int(x) for x in self.evaluations_per_depth]
-        for key in ("energy", "rmse", "lower_bound", "gap", "seconds", "index_seconds", "trim"):
-            d[key] = float(d[key])
-        for key in ("outer_evaluations", "inner_evaluations", "exact_evaluations"):
-            d[key] = int(d[key])
-        d["certified"] = bool(self.certified)
-        d["reflection"] = bool(self.reflection)
-        d["tolerance"] = float(self.tolerance)
-        d["alternatives"] = [a.to_dict() for a in self.alternatives]
-        return d
+        """Plain-Python form: the keys of the first format, in its order (``reflection``,
+        ``inner_evaluations``), then the newer ones; :meth:`from_dict` inverts it."""
+        return {
+            "rotation": np.asarray(self.rotation, dtype=float).tolist(),
+            "translation": np.asarray(self.translation, dtype=float).tolist(),
+            "energy": float(self.energy),
+            "rmse": float(self.rmse),
+            "inliers": np.asarray(self.inliers, dtype=np.int64).tolist(),
+            "lower_bound": float(self.lower_bound),
+            "gap": float(self.gap),
+            "certified": bool(self.certified),
+            "reflection": bool(self.is_reflection),
+            "outer_evaluations": int(self.outer_evaluations),
+            "inner_evaluations": int(self.evaluations),
+            "exact_evaluations": int(self.exact_evaluations),
+            "evaluations_per_depth": [int(x) for x in self.evaluations_per_depth],
+            "seconds": float(self.seconds),
+            "index_seconds": float(self.index_seconds),
+            "stop_reason": self.stop_reason,
+            "trim": float(self.trim),
+            "tolerance": float(self.tolerance),
+            "verdict": self.verdict,
+            "alternatives": [a.to_dict() for a in self.alternatives],
+            "seed_evaluations": int(self.seed_evaluations),
+            "final_evaluations": int(self.final_evaluations),
+            "evaluations_per_round": [int(x) for x in self.evaluations_per_round],
+        }
 
     def to_json(self, **kwargs: Any) -> str:
         """Serialise to a JSON string (arrays as nested lists)."""
@@ -702,6 +735,9 @@ class FragmentFit:
         values["translation"] = np.asarray(d["translation"], dtype=float).reshape(3)
         values["inliers"] = np.asarray(d["inliers"], dtype=np.int64)
         values["evaluations_per_depth"] = [int(x) for x in d["evaluations_per_depth"]]
+        for old, new in (("reflection", "is_reflection"), ("inner_evaluations", "evaluations")):
+            if new not in values and old in values:
+                values[new] = values[old]
         values["alternatives"] = [FragmentPose.from_dict(a) for a in d.get("alternatives", [])]
         return cls(**{key: values[key] for key in cls.__dataclass_fields__ if key in values})
 
@@ -913,14 +949,15 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                        outlier_sum=outlier_norm_sum(P, k), box_centre=box_centre, box_half=box_half,
                        use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
 
-    deadline = None if time_limit is None else start + time_limit
-    R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection, deadline=deadline, poses=context.poses)
-
     budget = max_evaluations
     if max_lookups is not None:
         budget = min(budget or np.iinfo(np.int64).max, max(1, int(max_lookups) // n))
-    outer = RotationSearch(context, reflection=reflection, max_evaluations=budget, deadline=deadline)
-    result = search(outer, rtol=rtol, atol=atol, chunk=OUTER_CHUNK * 4, incumbent=e_seed,
+    context.budget = Budget.start(time_limit=time_limit, max_evaluations=budget, now=start)
+    deadline = context.budget.deadline
+    R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection, deadline=deadline, poses=context.poses)
+
+    outer = RotationSearch(context, reflection=reflection)
+    result = search(outer, rtol=rtol, atol=atol, chunk=OUTER_CHUNK * 4, budget=context.budget, incumbent=e_seed,
                     incumbent_state={"rotation": R_seed[None], "translation": t_seed[None],
                                      "bound": np.full(1, -np.inf)})
 
@@ -929,25 +966,25 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     # The incumbent's value may come from grid upper bounds: polish and re-evaluate exactly.
     R, t, energy, _ = icp(P, index, R, t, k, deadline=deadline)
     _, rows, _ = trimmed_energy(index, P @ R.T + t, k)
-    lower = float(min(max(result.lower[0], 0.0), energy))
-    gap = max(energy - lower, 0.0)
-    tolerance = max(atol, rtol * energy)
-    certified = bool(gap <= tolerance)
     # The engine certified against its incumbent, which may be a grid upper bound
     # above the exact energy; the claim made here is about the exact energy.
     engine_reason = "resolution" if result.stop_reason[0] == "certified" else result.stop_reason[0]
-    stop = "certified" if certified else (outer.budget_reason or engine_reason)
+    found = certify(result, energy, rtol=rtol, atol=atol, stop_reason=context.budget.reason or engine_reason,
+                    per_round=result.spent_per_round)
     alternatives = [FragmentPose(rotation=Ra, translation=ta - Ra @ centroid, energy=ea,
                                  rmse=float(np.sqrt(max(ea, 0.0) / k)), angle=angle,
-                                 reflection=bool(np.linalg.det(Ra) < 0))
+                                 is_reflection=bool(np.linalg.det(Ra) < 0))
                     for ea, Ra, ta, angle in distinct_poses((energy, R, t), context.poses)]
     translation = t - R @ centroid
     return FragmentFit(rotation=R, translation=translation, energy=float(energy),
                        rmse=float(np.sqrt(max(energy, 0.0) / k)), inliers=np.sort(order[rows]).astype(np.int64),
-                       lower_bound=lower, gap=float(gap), certified=certified,
-                       reflection=bool(np.linalg.det(R) < 0), outer_evaluations=outer.outer_evaluations,
-                       inner_evaluations=context.inner_evaluations, exact_evaluations=context.exact_evaluations,
+                       lower_bound=found.lower_bound, gap=found.gap, certified=found.certified,
+                       is_reflection=bool(np.linalg.det(R) < 0), outer_evaluations=outer.outer_evaluations,
+                       evaluations=context.inner_evaluations, exact_evaluations=context.exact_evaluations,
                        evaluations_per_depth=[int(x) for x in result.evaluations_per_round],
                        seconds=time.perf_counter() - start, index_seconds=index_seconds,
-                       stop_reason=stop, trim=float(trim), tolerance=float(tolerance),
-                       verdict=verdict(energy, lower, tolerance, stop), alternatives=alternatives)
+                       stop_reason=found.stop_reason, trim=float(trim), tolerance=found.tolerance,
+                       verdict=verdict(energy, found.lower_bound, found.tolerance, found.stop_reason),
+                       alternatives=alternatives, seed_evaluations=found.seed_evaluations,
+                       final_evaluations=found.final_evaluations,
+                       evaluations_per_round=list(found.evaluations_per_round))

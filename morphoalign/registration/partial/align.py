@@ -18,8 +18,8 @@ import numpy as np
 from morphoalign.errors import ParameterError
 from morphoalign.registration.geometry import normalising_scale
 from morphoalign.registration.partial.fit import _cloud, partial_energy
-from morphoalign.registration.result import PairAlignment
-from morphoalign.registration.search import check_search_options
+from morphoalign.registration.result import PairAlignment, certify
+from morphoalign.registration.search import Budget, check_search_options
 
 #: Smallest certifiable gap relative to ``||X - xbar||^2 + ||Y - ybar||^2`` (the default ``atol``).
 RESOLUTION = 1e-8
@@ -84,7 +84,7 @@ def solve_partial(P, Q, solver: PartialSolver, *, matches: int | None, overlap: 
         Further options checked by :func:`~morphoalign.registration.search.check_search_options`.
     """
     start = time.perf_counter()
-    deadline = None if time_limit is None else start + time_limit
+    deadline = Budget.start(time_limit=time_limit, now=start).deadline
     P = _cloud(P, "P")
     Q = _cloud(Q, "Q")
     if len(P) < 1 or len(Q) < 1:
@@ -106,19 +106,18 @@ def solve_partial(P, Q, solver: PartialSolver, *, matches: int | None, overlap: 
     floor = RESOLUTION * float(np.sum(Pn * Pn) + np.sum(Qn * Qn))
     atol_n = floor if atol is None else atol / unit
     found = solver(Pn, Qn, k, atol_n, deadline)
-    rotation, t_n, row_to_col = found.rotation, found.translation, found.row_to_col
-    energy_n = partial_energy(Pn, Qn, rotation, t_n, row_to_col)
-    lower_n = max(min(found.lower_bound, energy_n), 0.0)
-    gap_n = energy_n - lower_n
-    tolerance_n = max(atol_n, rtol * energy_n)
-    certified = gap_n <= tolerance_n
-    stop_reason = "certified" if certified else found.stop_reason
+    rotation, t_n, permutation = found.rotation, found.translation, found.permutation
+    energy_n = partial_energy(Pn, Qn, rotation, t_n, permutation)
+    # The certificate of the recomputed energy, in the normalised units (unit is a power of two: exact).
+    cert = certify(None, energy_n, lower=found.lower_bound, rtol=rtol, atol=atol_n, stop_reason=found.stop_reason,
+                   per_round=found.evaluations_per_round, seed_evaluations=found.seed_evaluations,
+                   final_evaluations=found.final_evaluations)
     history = [(int(e), u * unit, lo * unit) for e, u, lo in found.history]
     return PairAlignment(
         rotation=rotation, translation=centroid_q - rotation @ centroid_p + scale * t_n,
-        permutation=row_to_col, energy=energy_n * unit, lower_bound=lower_n * unit, gap=gap_n * unit,
-        certified=certified, is_reflection=bool(np.linalg.det(rotation) < 0), evaluations=found.evaluations,
-        evaluations_per_depth=[int(x) for x in found.evaluations_per_round],
+        permutation=permutation, energy=cert.energy * unit, lower_bound=cert.lower_bound * unit, gap=cert.gap * unit,
+        certified=cert.certified, is_reflection=bool(np.linalg.det(rotation) < 0), evaluations=cert.evaluations,
+        evaluations_per_depth=list(cert.evaluations_per_round),
         seconds=time.perf_counter() - start, method=method, bound=bound, history=history,
-        stop_reason=stop_reason, tolerance=tolerance_n * unit, reflection_allowed=bool(reflection),
-        target_size=len(Q))
+        stop_reason=cert.stop_reason, tolerance=cert.tolerance * unit, reflection_allowed=bool(reflection),
+        target_size=len(Q), seed_evaluations=cert.seed_evaluations, final_evaluations=cert.final_evaluations)

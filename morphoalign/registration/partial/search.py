@@ -61,7 +61,7 @@ best ``k`` pairs for each), so the early phase is long.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -70,44 +70,36 @@ from morphoalign.registration.partial.align import solve_partial
 #: Unit roundoff of float64.
 from morphoalign.registration.partial.problem import PartialProblem
 from morphoalign.registration.partial.seed import seed_partial
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, SolverResult, certify, deprecated_alias
 
 
-@dataclass
-class PartialSearch:
+@dataclass(kw_only=True)
+class PartialSearch(SolverResult):
     """Result of :func:`partial_search` and of RPM-HTB's search (units of their input).
+
+    A :class:`~morphoalign.registration.result.SolverResult` (energy, lower
+    bound, gap, tolerance, certificate, stop reason and evaluations, the
+    seed's in ``seed_evaluations``) and the pose.
 
     Attributes
     ----------
     rotation, translation : ndarray
         Best motion found, ``x -> R x + t``.
-    row_to_col : ndarray of int64, shape (n_x,)
-    energy : float
-        ``E`` of that solution (upper bound on the minimum).
-    lower_bound : float
-        Certified lower bound on the minimum (``>= 0``, ``<= energy``).
-    certified : bool
-    stop_reason : str
-    evaluations : int
-        Assignments solved (seeding and polish included).
+    permutation : ndarray of int64, shape (n_x,)
+        The column matched to each row, ``-1`` when unmatched.
     screened : int
         Boxes discarded by a parent's dual bound without a solve.
-    evaluations_per_round : list of int
     history : list of (int, float, float)
         ``(evaluations, upper, lower)`` after each round.
     """
 
     rotation: np.ndarray
     translation: np.ndarray
-    row_to_col: np.ndarray
-    energy: float
-    lower_bound: float
-    certified: bool
-    stop_reason: str
-    evaluations: int
-    screened: int
-    evaluations_per_round: list[int]
-    history: list[tuple[int, float, float]]
+    permutation: np.ndarray
+    screened: int = 0
+    history: list[tuple[int, float, float]] = field(default_factory=list)
+
+    row_to_col = deprecated_alias("row_to_col", "permutation")
 
 
 #: Memory allowed for the live boxes' state (bytes); the default ``max_boxes`` follows from it.
@@ -158,14 +150,12 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
                     max(max_evaluations - seed.evaluations, 0), deadline=deadline, max_boxes=max_boxes,
                     selection="breadth", split="longest", chunk=256, incumbent=seed.energy, incumbent_state=state)
     best = result.best_state
-    energy = float(result.upper[0])
-    lower = float(min(max(result.lower[0], 0.0), energy))
+    found = certify(result, float(result.upper[0]), rtol=rtol, atol=atol, trust_engine=True,
+                    seed_evaluations=seed.evaluations)
     history = [(seed.evaluations + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
-    return PartialSearch(rotation=best["rotation"][0].copy(), translation=best["translation"][0].copy(),
-                         row_to_col=best["row_to_col"][0].copy(), energy=energy, lower_bound=lower,
-                         certified=bool(result.certified[0]), stop_reason=result.stop_reason[0],
-                         evaluations=seed.evaluations + result.evaluations, screened=result.screened,
-                         evaluations_per_round=list(result.evaluations_per_round), history=history)
+    return PartialSearch(**found.solver_fields(), rotation=best["rotation"][0].copy(),
+                         translation=best["translation"][0].copy(), permutation=best["row_to_col"][0].copy(),
+                         screened=result.screened, history=history)
 
 
 #: Methods of :func:`align_partial`.

@@ -83,11 +83,12 @@ which picks the fastest exact kernel of the package for each shape of problem.
 from __future__ import annotations
 
 import time
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from morphoalign.registration.result import homogeneous_matrix
+from morphoalign.registration.result import SolverResult, certify, deprecated_alias, homogeneous_matrix
 
 # --------------------------------------------------------------------------------------------------
 # Transformation families
@@ -108,23 +109,29 @@ REFINE_STEPS = 50
 ROOT_HALF_WIDTH = 3.0
 
 
-@dataclass
-class RpmHtbAlignment:
+@dataclass(kw_only=True)
+class RpmHtbAlignment(SolverResult):
     """Result of :func:`rpm_htb_linear`: a map of the model into the scene's frame and ``n_p`` matches.
+
+    A :class:`~morphoalign.registration.result.SolverResult` (squared scene
+    units) and the map.
 
     Attributes
     ----------
     matrix : ndarray, shape (3, 3)
         Homogeneous matrix ``[[A, t], [0, 1]]`` of ``x -> A x + t`` taking the
         model ``X`` into the scene ``Y``'s frame (input units).
-    correspondence : ndarray of int64, shape (n_x,)
+    permutation : ndarray of int64, shape (n_x,)
         Index of the scene point matched to each model point, ``-1`` when
         unmatched (exactly ``matches`` entries are ``>= 0``).
     energy : float
         ``sum ||y_j - A x_i - t||^2`` over the matched pairs (squared scene units).
     lower_bound : float
         Lower bound on the minimum of that energy over all ``n_p``-matchings
-        and all maps of the root box (squared scene units).
+        and all maps: the bound over the root box when it holds a proven
+        optimum (``box_proven``), else 0 (``E >= 0``).
+    box_lower_bound : float
+        The bound over the maps of the root box only (clamped to ``[0, energy]``).
     gap : float
         ``energy - lower_bound`` (non-negative).
     certified : bool
@@ -138,35 +145,33 @@ class RpmHtbAlignment:
     iterations : int
         Rounds of the search (boxes split one at a time: ``selection="best"``).
     evaluations : int
-        Assignments solved: one per bounded box, ``2 m`` for the ranges of
-        ``v``, those of the final refinement and the final matching.
+        Assignments solved: ``2 m`` for the ranges of ``v`` (``seed_evaluations``),
+        one per bounded box (``evaluations_per_round``), those of the final
+        refinement and the final matching (``final_evaluations``).
     seconds : float
     stop_reason : str
         One of :data:`morphoalign.registration.result.STOP_REASONS` (``"max depth"`` when the depth
         limit ended the search, ``"certified"`` when the gap closed).
     history : list of (int, float, float)
-        ``(iteration, upper, lower)`` after each round (squared scene units).
+        ``(evaluations so far, upper, lower)`` after each round (squared scene
+        units; the box's bound).
     box_proven : bool
         The searched box holds a proven global optimum (:func:`optimum_box`).
-        When False, ``lower_bound`` bounds the maps of the box only and the
-        result is ``certified`` only by ``E >= 0`` (an energy within the tolerance of 0).
+        When False, ``lower_bound`` is 0 and the result is ``certified`` only
+        by ``E >= 0`` (an energy within the tolerance of 0).
     """
 
     matrix: np.ndarray
-    correspondence: np.ndarray
-    energy: float
-    lower_bound: float
-    gap: float
-    certified: bool
+    permutation: np.ndarray
     transform: str
     matches: int
     parameters: np.ndarray
     iterations: int
-    evaluations: int
-    seconds: float
-    stop_reason: str
     history: list[tuple[int, float, float]] = field(default_factory=list)
     box_proven: bool = True
+    box_lower_bound: float = 0.0
+
+    correspondence = deprecated_alias("correspondence", "permutation")
 
     @property
     def linear(self) -> np.ndarray:
@@ -178,9 +183,19 @@ class RpmHtbAlignment:
         """``t`` (2,)."""
         return self.matrix[:2, 2].copy()
 
+    @property
+    def is_reflection(self) -> bool:
+        """True when the map reverses orientation (``det A < 0``)."""
+        return bool(np.linalg.det(self.matrix[:2, :2]) < 0)
+
+    def apply(self, points) -> np.ndarray:
+        """``A x + t`` for each row of ``points`` (``(n, 2)``)."""
+        return np.asarray(points, dtype=np.float64) @ self.matrix[:2, :2].T + self.matrix[:2, 2]
+
     def transform_points(self, X: np.ndarray) -> np.ndarray:
-        """``A x + t`` for each row of ``X`` (``(n, 2)``)."""
-        return np.asarray(X, dtype=np.float64) @ self.matrix[:2, :2].T + self.matrix[:2, 2]
+        """Deprecated alias of :meth:`apply` (kept for one release)."""
+        warnings.warn("RpmHtbAlignment.transform_points is deprecated; use apply", DeprecationWarning, stacklevel=2)
+        return self.apply(X)
 
 
 @dataclass
@@ -354,22 +369,20 @@ def rpm_htb_linear(X, Y, *, transform: str = "similarity", matches: int | None =
     correspondence[rows] = cols
     diff = Y[cols] - (X[rows] @ linear.T + translation)
     energy = float(np.sum(diff * diff))
-    # E >= 0 for every map: a bound below zero says nothing more
-    lower = min(max(float(result.lower[0]) * energy_scale, 0.0), energy)
-    gap = max(energy - lower, 0.0)
-    # a certificate for the box alone is none for the problem unless the box holds an optimum
-    # (E >= 0 for every map certifies a fit within the tolerance of 0 whatever the box)
-    certified = (box_proven and (bool(result.certified[0]) or gap <= max(atol, rtol * energy))) or \
-        energy <= max(atol, rtol * energy)
-    history = [(k + 1, float(u[0]) * energy_scale, float(low[0]) * energy_scale)
-               for k, (_, u, low) in enumerate(result.history)]
-    return RpmHtbAlignment(matrix=homogeneous_matrix(linear, translation), correspondence=correspondence,
-                           energy=energy, lower_bound=lower, gap=gap, certified=certified, transform=family.name,
-                           matches=matches, parameters=theta, iterations=int(result.rounds),
-                           evaluations=int(result.evaluations) + 2 * family.size + refined + 1,
-                           seconds=time.perf_counter() - start,
-                           stop_reason="certified" if certified else str(result.stop_reason[0]), history=history,
-                           box_proven=box_proven)
+    # E >= 0 for every map: a bound below zero says nothing more; a bound for the box alone is none for the
+    # problem unless the box holds an optimum (E >= 0 for every map certifies a fit within the tolerance of 0
+    # whatever the box)
+    box_lower = min(max(float(result.lower[0]) * energy_scale, 0.0), energy)
+    seed_evaluations = 2 * family.size
+    found = certify(result, energy, lower=box_lower if box_proven else 0.0, rtol=rtol, atol=atol,
+                    trust_engine=box_proven, seed_evaluations=seed_evaluations, final_evaluations=refined + 1,
+                    seconds=time.perf_counter() - start)
+    history = [(seed_evaluations + int(e), float(u[0]) * energy_scale, float(low[0]) * energy_scale)
+               for e, u, low in result.history]
+    return RpmHtbAlignment(**found.solver_fields(), matrix=homogeneous_matrix(linear, translation),
+                           permutation=correspondence, transform=family.name, matches=matches, parameters=theta,
+                           iterations=int(result.rounds), history=history, box_proven=box_proven,
+                           box_lower_bound=box_lower)
 
 
 def _check_options(X, Y, transform, matches, max_depth, refine, rtol, atol, max_evaluations,

@@ -105,7 +105,7 @@ from morphoalign.registration.partial.align import solve_partial
 from morphoalign.registration.partial.fit import matched_fit_nb
 from morphoalign.registration.partial.search import PartialSearch
 from morphoalign.registration.partial.seed import refine_partial
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import PairAlignment, certify
 from morphoalign.registration.rpm_htb.envelopes import minorant_nb
 from morphoalign.registration.search import Boxes, Evaluation
 
@@ -640,11 +640,11 @@ def rpm_htb_search(X, Y, k: int, *, rotation_box=None, translation_box=None, max
         best = {"rotation": seed.rotation[None], "translation": seed.translation[None],
                 "row_to_col": seed.row_to_col[None]}
         energy, lower = seed.energy, 0.0
-    return PartialSearch(rotation=best["rotation"][0].copy(), translation=scale * best["translation"][0],
-                         row_to_col=best["row_to_col"][0].copy(), energy=energy * unit, lower_bound=lower * unit,
-                         certified=bool(result.certified[0]), stop_reason=result.stop_reason[0],
-                         evaluations=result.evaluations, screened=0,
-                         evaluations_per_round=list(result.evaluations_per_round),
+    # (the fallback's one refinement is not counted: it is no assignment of the search)
+    found = certify(result, energy * unit, lower=lower * unit, rtol=rtol, atol=atol, trust_engine=True)
+    return PartialSearch(**found.solver_fields(), rotation=best["rotation"][0].copy(),
+                         translation=scale * best["translation"][0], permutation=best["row_to_col"][0].copy(),
+                         screened=0,
                          history=[(e, float(u[0]) * unit, float(lo[0]) * unit) for e, u, lo in result.history])
 
 
