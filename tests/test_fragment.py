@@ -123,7 +123,7 @@ def test_known_transform_is_recovered(molar, fraction):
     R, t = random_rotation(rng), rng.normal(size=3) * size
     moved = fragment @ R.T + t
     fit = fit_fragment(moved, molar, rtol=0.05, reflection=False)
-    assert fit.certified and not fit.reflection
+    assert fit.certified and not fit.is_reflection
     placed = fit.apply(moved)
     assert np.max(np.linalg.norm(placed - fragment, axis=1)) < 0.01 * size
     assert np.degrees(Rotation.from_matrix(fit.rotation @ R).magnitude()) < 1.0
@@ -137,12 +137,12 @@ def test_mirrored_fragment_is_found_and_flagged(molar):
     mirror = np.diag([-1.0, 1.0, 1.0])
     moved = fragment @ (random_rotation(rng) @ mirror).T + rng.normal(size=3) * size
     fit = fit_fragment(moved, molar, rtol=0.05)  # reflections are allowed by default, as on the command line
-    assert fit.certified and fit.reflection
+    assert fit.certified and fit.is_reflection
     assert np.linalg.det(fit.rotation) < 0
     assert np.max(np.linalg.norm(fit.apply(moved) - fragment, axis=1)) < 0.01 * size
     # without reflections nothing fits: even the best rotation found is far worse
     rigid = fit_fragment(moved, molar, rtol=0.05, reflection=False, max_evaluations=20000)
-    assert not rigid.reflection and rigid.energy > 10 * fit.energy
+    assert not rigid.is_reflection and rigid.energy > 10 * fit.energy
 
 
 def test_result_round_trips_and_applies():
@@ -172,13 +172,13 @@ def test_alternatives_are_distinct_poses_no_better_than_the_fit():
     assert fit.alternatives
     energies = [a.energy for a in fit.alternatives]
     assert energies == sorted(energies) and energies[0] >= fit.energy
-    poses = [(fit.rotation, fit.reflection)] + [(a.rotation, a.reflection) for a in fit.alternatives]
+    poses = [(fit.rotation, fit.is_reflection)] + [(a.rotation, a.is_reflection) for a in fit.alternatives]
     for i, a in enumerate(fit.alternatives, start=1):
         assert a.energy == pytest.approx(_energy(P, tree, a.rotation, a.translation, 10), rel=1e-9, abs=1e-15)
         assert a.rmse == pytest.approx(np.sqrt(a.energy / 10))
-        assert a.reflection == (np.linalg.det(a.rotation) < 0)
+        assert a.is_reflection == (np.linalg.det(a.rotation) < 0)
         for j, (other, mirrored) in enumerate(poses[:i]):
-            if mirrored == a.reflection:  # same handedness: more than DISTINCT_ANGLE apart
+            if mirrored == a.is_reflection:  # same handedness: more than DISTINCT_ANGLE apart
                 M = other.T @ a.rotation
                 angle = np.degrees(Rotation.from_matrix(M).magnitude())
                 assert angle > DISTINCT_ANGLE
@@ -205,7 +205,7 @@ def test_deterministic():
     a, b, c = (fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000, workers=w) for w in (1, 1, 2))
     for other in (b, c):  # the threads share the boxes; no result depends on them
         assert np.array_equal(a.rotation, other.rotation) and np.array_equal(a.translation, other.translation)
-        assert a.lower_bound == other.lower_bound and a.inner_evaluations == other.inner_evaluations
+        assert a.lower_bound == other.lower_bound and a.evaluations == other.evaluations
         assert a.evaluations_per_depth == other.evaluations_per_depth
 
 
@@ -218,7 +218,7 @@ def test_budget_stops_uncertified():
     assert fit.lower_bound <= fit.energy
     assert fit.lower_bound == 0 and fit.verdict.startswith(NO_BOUND)  # said in words
     lookups = fit_fragment(P, Q, rtol=1e-6, max_lookups=500)  # 500 look-ups of 10 points: the same 50 boxes
-    assert lookups.inner_evaluations == fit.inner_evaluations and lookups.stop_reason == "evaluation budget"
+    assert lookups.evaluations == fit.evaluations and lookups.stop_reason == "evaluation budget"
 
 
 def test_time_limit_is_kept():
@@ -274,7 +274,7 @@ def test_trimming_ignores_outliers():
     R, t = random_rotation(rng), rng.normal(size=3)
     moved = fragment @ R.T + t
     trimmed = fit_fragment(moved, Q, rtol=1e-2, trim=3 / 18, reflection=False)
-    assert trimmed.certified and not trimmed.reflection
+    assert trimmed.certified and not trimmed.is_reflection
     assert np.array_equal(trimmed.inliers, np.arange(15))
     assert np.max(np.linalg.norm(trimmed.apply(moved[:15]) - surface, axis=1)) < 0.02
     plain = fit_fragment(moved, Q, rtol=1e-2, reflection=False)

@@ -652,11 +652,12 @@ FIGURES = (
         lambda d: f"Convergence of {d.certificate_pair.a} and {d.certificate_pair.b}",
         lambda d: "Upper bound (best energy found) and certified lower bound against the cumulative number of "
                   "evaluations of F(R) = min over permutations of E(R, pi); the relative gap; and evaluations per "
-                  f"breadth-first depth (as in Figure 1 of Dym and Kovalsky, 2019), for {d.certificate_pair.reason}.",
+                  "round of the search (as in Figure 1 of Dym and Kovalsky, 2019; the seed's evaluations in their "
+                  f"own bar before round 0), for {d.certificate_pair.reason}.",
         _draw_convergence_pair, pattern="convergence_*_*.png"),
     FigureSpec(
         "convergence_summary", "convergence_summary.png", "Certificates over all pairs",
-        "Relative gap against evaluations for every pair (uncertified in vermillion), evaluations per depth "
+        "Relative gap against evaluations for every pair (uncertified in vermillion), evaluations per round "
         "(median in blue) and each pair's final gap against its total work.",
         _draw_convergence_summary),
 )

@@ -914,7 +914,7 @@ def convergence_pair_figure(
     path: Path,
 ) -> None:
     """Certificate of one pair: bounds against evaluations, the gap, and
-    evaluations per breadth-first depth (as in Figure 1 of Dym & Kovalsky 2019)."""
+    evaluations per round, the seed's first (as in Figure 1 of Dym & Kovalsky 2019)."""
     evals, upper, lower = _history(alignment)
     a, b = names
     with report_rc():
@@ -944,15 +944,26 @@ def convergence_pair_figure(
         ax_g.set_xlabel("evaluations of F (cumulative)")
         ax_g.set_ylabel("relative gap (U - L) / U")
         ax_g.set_title("certificate gap")
-        per_depth = np.asarray(alignment.evaluations_per_depth, dtype=float)
-        if len(per_depth):
-            depth = np.arange(len(per_depth))
-            ax_e.bar(depth, np.maximum(per_depth, 1.0), color=OKABE_ITO["blue"], width=0.7)
+        per_round = np.asarray(alignment.evaluations_per_depth, dtype=float)
+        seed = int(getattr(alignment, "seed_evaluations", 0))
+        final = int(getattr(alignment, "final_evaluations", 0))
+        if len(per_round):
+            rounds = np.arange(len(per_round))
+            ax_e.bar(rounds, np.maximum(per_round, 1.0), color=OKABE_ITO["blue"], width=0.7)
+            ticks = list(rounds if len(rounds) <= 30 else rounds[:: math.ceil(len(rounds) / 30)])
+            labels = [str(k) for k in ticks]
+            if seed:
+                # The seed's evaluations come before round 0: its own bar, so the bars add up to the total.
+                ax_e.bar([-1], [seed], color=OKABE_ITO["orange"], width=0.7)
+                ticks, labels = [-1] + ticks, ["seed"] + labels
             _decades(ax_e, "y", floor=1.0)
-            ax_e.set_xticks(depth if len(depth) <= 30 else depth[:: math.ceil(len(depth) / 30)])
-        ax_e.set_xlabel("depth of the breadth-first search")
-        ax_e.set_ylabel("evaluations at depth")
-        ax_e.set_title("evaluations per depth")
+            ax_e.set_xticks(ticks)
+            ax_e.set_xticklabels(labels)
+        ax_e.set_xlabel("round of the search")
+        ax_e.set_ylabel("evaluations of F in the round")
+        extra = ", ".join(part for part in (f"seed {seed}" if seed else "", f"after the last round {final}"
+                                            if final else "") if part)
+        ax_e.set_title("evaluations per round" + (f" ({extra})" if extra else ""))
         status = "certified" if alignment.certified else "NOT certified"
         fig.suptitle(
             f"{a} \u2192 {b}: E = {alignment.energy:.5g}, lower bound = {alignment.lower_bound:.5g}, "
@@ -1011,9 +1022,9 @@ def convergence_summary_figure(
             ax_e.legend(fontsize=8, frameon=False, loc="upper right")
             ax_e.set_xticks(np.arange(longest) if longest <= 15 else np.arange(0, longest, math.ceil(longest / 15)))
             _decades(ax_e, "y", floor=1.0)
-        ax_e.set_xlabel("depth of the breadth-first search")
-        ax_e.set_ylabel("evaluations at depth")
-        ax_e.set_title("evaluations per depth")
+        ax_e.set_xlabel("round of the search")
+        ax_e.set_ylabel("evaluations of F in the round")
+        ax_e.set_title("evaluations per round")
         total = np.array([max(al.evaluations, 1) for al in alignments], dtype=float)
         final = log_gap([al.energy for al in alignments], [al.lower_bound for al in alignments])
         ok = np.array([al.certified for al in alignments], dtype=bool)
