@@ -110,6 +110,7 @@ def test_fragment_fit_adds_up_and_speaks_the_pair_vocabulary():
     P = Q[:6] @ _rotation(rng).T + 0.5
     fit = fit_fragment(P, Q, rtol=1e-2, max_evaluations=20000)
     _adds_up(fit)
+    _adds_up(fit.solver)
     assert fit.evaluations == sum(fit.evaluations_per_round) > 0
     assert fit.matrix.shape == (4, 4) and np.allclose(fit.apply(P), P @ fit.rotation.T + fit.translation)
     with pytest.warns(DeprecationWarning):

@@ -13,12 +13,9 @@ import json
 import math
 import warnings
 from dataclasses import dataclass, field, fields
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-
-if TYPE_CHECKING:
-    from morphoalign.registration.search import SearchResult
 
 #: Why a search stopped.  ``"certified"``: the gap met the tolerance;
 #: ``"evaluation budget"``/``"time limit"``/``"box limit"``: a budget ran out
@@ -140,15 +137,29 @@ class SolverResult:
                       DeprecationWarning, stacklevel=2)
         return self.evaluations_per_round
 
+    @classmethod
+    def of(cls, result: Any, per_round: list[int]) -> "SolverResult":
+        """The :class:`SolverResult` of a public result (same field names) whose rounds are ``per_round``."""
+        return cls(energy=float(result.energy), lower_bound=float(result.lower_bound), gap=float(result.gap),
+                   tolerance=float(result.tolerance), certified=bool(result.certified),
+                   stop_reason=str(result.stop_reason), evaluations=int(result.evaluations),
+                   evaluations_per_round=[int(x) for x in per_round],
+                   seed_evaluations=int(result.seed_evaluations), final_evaluations=int(result.final_evaluations),
+                   seconds=float(result.seconds))
+
     def solver_fields(self) -> dict[str, Any]:
         """The :class:`SolverResult` fields of this result (to build a subclass from it)."""
         return {f.name: getattr(self, f.name) for f in fields(SolverResult)}
 
 
-def certify(engine: "SearchResult | None", energy: float, *, rtol: float, atol: float, lower: float | None = None,
+def certify(engine: Any, energy: float, *, rtol: float, atol: float, lower: float | None = None,
             stop_reason: str | None = None, per_round: list[int] | None = None, seed_evaluations: int = 0,
             final_evaluations: int = 0, trust_engine: bool = False, seconds: float = 0.0) -> SolverResult:
     """The certificate of ``energy``: the one place a lower bound, a gap, a tolerance and a verdict are derived.
+
+    ``engine`` is a :class:`~morphoalign.registration.search.SearchResult`
+    (its group 0), or None when ``lower``, ``stop_reason`` and ``per_round``
+    are all given.
 
     ``lower`` (default: the engine's bound of group 0) is clamped to
     ``[0, energy]`` (``E >= 0`` whatever the bound says); certified when the
@@ -348,12 +359,7 @@ class PairAlignment:
     @property
     def solver(self) -> SolverResult:
         """The certificate and the work of this result as a :class:`SolverResult`."""
-        return SolverResult(energy=float(self.energy), lower_bound=float(self.lower_bound), gap=float(self.gap),
-                            tolerance=float(self.tolerance), certified=bool(self.certified),
-                            stop_reason=str(self.stop_reason), evaluations=int(self.evaluations),
-                            evaluations_per_round=list(self.evaluations_per_depth),
-                            seed_evaluations=int(self.seed_evaluations),
-                            final_evaluations=int(self.final_evaluations), seconds=float(self.seconds))
+        return SolverResult.of(self, self.evaluations_per_depth)
 
     @property
     def linear_part(self) -> np.ndarray:

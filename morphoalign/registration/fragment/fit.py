@@ -101,7 +101,7 @@ from morphoalign.registration.fragment.closest import (
 )
 from morphoalign.registration.geometry import angle_between
 from morphoalign.registration.procrustes import procrustes_rotation
-from morphoalign.registration.result import certify, deprecated_alias, verdict
+from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
 from morphoalign.registration.search import Boxes, Budget, Evaluation, check_search_options, search
 from morphoalign.sampling import farthest_point_sampling
 
@@ -682,6 +682,11 @@ class FragmentFit:
 
     reflection = deprecated_alias("reflection", "is_reflection")
     inner_evaluations = deprecated_alias("inner_evaluations", "evaluations")
+
+    @property
+    def solver(self) -> SolverResult:
+        """The certificate and the work of this fit (translation boxes) as a :class:`SolverResult`."""
+        return SolverResult.of(self, self.evaluations_per_round)
 
     @property
     def matrix(self) -> np.ndarray:
