@@ -1,7 +1,9 @@
 """Typed result of a pairwise alignment, and the few facts every solver shares about it.
 
 One place for: the stop reasons of a search (:data:`STOP_REASONS`), the
-relative gap (:func:`relative_gap`), the inverse of a (partial) permutation
+tolerance of a certificate (:func:`tolerance_of`), the certificate itself
+(:func:`certify`, giving the :class:`SolverResult` every solver returns or
+embeds), the relative gap (:func:`relative_gap`), the inverse of a (partial) permutation
 (:func:`inverse_permutation`), the homogeneous matrix of an affine map
 (:func:`homogeneous_matrix`) and the distance of a partial matching
 (:func:`matched_distance`).

@@ -52,7 +52,12 @@ whose gap is below
 ``resolution`` (the precision of the problem's own bounds) stops, both
 with the reason ``"resolution"``.  When a budget stops a
 round half way, the boxes not yet evaluated keep their parent's lower
-bound, which is valid for them (the parent contained them).
+bound, which is valid for them (the parent contained them).  The
+evaluation budget and the deadline are a :class:`Budget` (the one place a
+``time_limit`` becomes a deadline), which a solver may share with the
+search; a problem that spends it itself (``spends_budget``, the fragment
+fit's rotation search, whose boxes are counted in another unit) is neither
+cut nor stopped by it, and the search only reports its reason.
 
 Determinism.  Boxes are evaluated in a fixed order in fixed-size chunks,
 and the incumbent is updated between chunks, so the result depends only on
