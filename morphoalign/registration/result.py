@@ -129,8 +129,10 @@ class SolverResult:
     seconds: float = 0.0
 
     def __post_init__(self) -> None:
-        assert self.evaluations == self.seed_evaluations + sum(self.evaluations_per_round) + self.final_evaluations, \
-            "evaluations must be the seed's, the rounds' and the final ones"
+        counted = self.seed_evaluations + sum(self.evaluations_per_round) + self.final_evaluations
+        if self.evaluations != counted:
+            raise ValueError(f"evaluations ({self.evaluations}) must be the seed's, the rounds' and the final ones "
+                             f"({counted})")
 
     @property
     def evaluations_per_depth(self) -> list[int]:
