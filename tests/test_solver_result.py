@@ -146,7 +146,7 @@ def test_certify_is_the_one_certificate():
     assert not certify(None, np.inf, lower=np.inf, rtol=1e-3, atol=0.0, stop_reason="time limit",
                        per_round=[]).certified
     assert tolerance_of(np.inf, 1e-3, 1e-9) == np.inf and tolerance_of(2.0, 1e-3, 1e-9) == 2e-3
-    with pytest.raises(ValueError, match="must be the seed")::
+    with pytest.raises(ValueError, match="must be the seed"):
         SolverResult(energy=1.0, lower_bound=0.0, gap=1.0, tolerance=0.0, certified=False, stop_reason="resolution",
                      evaluations=3, evaluations_per_round=[1])
 
