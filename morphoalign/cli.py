@@ -417,15 +417,17 @@ def align_command(ctx, directory, out, points, method, bound, rtol, atol, no_ref
     \b
         morphoalign align teeth/ --out teeth_aligned --points 200 --workers 4
     """
+    from morphoalign.collection.request import StudyRequest
     from morphoalign.collection.run import align_collection
 
-    summary = align_collection(
-        directory, out, points=points, method=method, bound=bound, rtol=rtol, atol=atol,
-        reflection=not no_reflection, reference=reference, seed=seed, sampling=sampling, recursive=recursive,
-        strict=strict, workers=workers, quiet=quiet, overwrite=overwrite, sync=sync, scheduler=scheduler,
-        time_limit=time_limit, landmark_frame=landmark_frame, landmarks=landmarks,
-        certify_landmarks=certify_landmarks, overlap=overlap, correspondence=correspondence,
+    request = StudyRequest(
+        points=points, method=method, bound=bound, rtol=rtol, atol=atol, reflection=not no_reflection, seed=seed,
+        sampling=sampling, time_limit=time_limit, overlap=overlap, correspondence=correspondence,
+        landmarks=landmarks, certify_landmarks=certify_landmarks, reference=reference, sync=sync,
+        landmark_frame=landmark_frame,
     )
+    summary = align_collection(directory, out, request, recursive=recursive, strict=strict, workers=workers,
+                               quiet=quiet, overwrite=overwrite, scheduler=scheduler)
     for problem in summary.skipped:
         click.echo(f"warning: skipped {problem}", err=True)
     report = None

@@ -38,6 +38,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from morphoalign.collection.inputs import INPUT_KINDS
+from morphoalign.collection.request import LANDMARK_FRAMES, is_partial_study
 from morphoalign.collection.result import CollectionResult
 from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io.meshes import atomic_write_bytes, atomic_write_text, load_mesh, write_ply
@@ -74,7 +75,7 @@ def is_point_study(result: CollectionResult) -> bool:
 def study_outputs(result: CollectionResult) -> tuple[dict[str, tuple[str, ...]], dict[str, tuple[str, str]]]:
     """The entries of :data:`OUTPUT_FILES` and :data:`OUTPUT_FOLDERS` that ``result``'s study writes."""
     points = is_point_study(result)
-    partial = float(result.parameters.get("overlap", 1.0)) < 1.0
+    partial = is_partial_study(result.parameters)
     files = {group: tuple(n for n in names if (points or n not in POINT_STUDY_FILES)
                           and (partial or n not in PARTIAL_STUDY_FILES))
              for group, names in OUTPUT_FILES.items()}
@@ -431,10 +432,6 @@ def write_aligned_points(path: str | Path, result: CollectionResult, comment: st
 
 
 # -- landmarks ------------------------------------------------------------------
-
-
-#: Frames the landmark files can be written in (``landmark_frame``).
-LANDMARK_FRAMES = ("common", "original")
 
 
 def landmark_frame_description(result: CollectionResult, frame: str) -> str:

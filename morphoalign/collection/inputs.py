@@ -19,7 +19,7 @@ from morphoalign.errors import MorphoalignError, ParameterError
 from morphoalign.io.meshes import Specimen, find_mesh_files, load_mesh, load_specimens
 from morphoalign.io.pointfiles import POINT_EXTENSIONS, PointSpecimen, find_point_files, load_point_specimens
 from morphoalign.registration.pair import CORRESPONDENCES
-from morphoalign.sampling import DEFAULT_POINTS, required_vertices
+from morphoalign.sampling import DEFAULT_POINTS, SampledCloud, required_vertices, sample_specimens
 
 #: What a study is made of (the ``inputs`` parameter of a point-set study's store; mesh studies store none).
 INPUT_KINDS = ("meshes", "points")
@@ -170,6 +170,17 @@ def choose_correspondence(study: StudyInput, correspondence: str | None, *, part
             raise ParameterError("correspondence", f"'given' uses every point in the file's order, so every specimen "
                                                    f"needs {study.points} points; {sid} has {odd[sid]}")
     return correspondence
+
+
+def sample_clouds(specimens: list[StudySpecimen], points: int, *, sampling: str, seed: int,
+                  partial: bool = False) -> list[SampledCloud]:
+    """Every specimen's farthest-point sample of ``points`` points, centred and at unit centroid size; for a
+    ``partial`` matching centred in the specimen's own units instead.
+
+    A partial matching keeps each specimen's size: a damaged specimen's centroid size is not its size
+    (:func:`~morphoalign.sampling.in_own_units`).
+    """
+    return sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=partial)
 
 
 def load_one(path: str | Path, *, points: int | None, sampling: str) -> StudySpecimen:

@@ -25,9 +25,10 @@ from morphoalign.collection.export import (
     remove_specimen_files,
     write_exports,
 )
-from morphoalign.collection.inputs import INPUT_KINDS, choose_correspondence, is_point_file, load_study
+from morphoalign.collection.inputs import INPUT_KINDS, is_point_file, load_study, sample_clouds
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
+from morphoalign.collection.request import StudyRequest, is_partial_study
 from morphoalign.collection.result import CollectionResult
 from morphoalign.collection.store import (
     REQUEST_PARAMETERS,
@@ -41,15 +42,13 @@ from morphoalign.collection.store import (
 )
 from morphoalign.collection.sync import (
     PROCRUSTES_SYNC,
-    SYNC_METHODS,
     alignment_graph,
     minimum_spanning_tree,
     synchronise,
 )
 from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
-from morphoalign.registration.bijective.bounds import BOUND_NAMES
-from morphoalign.registration.pair import CORRESPONDENCES, METHODS
-from morphoalign.sampling import DEFAULT_POINTS, SAMPLING_MODES, check_sample_size, sample_points, sample_specimens
+from morphoalign.registration.pair import CORRESPONDENCES
+from morphoalign.sampling import DEFAULT_POINTS, sample_points
 
 
 @dataclass
@@ -132,55 +131,11 @@ def result_parameters(
     overlap: float = 1.0,
     correspondence: str = "search",
 ) -> dict[str, Any]:
-    """The parameters that determine the pairwise results (see ``store.RESULT_PARAMETERS``)."""
-    return {
-        "correspondence": correspondence,
-        "overlap": float(overlap),
-        "points": int(points),
-        "method": method,
-        "bound": bound,
-        "rtol": float(rtol),
-        "atol": None if atol is None else float(atol),
-        "reflection": bool(reflection),
-        "seed": int(seed),
-        "sampling": sampling,
-        "time_limit": None if time_limit is None else float(time_limit),
-    }
-
-
-def _validate(*, points: int | None, method: str, bound: str, rtol: float, atol: float | None, sampling: str, sync: str,
-              time_limit: float | None, landmark_frame: str | None = None, overlap: float = 1.0,
-              landmarks: int | None = None) -> None:
-    """Refuse bad values before anything is read or written (each error names its parameter)."""
-    choices = (("sampling", sampling, SAMPLING_MODES), ("method", method, METHODS), ("bound", bound, BOUND_NAMES),
-               ("sync", sync, SYNC_METHODS), ("landmark_frame", landmark_frame or "common", LANDMARK_FRAMES))
-    for name, value, allowed in choices:
-        if value not in allowed:
-            raise ParameterError(name, f"must be one of {', '.join(allowed)}, not {value!r}")
-    if points is not None:
-        check_sample_size(points, sampling)
-    if not rtol >= 0:
-        raise ParameterError("rtol", f"must be non-negative, not {rtol}")
-    if atol is not None and not atol >= 0:
-        raise ParameterError("atol", f"must be non-negative, not {atol}")
-    if time_limit is not None and not time_limit > 0:
-        raise ParameterError("time_limit", f"must be positive, not {time_limit}")
-    if isinstance(overlap, bool) or not isinstance(overlap, (int, float)) or not 0.0 < overlap <= 1.0:
-        raise ParameterError("overlap", f"must be a fraction in (0, 1], not {overlap!r}")
-    if overlap < 1.0 and method == "local":
-        raise ParameterError("method", "'local' matches every point; with overlap below 1 use 'qbnb' or 'rpm-htb'")
-    if (overlap < 1.0 or method == "rpm-htb") and bound != BOUND_NAMES[0]:
-        raise ParameterError("bound", f"applies to the bijective qbnb search only; the partial searches use their "
-                                      f"own bound, not {bound!r}")
-    # (checked again once the inputs have given points its default)
-    check_dense_landmarks(DEFAULT_POINTS if points is None else points, landmarks, overlap)
-
-
-def check_dense_landmarks(points: int, landmarks: int | None, overlap: float) -> None:
-    """Dense pseudo-landmarks (more than ``points``) are refused below full overlap."""
-    if overlap < 1.0 and landmarks is not None and landmarks > points:
-        raise ParameterError("landmarks", f"dense pseudo-landmarks (more than points, {points}) need overlap 1, "
-                                          f"not {overlap:g}")
+    """The parameters that determine the pairwise results (see ``store.RESULT_PARAMETERS``):
+    :meth:`StudyRequest.result_parameters` of the request of these values."""
+    return StudyRequest(points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
+                        time_limit=time_limit, bound=bound, atol=atol, overlap=overlap,
+                        correspondence=correspondence).result_parameters()
 
 
 def _clear_outputs(out: Path) -> None:
@@ -197,30 +152,16 @@ def _clear_outputs(out: Path) -> None:
 def align_collection(
     directory: str | Path,
     out: str | Path,
+    request: StudyRequest | None = None,
     *,
-    points: int | None = None,
-    method: str = "qbnb",
-    bound: str = "tight",
-    rtol: float = 1e-4,
-    atol: float | None = None,
-    reflection: bool = True,
-    reference: str | None = None,
-    seed: int = 0,
-    sampling: str = "surface",
     recursive: bool = False,
     strict: bool = False,
     workers: int | None = None,
     quiet: bool = False,
     overwrite: bool = False,
-    sync: str = "spectral",
     scheduler: str | None = None,
-    time_limit: float | None = None,
-    landmark_frame: str | None = None,
-    landmarks: int | None = None,
-    certify_landmarks: bool = False,
     progress_stream: TextIO | None = None,
-    overlap: float = 1.0,
-    correspondence: str | None = None,
+    **parameters: Any,
 ) -> AlignSummary:
     """Align every pair of a folder of specimens, synchronise them and write all exports.
 
@@ -235,6 +176,11 @@ def align_collection(
         pairs of a 2D study are aligned over O(2).
     out : path-like
         Output folder; holds the results store and the exports.
+    request : StudyRequest, optional
+        What the study asks (default: ``StudyRequest()``, or the request of
+        ``parameters``).
+    **parameters
+        Instead of ``request``: its fields as keywords, as follows.
     points : int, optional
         Cloud size ``k`` per specimen (default:
         :data:`~morphoalign.sampling.DEFAULT_POINTS` for meshes, the
@@ -332,8 +278,9 @@ def align_collection(
     ``workers > 1`` must do so under ``if __name__ == "__main__":``.
     """
     started = time.monotonic()
-    _validate(points=points, method=method, bound=bound, rtol=rtol, atol=atol, sampling=sampling, sync=sync,
-              time_limit=time_limit, landmark_frame=landmark_frame, overlap=overlap, landmarks=landmarks)
+    if request is not None and parameters:
+        raise ParameterError("request", f"give a request or its parameters ({', '.join(parameters)}), not both")
+    request = (request if request is not None else StudyRequest(**parameters)).validate()
     directory = Path(directory)
     out = Path(out)
     if directory.is_file() and not is_point_file(directory):
@@ -342,36 +289,21 @@ def align_collection(
         # The aligned meshes written into OUT would be read back as specimens.
         raise ParameterError("out", f"{out} is inside {directory}, whose sub-folders are read for meshes; "
                                     "choose a folder outside it")
-    report = load_study(directory, points=points, sampling=sampling, recursive=recursive, strict=strict)
-    points = report.points
-    check_sample_size(points, sampling)
-    check_dense_landmarks(points, landmarks, overlap)
-    if correspondence is None and not overwrite:
-        # A study being continued keeps its correspondence (stores older than the choice searched it).
-        correspondence = _stored_parameter(out, "correspondence")
-    correspondence = choose_correspondence(report, correspondence, partial=overlap < 1.0 or method == "rpm-htb")
-    if correspondence == "given" and overlap < 1.0:
-        raise ParameterError("overlap", "a given correspondence matches every landmark; overlap below 1 needs "
-                                        "correspondence 'search'")
-    if correspondence == "given" and landmarks not in (None, points):
-        raise ParameterError("landmarks", f"the landmarks of a given correspondence are the specimens' own "
-                                          f"{points} points; leave it unset")
-    landmarks = _landmark_count(points, landmarks, sampling)
+    report = load_study(directory, points=request.points, sampling=request.sampling, recursive=recursive,
+                        strict=strict)
+    # A study being continued keeps its correspondence (stores older than the choice searched it).
+    stored_correspondence = None if request.correspondence is not None or overwrite else \
+        _stored_parameter(out, "correspondence")
+    request = request.for_study(report, stored_correspondence)
     if report.kind == INPUT_KINDS[1] and out.resolve() == directory.resolve():
         # The landmark and aligned TPS files written into OUT would be read back as specimens.
         raise ParameterError("out", f"{out} is the folder whose point files are read; choose another folder")
-    if report.dimension == 2 and (overlap < 1.0 or method == "rpm-htb"):
-        # the partial searches of a collection are rigid: 3-D (2-D RPM-HTB fits similarity and affine maps)
-        raise ParameterError("overlap" if overlap < 1.0 else "method",
-                             "partial matching in a collection needs 3-D specimens; these are 2-D")
     specimens = report.specimens
     ids = [s.id for s in specimens]
-    if reference is not None and reference not in ids:
-        raise ParameterError("reference", f"{reference!r} is not a specimen in {directory} (have: {', '.join(ids)})")
-    parameters = result_parameters(
-        points=points, method=method, rtol=rtol, reflection=reflection, seed=seed, sampling=sampling,
-        time_limit=time_limit, bound=bound, atol=atol, overlap=overlap, correspondence=correspondence,
-    )
+    if request.reference is not None and request.reference not in ids:
+        raise ParameterError("reference", f"{request.reference!r} is not a specimen in {directory} "
+                                          f"(have: {', '.join(ids)})")
+    parameters = request.result_parameters()
     if report.kind != INPUT_KINDS[0]:
         # Only point-set studies say so, so that a mesh study's store stays as it was.
         parameters["inputs"] = report.kind
@@ -381,15 +313,10 @@ def align_collection(
     if overwrite:
         _clear_outputs(out)
 
-    options = PairOptions(method=method, bound=bound, rtol=rtol, atol=atol, reflection=reflection,
-                          time_limit=time_limit, overlap=float(overlap), correspondence=correspondence)
-    request = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
+    options = request.pair_options()
+    tolerances = {"rtol": options.rtol, "atol": options.atol, "time_limit": options.time_limit}
     with ResultsStore(store_path(out), create=True) as store:
-        changes, dropped = _prepare_store(
-            store, out, directory, specimens, parameters,
-            {"reference": reference, "sync": sync, "landmark_frame": landmark_frame, "landmarks": landmarks,
-             "certify_landmarks": bool(certify_landmarks)}, points=points,
-            sampling=sampling, seed=seed)
+        changes, dropped = _prepare_store(store, out, directory, specimens, request, parameters)
         clouds = {s.id: s.cloud for s in store.specimens()}
         stored = store.stored_pairs()
         again = {k for k, pair in stored.items() if needs_solving(pair, options)}
@@ -398,7 +325,7 @@ def align_collection(
         progress = Progress(total, total - len(todo), quiet=quiet, stream=progress_stream)
 
         def save(a: str, b: str, alignment) -> None:
-            (store.replace_pair if (a, b) in again else store.add_pair)(a, b, alignment, **request)
+            (store.replace_pair if (a, b) in again else store.add_pair)(a, b, alignment, **tolerances)
 
         if todo:
             progress.start()
@@ -443,8 +370,8 @@ def align_collection(
         stopped_by=_stopped_by(result.pairs),
         seconds=time.monotonic() - started,
         dimension=result.dimension,
-        points=points,
-        correspondence=correspondence,
+        points=request.points,
+        correspondence=request.correspondence,
         kind=report.kind,
     )
 
@@ -470,22 +397,22 @@ def _stored_parameter(out: Path, name: str) -> Any:
         return None
 
 
-def _stored_specimens(specimens, directory: Path, *, points: int, sampling: str, seed: int,
-                      keep_size: bool = False) -> list[StoredSpecimen]:
-    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=keep_size)
+def _stored_specimens(specimens, directory: Path, request: StudyRequest) -> list[StoredSpecimen]:
+    clouds = sample_clouds(specimens, request.points, sampling=request.sampling, seed=request.seed,
+                           partial=request.is_partial)
     return [StoredSpecimen(id=s.id, mesh_path=str(Path(s.path).resolve()), sha256=s.sha256, cloud=cloud.points,
                            centroid=cloud.centroid, scale=cloud.scale,
                            relative_path=relative_mesh_path(s.path, directory))
             for s, cloud in zip(specimens, clouds)]
 
 
-def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, parameters: dict, choices: dict, *,
-                   points: int, sampling: str, seed: int) -> tuple[StudyChanges, int]:
+def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, request: StudyRequest,
+                   parameters: dict) -> tuple[StudyChanges, int]:
     """Initialise the store, or bring it to the folder's specimens: sample the added ones, drop the removed
-    ones with their pairs, record where every mesh is now and the run's request and choices."""
+    ones with their pairs, record where every mesh is now and the run's request (``parameters``, its
+    :meth:`~StudyRequest.result_parameters` and the kind of inputs) and choices."""
+    choices = request.choice_parameters()
     hashes = {s.id: s.sha256 for s in specimens}
-    # A partial matching keeps each specimen's size (a damaged specimen's centroid size is not its size).
-    partial = float(parameters.get("overlap", 1.0)) < 1.0
     where = {
         "input": str(directory.resolve()),
         # The input folder seen from OUT: a study folder moved or copied as a whole still finds its meshes.
@@ -494,8 +421,7 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
     }
     if not store.is_initialised():
         store.initialise({**parameters, **choices, **where},
-                         _stored_specimens(specimens, directory, points=points, sampling=sampling, seed=seed,
-                                           keep_size=partial))
+                         _stored_specimens(specimens, directory, request))
         return StudyChanges(added=sorted(hashes), removed=[], kept=[]), 0
     stored_parameters = store.parameters()
     kinds = (stored_parameters.get("inputs", INPUT_KINDS[0]), parameters.get("inputs", INPUT_KINDS[0]))
@@ -503,12 +429,12 @@ def _prepare_store(store: ResultsStore, out: Path, directory: Path, specimens, p
         raise StoredResultsMismatch(out, f"the existing results are of {kinds[0]}, {directory} holds {kinds[1]}")
     changes = check_compatible(out, stored_parameters, store.specimens(), parameters, hashes)
     added = [s for s in specimens if s.id in set(changes.added)]
-    store.add_specimens(_stored_specimens(added, directory, points=points, sampling=sampling, seed=seed, keep_size=partial))
+    store.add_specimens(_stored_specimens(added, directory, request))
     dropped = store.remove_specimens(changes.removed)
     remove_specimen_files(out, changes.removed)
     store.update_locations({s.id: (str(Path(s.path).resolve()), relative_mesh_path(s.path, directory))
                             for s in specimens})
-    # Without --landmark-frame a later run keeps the earlier choice.
+    # Without a landmark frame asked for, a later run keeps the earlier choice.
     choices = {**choices, "landmark_frame": choices["landmark_frame"] or stored_parameters.get("landmark_frame")}
     if choices["certify_landmarks"] != bool(stored_parameters.get("certify_landmarks", False)):
         store.clear_landmark_pairs()
@@ -548,7 +474,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     sync_method = sync or parameters.get("sync") or "spectral"
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
-    partial = float(parameters.get("overlap", 1.0)) < 1.0
+    partial = is_partial_study(parameters)
     clouds = {s.id: s.cloud for s in specimens}
     if parameters.get("correspondence") == "given":
         # Landmarks in one order: the frames are generalised Procrustes of the clouds, as gpagen's.
@@ -591,15 +517,6 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
 def landmark_count(parameters: dict) -> int:
     """Pseudo-landmarks per specimen of a run: its ``landmarks`` parameter, else its ``points``."""
     return int(parameters.get("landmarks") or parameters["points"])
-
-
-def _landmark_count(points: int, landmarks: int | None, sampling: str) -> int:
-    if landmarks is None:
-        return int(points)
-    if landmarks < points:
-        raise ParameterError("landmarks", f"must be at least points ({points}), not {landmarks}")
-    check_sample_size(landmarks, sampling)
-    return int(landmarks)
 
 
 def dense_correspondences(store: ResultsStore, specimens, options: PairOptions, *, workers: int | None = None,

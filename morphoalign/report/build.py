@@ -29,6 +29,7 @@ from morphoalign.collection.export import (
     write_records_csv,
 )
 from morphoalign.collection.pairs import effective_atol
+from morphoalign.collection.request import is_partial_study
 from morphoalign.collection.result import CollectionResult
 from morphoalign.collection.sync import residual_neighbours
 from morphoalign.errors import MorphoalignError, ParameterError
@@ -619,7 +620,7 @@ FIGURES = (
         _draw_unmatched, pattern="unmatched_*.png", applies=_has_unmatched),
     FigureSpec(
         "distances", "distances.png", "Distance matrix",
-        lambda d: ("Procrustes distances sqrt(E)" if float(d.result.parameters.get("overlap", 1.0)) == 1.0 else
+        lambda d: ("Procrustes distances sqrt(E)" if not is_partial_study(d.result.parameters) else
                    "Distances sqrt(E n / n_p) of the partial matchings (no metric)")
         + " between all specimens, rows and columns ordered by average-linkage hierarchical clustering "
           "(dendrogram on the left).",
@@ -851,7 +852,7 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
     if "time_limit" in p:
         limit = p.pop("time_limit")
         said["time limit"] = "none" if limit is None else f"{limit:g} s per pair"
-    if overlap < 1.0:
+    if is_partial_study(result.parameters):
         from morphoalign.registration.partial.align import matches_for
 
         points = len(next(iter(result.clouds.values()))) if result.clouds else 0
