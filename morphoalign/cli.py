@@ -642,76 +642,37 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     \b
         morphoalign pair teeth/001.off teeth/002.off --points 200 --json 001_002.json
     """
-    import json
     from pathlib import Path
 
-    from morphoalign.collection.inputs import choose_correspondence, load_one, pair_study
-    from morphoalign.io.meshes import atomic_write_text
-    from morphoalign.registration.pair import align_pair
-    from morphoalign.registration.result import verdict
-    from morphoalign.sampling import check_sample_size, sample_specimens
+    from morphoalign.collection.filepair import align_files
 
-    if points is not None:
-        check_sample_size(points, sampling)
-    specimens = [load_one(path, points=points, sampling=sampling) for path in (mesh_a, mesh_b)]
-    study = pair_study(specimens, points)
-    points = study.points
-    check_sample_size(points, sampling)
-    correspondence = choose_correspondence(study, correspondence,
-                                           partial=overlap < 1.0 or method == "rpm-htb" or transform != TRANSFORMS[0])
-    # A partial matching keeps the specimens' sizes (a damaged specimen's centroid size is not its size).
-    clouds = sample_specimens(specimens, points, mode=sampling, seed=seed, keep_size=overlap < 1.0)
-    result = align_pair(clouds[0].points, clouds[1].points, method=method, bound=bound, rtol=rtol,
-                        atol=atol, reflection=not no_reflection, time_limit=time_limit, workers=workers,
-                        overlap=overlap, transform=transform, correspondence=correspondence)
-    summary = {
-        "a": str(mesh_a),
-        "b": str(mesh_b),
-        "points": points,
-        "sampling": sampling,
-        "correspondence": correspondence,
-        "method": result.method,
-        "bound": result.bound,
-        "energy": result.energy,
-        "distance": result.distance,
-        "lower_bound": result.lower_bound,
-        "gap": result.gap,
-        "certified": result.certified,
-        "verdict": verdict(result.energy, result.lower_bound, result.tolerance, result.stop_reason),
-        "stop_reason": result.stop_reason,
-        "reflection": result.is_reflection,
-        "evaluations": result.evaluations,
-        "seconds": result.seconds,
-    }
+    pair = align_files(mesh_a, mesh_b, points=points, correspondence=correspondence, method=method, bound=bound,
+                       rtol=rtol, atol=atol, reflection=not no_reflection, overlap=overlap, transform=transform,
+                       seed=seed, sampling=sampling, time_limit=time_limit, workers=workers)
+    result, points = pair.alignment, pair.points
     click.echo(f"{Path(mesh_a).name} vs {Path(mesh_b).name} ({points} points, {result.method}"
                + (f", {result.bound} bound)" if result.method == "qbnb" else ")"))
     click.echo(f"  energy      {result.energy:.6g}")
     click.echo(f"  distance    {result.distance:.6g}")
     click.echo(f"  gap         {result.gap:.3g} (lower bound {result.lower_bound:.6g})")
-    if study.kind == "points":
-        click.echo(f"  correspondence {correspondence_note(correspondence, study.kind)}")
-    if result.matches < points:
-        # the motion acts on the centred clouds: b - centroid_b = R (a - centroid_a) + translation
-        summary.update(overlap=overlap, matches=result.matches, translation=result.translation.tolist(),
-                       centroid_a=clouds[0].centroid.tolist(), centroid_b=clouds[1].centroid.tolist())
+    if pair.kind == "points":
+        click.echo(f"  correspondence {correspondence_note(pair.correspondence, pair.kind)}")
+    if pair.partial:
         click.echo(f"  matched     {result.matches} of {points} points (overlap {overlap:g})")
     if transform != TRANSFORMS[0]:
-        summary.update(transform=transform, matrix=result.matrix.tolist())
         rows = [" ".join(f"{v: .6g}" for v in row) for row in result.matrix]
         click.echo(f"  matrix      {rows[0]}   ({transform}, centred unit-size clouds: b = matrix [a; 1])")
         for row in rows[1:]:
             click.echo(f"              {row}")
     click.echo(f"  certified   {'yes' if result.certified else 'no'}")
     if not result.certified:
-        click.echo(f"  verdict     {summary['verdict']}")
+        click.echo(f"  verdict     {pair.summary()['verdict']}")
     click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
     click.echo(f"  evaluations {result.evaluations}")
     click.echo(f"  seconds     {result.seconds:.3f}")
     if json_path:
-        document = dict(summary, alignment=result.to_dict(), rtol=rtol, atol=atol, seed=seed,
-                        reflection_allowed=not no_reflection)
         try:
-            atomic_write_text(json_path, json.dumps(document, indent=2))
+            pair.write_document(json_path)
         except MorphoalignError as exc:
             raise MorphoalignError(f"--json {exc}") from None
         click.echo(f"  wrote {json_path}")
