@@ -22,6 +22,7 @@ from morphoalign.collection.export import FORMATS, LANDMARK_FRAMES
 from morphoalign.collection.fragments import FIT_POINTS
 from morphoalign.collection.sync import SYNC_METHODS
 from morphoalign.errors import (
+    AdvisedError,
     Interrupted,
     MorphoalignError,
     MorphoalignWarning,
@@ -58,10 +59,21 @@ class UsageProblem(click.ClickException):
     exit_code = 2
 
 
+#: The next step of an :class:`~morphoalign.errors.AdvisedError` (keys: ``errors.ADVICE``), as a command or a flag.
+ADVICE = {
+    "align first": "run 'morphoalign align' first",
+    "align again": "run 'morphoalign align' again",
+    "align to finish": "re-run 'morphoalign align' to finish",
+    "recursive": f"use {flag('recursive')} for sub-folders",
+}
+
+
 def cli_message(exc: MorphoalignError) -> str:
-    """The message of a library error, speaking of flags instead of parameters."""
+    """The message of a library error, speaking of flags and commands instead of parameters and functions."""
     if isinstance(exc, ParameterError):
         return exc.render(flag(exc.parameter))
+    if isinstance(exc, AdvisedError):
+        return exc.render(ADVICE[exc.advice])
     if isinstance(exc, StoredResultsMismatch):
         reason = exc.reason
         if exc.parameter is not None:

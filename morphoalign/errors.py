@@ -47,6 +47,45 @@ class ParameterError(MorphoalignError, ValueError):
         return f"{name}: {self.problem}"
 
 
+#: The next steps an :class:`AdvisedError` may advise, in the library's words (the CLI has its own for each).
+ADVICE = {
+    "align first": "align a collection into this folder first (align_collection)",
+    "align again": "align the collection again (align_collection with the same folders)",
+    "align to finish": "align the collection again to finish it (align_collection with the same folders)",
+    "recursive": "recursive=True reads sub-folders",
+}
+
+
+class AdvisedError(MorphoalignError):
+    """A problem with a known next step: ``reason`` says what is wrong, ``advice`` names the step.
+
+    ``str()`` reads ``"<reason>; <step><end>"`` with the step in the
+    library's words (:data:`ADVICE`); :meth:`render` puts another wording of
+    it (a command to run, a flag to give) in its place.
+
+    Attributes
+    ----------
+    reason : str
+        What is wrong, e.g. ``"OUT: no results store (results.sqlite)"``.
+    advice : str
+        A key of :data:`ADVICE`.
+    end : str
+        What follows the step (a closing parenthesis).
+    """
+
+    def __init__(self, reason: str, advice: str, *, end: str = ""):
+        if advice not in ADVICE:
+            raise ValueError(f"advice must be one of {', '.join(ADVICE)}, not {advice!r}")
+        self.reason = reason
+        self.advice = advice
+        self.end = end
+        super().__init__(self.render(ADVICE[advice]))
+
+    def render(self, step: str) -> str:
+        """The message with ``step`` for the advice."""
+        return f"{self.reason}; {step}{self.end}"
+
+
 class StoredResultsMismatch(MorphoalignError):
     """An output folder holds results that the requested run cannot continue.
 

@@ -29,7 +29,7 @@ from morphoalign.collection.sync import (
     minimum_spanning_tree,
     tree_parents,
 )
-from morphoalign.errors import MorphoalignError
+from morphoalign.errors import AdvisedError
 
 
 @dataclass
@@ -93,7 +93,7 @@ def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None
     missing = [e for e in tree.edges if not source.has_edge(*e)]
     if missing:
         a, b = sorted(missing[0])
-        raise MorphoalignError(f"the dense correspondence of {a} and {b} is not computed; run 'morphoalign align' again")
+        raise AdvisedError(f"the dense correspondence of {a} and {b} is not computed", "align again")
     k = len(next(iter(source.edges(data="permutation")))[2]) if source.number_of_edges() else 0
     order = {reference: np.arange(k, dtype=np.int64)}
     filled = {reference: np.zeros(k, dtype=bool)}

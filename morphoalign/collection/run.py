@@ -46,7 +46,7 @@ from morphoalign.collection.sync import (
     minimum_spanning_tree,
     synchronise,
 )
-from morphoalign.errors import Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
+from morphoalign.errors import AdvisedError, Interrupted, MeshError, MorphoalignError, ParameterError, StoredResultsMismatch
 from morphoalign.registration.pair import CORRESPONDENCES
 from morphoalign.sampling import DEFAULT_POINTS, sample_points
 
@@ -467,9 +467,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
     ids = [s.id for s in specimens]
     missing = len(all_pairs(ids)) - len(pairs)
     if missing:
-        raise MorphoalignError(
-            f"{out}: {missing} of {len(all_pairs(ids))} pairs are not aligned yet; re-run 'morphoalign align' to finish"
-        )
+        raise AdvisedError(f"{out}: {missing} of {len(all_pairs(ids))} pairs are not aligned yet", "align to finish")
     matrices = pair_matrices(ids, pairs)
     sync_method = sync or parameters.get("sync") or "spectral"
     chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
@@ -488,8 +486,7 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
             landmark_clouds = store.landmark_clouds(count)
             dense = alignment_graph(ids, store.landmark_pairs(count))
         if sorted(landmark_clouds) != ids:
-            raise MorphoalignError(f"{out}: the {count}-point landmark clouds are not all sampled; "
-                                   "run 'morphoalign align' again")
+            raise AdvisedError(f"{out}: the {count}-point landmark clouds are not all sampled", "align again")
         correspondences = tree_correspondences(graph, chosen, dense)
     else:
         landmark_clouds = clouds

@@ -35,7 +35,7 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from morphoalign.errors import MorphoalignError, StoredResultsMismatch
+from morphoalign.errors import AdvisedError, MorphoalignError, StoredResultsMismatch
 from morphoalign.registration.result import PairAlignment
 
 STORE_NAME = "results.sqlite"
@@ -246,9 +246,7 @@ class ResultsStore:
     def __init__(self, path: str | Path, *, create: bool = False, read_only: bool = False):
         self.path = Path(path)
         if not self.path.exists() and not create:
-            raise MorphoalignError(
-                f"{self.path.parent}: no results store ({STORE_NAME}); run 'morphoalign align' first"
-            )
+            raise AdvisedError(f"{self.path.parent}: no results store ({STORE_NAME})", "align first")
         self.read_only = read_only
         if read_only:
             self._db = self._connect_read_only()
@@ -409,7 +407,7 @@ class ResultsStore:
         """The run's parameters as stored by :meth:`initialise`."""
         row = self._db.execute("SELECT value FROM meta WHERE key = 'parameters'").fetchone()
         if row is None:
-            raise MorphoalignError(f"{self.path}: the results store is empty; run 'morphoalign align' first")
+            raise AdvisedError(f"{self.path}: the results store is empty", "align first")
         # an older store opened read-only holds the implied values only implicitly
         return {**IMPLIED_PARAMETERS, **json.loads(row[0])}
 

@@ -37,7 +37,7 @@ from pathlib import Path, PurePosixPath, PureWindowsPath
 
 import numpy as np
 
-from morphoalign.errors import MorphoalignError, PointFileError
+from morphoalign.errors import AdvisedError, MorphoalignError, PointFileError
 from morphoalign.io.meshes import atomic_write_text
 
 #: File extensions recognised as point-set specimens (lower case, with the dot).
@@ -522,8 +522,10 @@ def load_point_specimens(path, *, recursive: bool = False, strict: bool = False,
         return PointLoadReport(sorted(specimens, key=lambda s: s.id), [], notes)
     files = find_point_files(path, recursive=recursive)
     if not files:
-        raise MorphoalignError(f"{path}: no point files found (looked for {', '.join(POINT_EXTENSIONS)}"
-                               + ("" if recursive else "; use --recursive for sub-folders") + ")")
+        looked = f"{path}: no point files found (looked for {', '.join(POINT_EXTENSIONS)}"
+        if recursive:
+            raise MorphoalignError(looked + ")")
+        raise AdvisedError(looked, "recursive", end=")")
     specimens: list[PointSpecimen] = []
     problems: list[PointFileError] = []
     for f in files:
