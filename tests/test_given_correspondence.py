@@ -233,3 +233,17 @@ def test_pair_of_landmark_files_defaults_to_given(tmp_path):
     assert doc["correspondence"] == "given" and doc["points"] == 15 and doc["energy"] < 1e-20
     searched = _invoke("pair", tmp_path / "a.tps", tmp_path / "b.tps", "--correspondence", "search")
     assert searched.exit_code == 0 and "correspondence search" in searched.output
+
+
+def test_given_names_the_specimen_whose_count_differs(tmp_path):
+    rng = np.random.default_rng(8)
+    template = rng.normal(size=(12, 2))
+    ids = ["s0", "s1", "s2", "short"]
+    write_tps(tmp_path / "lm.tps", ids, [template @ orthogonal(a, False).T for a in rng.uniform(0, 6, 3)]
+              + [template[:10]])
+    run = _invoke("align", tmp_path / "lm.tps", "--out", tmp_path / "o", "--correspondence", "given", "--no-report")
+    assert run.exit_code == 2, run.output
+    assert "needs the same number of points: short has 10, the other 3 have 12" in run.output
+    # without the option the counts that differ make it a search over the common sample
+    summary = align_collection(tmp_path / "lm.tps", tmp_path / "o2", workers=1, quiet=True)
+    assert summary.correspondence == "search" and summary.points == 10

@@ -149,7 +149,8 @@ def choose_correspondence(study: StudyInput, correspondence: str | None, *, part
     ------
     ParameterError
         ``correspondence`` not one of :data:`~morphoalign.registration.pair.CORRESPONDENCES`; ``"given"`` for
-        meshes, or for point specimens that do not all have ``study.points`` points (naming one that differs).
+        meshes, or for point specimens that do not all have ``study.points`` points (naming those off the count
+        most of them share).
     """
     if correspondence is not None and correspondence not in CORRESPONDENCES:
         raise ParameterError("correspondence", f"must be one of {', '.join(CORRESPONDENCES)}, not {correspondence!r}")
@@ -166,9 +167,13 @@ def choose_correspondence(study: StudyInput, correspondence: str | None, *, part
                                            f"every specimen in the file's order, not a sample of {study.points}; "
                                            "leave it unset")
         if odd:
-            sid = sorted(odd)[0]
+            # Name the specimens off the count most of them share (the larger on a tie).
+            usual = max(set(counts.values()), key=lambda c: (list(counts.values()).count(c), c))
+            off = sorted(sid for sid, count in counts.items() if count != usual)
+            shown = ", ".join(f"{sid} has {counts[sid]}" for sid in off[:5]) + (", ..." if len(off) > 5 else "")
             raise ParameterError("correspondence", f"'given' uses every point in the file's order, so every specimen "
-                                                   f"needs {study.points} points; {sid} has {odd[sid]}")
+                                                   f"needs the same number of points: {shown}, the other "
+                                                   f"{len(counts) - len(off)} have {usual} (or use 'search')")
     return correspondence
 
 
