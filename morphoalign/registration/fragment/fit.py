@@ -32,13 +32,16 @@ and the joint (Go-ICP) bound over the rotation cube times the box plus
   is already at most ``ub + Delta_R - tol`` is split without an inner search
   (whatever that search found, the cube would be split): its parent's bound,
   valid on it, stands in;
-* the incumbent is seeded with ICP from the principal-axis starts and from
-  the cube centres of two coarse rotation grids (on a subsample; the best
-  few refined, :func:`seed`), and refined by ICP from each round's best cube
-  (the engine's ``polish``).  A low first incumbent pays twice: every cube
-  is tested against it, and certification needs ``lower >= ub - tol``
-  (on Go-ICP's bunny with noise 0.05 the principal-axis seed stops at three
-  times the optimum, and the search takes twice as long to get below it).
+* the incumbent is seeded with ICP from a grid of rotations times a set of
+  placements of the fragment on the model (:mod:`morphoalign.registration.fragment.seed`:
+  a fragment's centroid lies far from the model's, and ICP started at the
+  model's centroid wraps a small fragment round the model's middle), and
+  refined by ICP from each round's best cube (the engine's ``polish``).  A
+  low first incumbent pays twice: every cube is tested against it, and
+  certification needs ``lower >= ub - tol`` (on a 30% fragment of a real
+  molar at Go-ICP's tolerance the search certifies at its first cube once
+  the seed is right, and needed 23 million translation boxes to find the
+  pose when it was not).
 
 Budgets (``max_evaluations``, ``max_lookups``, by default
 :data:`MAX_LOOKUPS`, and ``time_limit``) are kept by the outer problem: once spent, the remaining
@@ -83,8 +86,7 @@ from numba import njit
 
 from morphoalign.registration.bijective.bounds import cube_angle
 from morphoalign.registration.bijective.evaluate import _pool
-from morphoalign.registration.bijective.local import principal_axis_starts
-from morphoalign.registration.bijective.qbnb import grid_rotations, rotations_from_exponential
+from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.fragment.bounds import (
     outlier_norm_sum,
     rotation_constant,
@@ -96,14 +98,13 @@ from morphoalign.registration.fragment.closest import (
     GRID_SIZE,
     ModelIndex,
     build_model_index,
-    exact_distances,
     nearest_nb,
 )
+from morphoalign.registration.fragment.icp import icp, trimmed_energy
+from morphoalign.registration.fragment.seed import seed
 from morphoalign.registration.geometry import angle_between
-from morphoalign.registration.procrustes import procrustes_rotation
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
 from morphoalign.registration.search import Boxes, Budget, Evaluation, check_search_options, search
-from morphoalign.sampling import farthest_point_sampling
 
 #: Rotation cubes whose inner searches run together (one engine call).
 OUTER_CHUNK = 256
@@ -111,19 +112,7 @@ OUTER_CHUNK = 256
 INNER_CHUNK = 4096
 #: Smallest certifiable gap, relative to ``n`` times the squared extent of the clouds.
 RESOLUTION = 1e-12
-#: ICP stops when an iteration lowers the energy by less than this fraction.
-ICP_RTOL = 1e-10
-#: Largest number of ICP iterations per start.
-ICP_ITERATIONS = 100
 _STACK = 128
-#: Points per axis of the rotation grids whose cube centres start the seed's ICP.
-SEED_GRIDS = (3, 4)
-#: Fragment points (a farthest-point subsample) the grid starts' ICP uses.
-SEED_POINTS = 64
-#: ICP iterations per grid start.
-SEED_ITERATIONS = 30
-#: Grid starts refined with every fragment point.
-SEED_REFINED = 3
 #: Fewest translation boxes per thread worth a thread of their own.
 PARALLEL_BOXES = 256
 #: Default budget of :func:`fit_fragment` in closest-point look-ups: translation boxes times fragment points
@@ -263,51 +252,6 @@ def _translation_kernel(X, norms, group, centres, reach, delta, spread, rotation
         value_out[b] = high
         exact_out[b] = exact
     return queries
-
-
-# ---------------------------------------------------------------------------
-# exact energies and ICP
-# ---------------------------------------------------------------------------
-
-def trimmed_energy(index: ModelIndex, points: np.ndarray, inliers: int):
-    """``(energy, inlier rows, closest model rows)`` of already transformed ``points``, exactly."""
-    d2, which = exact_distances(index, points)
-    order = np.argsort(d2, kind="stable")[:inliers]
-    return float(np.sum(d2[order])), np.sort(order), which
-
-
-def icp(P: np.ndarray, index: ModelIndex, rotation: np.ndarray, translation: np.ndarray, inliers: int,
-        *, max_iterations: int = ICP_ITERATIONS,
-        deadline: float | None = None) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """Trimmed ICP from ``(rotation, translation)`` with exact closest points.
-
-    Alternates the closest points of the ``k`` best-fitting fragment points and
-    the Procrustes fit (keeping ``det(rotation)``) of those pairs; neither step
-    raises the trimmed energy.  No iteration starts after ``deadline`` (a
-    ``time.perf_counter()`` value); the energy of the start is always
-    evaluated.  Returns ``(R, t, energy, iterations)``.
-    """
-    determinant = 1 if np.linalg.det(rotation) > 0 else -1
-    R = np.asarray(rotation, dtype=np.float64)
-    t = np.asarray(translation, dtype=np.float64)
-    energy, rows, which = trimmed_energy(index, P @ R.T + t, inliers)
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):
-        if deadline is not None and time.perf_counter() > deadline:
-            iterations -= 1
-            break
-        A = P[rows]
-        B = index.points[which[rows]]
-        ca, cb = A.mean(axis=0), B.mean(axis=0)
-        R_new = procrustes_rotation(A - ca, B - cb, determinant)
-        t_new = cb - R_new @ ca
-        e_new, rows_new, which_new = trimmed_energy(index, P @ R_new.T + t_new, inliers)
-        if e_new > energy or energy - e_new <= ICP_RTOL * max(energy, 1e-300):
-            if e_new < energy:
-                R, t, energy = R_new, t_new, e_new
-            break
-        R, t, energy, rows, which = R_new, t_new, e_new, rows_new, which_new
-    return R, t, float(energy), iterations
 
 
 # ---------------------------------------------------------------------------
@@ -498,12 +442,12 @@ class RotationSearch:
                                        if "bound" in parent_state else -np.inf, -np.inf)
                 continue
             inner = TranslationSearches(c, X[rows], h[rows], delta[rows], decided[rows])
-            seed = {}
+            warm = {}
             if np.isfinite(value[rows]).all():
-                seed = {"incumbent": value[rows], "incumbent_state": {"translation": translations[rows]}}
+                warm = {"incumbent": value[rows], "incumbent_state": {"translation": translations[rows]}}
             # The deadline reaches the inner searches: a search it stops keeps a valid bound.
             result = search(inner, rtol=0.0, atol=np.maximum(0.5 * tol, 0.25 * delta[rows]),
-                            stop_above=decided[rows], chunk=INNER_CHUNK, deadline=self.deadline, **seed)
+                            stop_above=decided[rows], chunk=INNER_CHUNK, deadline=self.deadline, **warm)
             evaluations += result.evaluations
             lower[rows] = result.lower - delta[rows]
             better = result.upper < value[rows]
@@ -803,56 +747,6 @@ def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
         for axis in range(3):
             code |= ((q[:, axis] >> bit) & 1) << (3 * bit + axis)
     return np.argsort(code, kind="stable")
-
-
-def seed_rotations(reflection: bool) -> np.ndarray:
-    """Rotation starts of the seed: :func:`~morphoalign.registration.bijective.qbnb.grid_rotations` of :data:`SEED_GRIDS`."""
-    return grid_rotations(SEED_GRIDS, reflection=reflection)
-
-
-def seed(P: np.ndarray, Q: np.ndarray, index: ModelIndex, inliers: int, *, reflection: bool,
-         deadline: float | None = None, poses: list | None = None):
-    """The search's first incumbent ``(R, t, energy)``: the best of ICP from many starts.
-
-    ICP from the principal-axis starts with every point, and from
-    :func:`seed_rotations` on a farthest-point subsample of
-    :data:`SEED_POINTS` points (short runs; the best :data:`SEED_REFINED` of
-    each handedness are then refined with every point), each placed on the
-    model's centroid.
-    A good first incumbent matters: every rotation cube is tested against it.
-    After ``deadline`` no start is begun but the first (and no ICP iteration,
-    :func:`icp`).  Every ICP result with all points is appended to ``poses``
-    as ``(energy, R, t)``.
-    """
-    def late() -> bool:
-        return deadline is not None and time.perf_counter() > deadline
-
-    centre = Q.mean(axis=0)
-    n = len(P)
-    sub = P[np.sort(farthest_point_sampling(P, min(n, SEED_POINTS)))]
-    k_sub = max(1, int(round(inliers * len(sub) / n)))
-    trials = []
-    for R0 in seed_rotations(reflection):
-        if late():
-            break
-        R, t, energy, _ = icp(sub, index, R0, centre, k_sub, max_iterations=SEED_ITERATIONS, deadline=deadline)
-        trials.append((energy, len(trials), R, t))
-    trials.sort(key=lambda trial: trial[:2])
-    starts = [(R0, centre) for R0 in principal_axis_starts(P, Q - centre, reflection=reflection)]
-    # The best few of each handedness: a mirrored fragment's reflected poses must
-    # not crowd out the rotations (nor the reverse).
-    for sign in (1.0, -1.0) if reflection else (1.0,):
-        starts += [(R, t) for _, _, R, t in [tr for tr in trials if np.linalg.det(tr[2]) * sign > 0][:SEED_REFINED]]
-    best = None
-    for R0, t0 in starts:
-        if best is not None and late():
-            break
-        R, t, energy, _ = icp(P, index, R0, t0, inliers, deadline=deadline)
-        if poses is not None:
-            poses.append((energy, R, t))
-        if best is None or energy < best[2]:
-            best = (R, t, energy)
-    return best
 
 
 def inlier_count(n: int, trim: float) -> int:
