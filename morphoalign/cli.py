@@ -378,7 +378,8 @@ def sample_command(source, points, out, csv_path, sampling, seed, recursive, str
                  help="Output folder: results store and exports (resumed when it exists)."),
     points_option(STUDY_POINTS_HELP, default=None), correspondence_option, method_option, bound_option, rtol_option,
     atol_option, no_reflection_option, overlap_option,
-    click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid]."),
+    click.option("--reference", default=None, help="Specimen ID whose frame all results use [default: medoid; with --overlap "
+                 "below 1, the medoid of the complete specimens]."),
     seed_option, sampling_option, recursive_option, strict_option,
     workers_option(None, "Local worker processes [default: all cores]."),
     click.option("--scheduler", default=None, metavar="ADDRESS",

@@ -243,7 +243,9 @@ def test_exports_carry_the_translations(study):
     # landmarks: the common frame includes the translation, the original frame gives back the input points
     ids, common = read_landmarks_csv(out / "landmarks.csv")
     for k, sid in enumerate(ids):
-        assert np.allclose(common[k], result.landmarks[sid] * result.scales[sid])
+        present = ~result.filled_landmarks[sid]  # the missing ones are NA
+        assert np.isnan(common[k][~present]).all()
+        assert np.allclose(common[k][present], result.landmarks[sid][present] * result.scales[sid])
     original = landmark_coordinates(result, "original")
     for sid in ids:
         mesh = load_mesh(root / "in" / f"{sid}.ply")
@@ -401,3 +403,10 @@ def test_filled_in_landmarks_are_flagged(study):
         # a landmark matched all along the tree is a true correspondence: it sits on the reference's landmark
         kept = ~filled
         assert np.allclose(result.landmarks[sid][kept], result.landmarks[reference][kept], atol=1e-9)
+    # landmarks.csv writes the missing ones as NA, every coordinate of them
+    from morphoalign.collection.export import read_landmarks_csv
+
+    ids, values = read_landmarks_csv(runs[OVERLAP] / "landmarks.csv")
+    for sid, coordinates in zip(ids, values):
+        np.testing.assert_array_equal(np.isnan(coordinates).all(axis=1), table[sid])
+        np.testing.assert_array_equal(np.isnan(coordinates).any(axis=1), table[sid])

@@ -595,20 +595,31 @@ def read_markups(path: str | Path) -> tuple[str, list[str], np.ndarray]:
     return markup["coordinateSystem"], labels, positions
 
 
-def write_landmarks_csv(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray]) -> None:
-    """Wide CSV: ``id,x1,y1,z1,...,xk,yk,zk``, one row per specimen (``id,x1,y1,...,xk,yk`` in 2D)."""
+def write_landmarks_csv(path: str | Path, ids: Sequence[str], landmarks: dict[str, np.ndarray],
+                        missing: dict[str, np.ndarray] | None = None) -> None:
+    """Wide CSV: ``id,x1,y1,z1,...,xk,yk,zk``, one row per specimen (``id,x1,y1,...,xk,yk`` in 2D).
+
+    A landmark flagged in ``missing[id]`` is written ``NA`` (all its
+    coordinates), as geomorph's ``estimate.missing`` expects.
+    """
     k, d = np.shape(landmarks[ids[0]])
     header = ["id"] + [f"{axis}{n}" for n in range(1, k + 1) for axis in "xyz"[:d]]
-    rows = [header] + [[i] + [fmt(v) for v in np.asarray(landmarks[i]).ravel()] for i in ids]
+    rows = [header]
+    for i in ids:
+        absent = np.repeat(np.asarray(missing[i], dtype=bool), d) if missing and i in missing else np.zeros(k * d, bool)
+        rows.append([i] + ["NA" if a else fmt(v) for v, a in zip(np.asarray(landmarks[i]).ravel(), absent)])
     atomic_write_text(path, _csv_text(rows))
 
 
 def write_filled_csv(path: str | Path, ids: Sequence[str], filled: dict[str, np.ndarray]) -> None:
-    """Wide CSV ``id,l1,...,lk`` of ``TRUE``/``FALSE``: which landmarks of each specimen were filled in.
+    """Wide CSV ``id,l1,...,lk`` of ``TRUE``/``FALSE``: which landmarks of each specimen are missing.
 
-    A landmark is filled in when a pair on the tree path from the reference
-    left it unmatched (overlap below 1): it is then the nearest point of the
-    specimen, not a correspondence, and a Procrustes analysis may leave it out.
+    A landmark is missing when a pair on the tree path from the reference
+    left it unmatched where the specimen has no surface (overlap below 1,
+    :func:`morphoalign.collection.landmarks.tree_correspondences`): it is
+    ``NA`` in ``landmarks.csv``, and in the TPS and morphologika files (which
+    have no missing value) a nearest-point placeholder to leave out or
+    estimate (geomorph's ``estimate.missing``).
     """
     k = len(filled[ids[0]])
     rows = [["id"] + [f"l{n}" for n in range(1, k + 1)]]
@@ -621,7 +632,7 @@ def read_landmarks_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
     with open(path, newline="", encoding="utf-8") as fh:
         rows = list(csv.reader(fh))
     ids = [r[0] for r in rows[1:]]
-    values = np.array([[float(v) for v in r[1:]] for r in rows[1:]], dtype=float)
+    values = np.array([[np.nan if v == "NA" else float(v) for v in r[1:]] for r in rows[1:]], dtype=float)
     return ids, values.reshape(len(ids), -1, 3 if "z1" in rows[0] else 2)
 
 
@@ -682,7 +693,7 @@ def write_exports(out: str | Path, result: CollectionResult, formats: Iterable[s
         morphologika, tps, wide, filled = (out / n for n in OUTPUT_FILES["landmarks"])
         write_morphologika(morphologika, ids, coords)
         write_tps(tps, ids, coords, description)
-        write_landmarks_csv(wide, ids, coords)
+        write_landmarks_csv(wide, ids, coords, result.filled_landmarks)
         if filled.name in files["landmarks"]:
             write_filled_csv(filled, ids, result.filled_landmarks)
         if "landmarks" in folders:

@@ -10,8 +10,11 @@ where bijections are most reliable.
 
 Pairs that match only ``n_p`` of their points leave the others unmatched
 (``-1``); a landmark then follows the pair's rigid motion to the nearest
-point of the child (:func:`complete_matching`), so that every specimen
-still has every landmark.
+point of the child (:func:`complete_matching`).  Where that point is as
+close as the pair's matched points are to theirs it is kept as the
+landmark; where it is farther (the child has no surface there: damage) the
+landmark is *missing* on the child and its descendants (``filled``),
+reported as NA.
 """
 
 from __future__ import annotations
@@ -44,10 +47,11 @@ class Correspondences:
     tree_edges : list of (str, str)
         Edges of the minimum spanning tree, each sorted, in sorted order.
     filled : dict of str -> ndarray of bool, shape (k,)
-        ``filled[i][l]``: some pair on the tree path from the reference to
-        ``i`` left landmark ``l`` unmatched, and it was filled in by
-        :func:`complete_matching` (a nearest point, not a correspondence).
-        All false for bijections.
+        ``filled[i][l]``: landmark ``l`` is missing on specimen ``i``: some
+        pair on the tree path from the reference to ``i`` left it unmatched
+        where that pair's specimen has no surface (see
+        :func:`tree_correspondences`); its point is a nearest-point
+        placeholder, not a correspondence.  All false for bijections.
     """
 
     order: dict[str, np.ndarray]
@@ -73,14 +77,21 @@ def complete_matching(permutation, source, target, rotation, translation) -> np.
 
 
 def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None = None,
-                         clouds: Mapping[str, np.ndarray] | None = None) -> Correspondences:
+                         clouds: Mapping[str, np.ndarray] | None = None,
+                         on_surface: bool = False) -> Correspondences:
     """Compose pairwise bijections along the minimum spanning tree from ``reference``.
 
     The tree is that of ``graph`` (the certified pairs); the bijections
     composed along it are ``graph``'s, or those of ``dense`` (the same
     specimens' dense pseudo-landmark correspondences, one edge per tree edge
     at least) when given.  Partial matchings are completed by
-    :func:`complete_matching` on ``clouds`` (required for them).  Cost
+    :func:`complete_matching` on ``clouds`` (required for them).  With
+    ``on_surface`` a completed landmark is marked filled (missing) only
+    where its nearest point is farther than every matched point of that
+    pair is from its match (the pair's largest inlier residual): the
+    specimen has no surface there, or only debris; otherwise every
+    completed landmark is marked.  A landmark missing in a parent is missing
+    in its children.  Cost
     ``O(N k)`` after the tree (``O(N k log k)`` for partial matchings).
 
     Raises
@@ -100,11 +111,19 @@ def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None
     for child, parent in tree_parents(tree, reference):
         step = edge_permutation(source, parent, child)
         unmatched = step < 0
+        lacking = unmatched
         if clouds is not None and np.any(unmatched):
-            step = complete_matching(step, clouds[parent], clouds[child], edge_rotation(source, parent, child),
-                                     edge_translation(source, parent, child))
+            R, t = edge_rotation(source, parent, child), edge_translation(source, parent, child)
+            step = complete_matching(step, clouds[parent], clouds[child], R, t)
+            if on_surface:
+                # The nearest point stands in where it is as close as the pair's own matched points are; where
+                # it is farther the child has no surface (or only debris) there, and the landmark is missing.
+                moved = np.asarray(clouds[parent], dtype=float) @ np.asarray(R, dtype=float).T + t
+                gaps = np.linalg.norm(moved - np.asarray(clouds[child], dtype=float)[step], axis=1)
+                reach = float(np.max(gaps[~unmatched])) if np.any(~unmatched) else 0.0
+                lacking = unmatched & (gaps > reach)
         order[child] = step[order[parent]]
-        filled[child] = filled[parent] | unmatched[order[parent]]
+        filled[child] = filled[parent] | lacking[order[parent]]
     edges = sorted(tuple(sorted(e)) for e in tree.edges)
     return Correspondences(order={v: order[v] for v in sorted(order)}, tree_edges=edges,
                            filled={v: filled[v] for v in sorted(filled)})

@@ -160,10 +160,18 @@ class CollectionResult:
         were asked for: then a larger nested sample whose first points are
         ``clouds``).
     filled_landmarks : dict of str -> ndarray of bool, shape (k,)
-        With overlap below 1: the landmarks of each specimen that a pair on
-        its tree path left unmatched and that were filled in with a nearest
-        point (:class:`morphoalign.collection.landmarks.Correspondences`);
+        With overlap below 1: the landmarks missing on each specimen (left
+        unmatched where it has no surface, their points nearest-point
+        placeholders; :class:`morphoalign.collection.landmarks.Correspondences`);
         empty for bijective studies.
+    coverage : dict of str -> float
+        With overlap below 1: per specimen, the median fraction of its
+        partners' points landing on its surface
+        (:func:`morphoalign.collection.completeness.coverage`); empty otherwise.
+    damaged : list of str
+        With overlap below 1: the specimens whose coverage is well below the
+        highest (:func:`morphoalign.collection.completeness.damaged_specimens`),
+        never the default reference and leaves of the landmark tree.
     """
 
     specimens: list[str]
@@ -181,6 +189,8 @@ class CollectionResult:
     correspondences: dict[str, np.ndarray] = field(default_factory=dict)
     landmark_clouds: dict[str, np.ndarray] = field(default_factory=dict)
     filled_landmarks: dict[str, np.ndarray] = field(default_factory=dict)
+    coverage: dict[str, float] = field(default_factory=dict)
+    damaged: list[str] = field(default_factory=list)
 
     @property
     def dimension(self) -> int:

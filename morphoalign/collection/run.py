@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, TextIO
 
+from morphoalign.collection.completeness import coverage, damaged_specimens, prefer_complete, preferred_reference
 from morphoalign.collection.execution import PairOptions, Progress, default_workers, run_pairs
 from morphoalign.collection.export import (
     FORMATS,
@@ -27,7 +28,7 @@ from morphoalign.collection.export import (
 )
 from morphoalign.collection.inputs import INPUT_KINDS, is_point_file, load_study, sample_clouds
 from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
-from morphoalign.collection.pairs import all_pairs, medoid, needs_solving, pair_matrices, pending_pairs, restate
+from morphoalign.collection.pairs import all_pairs, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.request import StudyRequest, is_partial_study
 from morphoalign.collection.result import CollectionResult
 from morphoalign.collection.store import (
@@ -197,7 +198,8 @@ def align_collection(
         Search all of O(3); False restricts to rotations.
     reference : str, optional
         Specimen whose frame everything is expressed in (default: medoid of
-        the distance matrix).
+        the distance matrix; with overlap below 1, the medoid of the complete
+        specimens, :mod:`morphoalign.collection.completeness`).
     seed : int
         Seed of the surface sampling.
     sampling : {"surface", "vertices"}
@@ -470,10 +472,16 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         raise AdvisedError(f"{out}: {missing} of {len(all_pairs(ids))} pairs are not aligned yet", "align to finish")
     matrices = pair_matrices(ids, pairs)
     sync_method = sync or parameters.get("sync") or "spectral"
-    chosen = reference or parameters.get("reference") or medoid(ids, matrices.distances)
     graph = alignment_graph(ids, pairs)
     partial = is_partial_study(parameters)
     clouds = {s.id: s.cloud for s in specimens}
+    covered, damaged = {}, []
+    if partial:
+        # A damaged specimen lacks surface its partners have: complete ones are preferred as the reference and
+        # damaged ones are leaves of the landmark tree.
+        covered = coverage(graph, clouds)
+        damaged = damaged_specimens(covered)
+    chosen = reference or parameters.get("reference") or preferred_reference(ids, matrices.distances, damaged)
     if parameters.get("correspondence") == "given":
         # Landmarks in one order: the frames are generalised Procrustes of the clouds, as gpagen's.
         sync_result = synchronise(graph, chosen, PROCRUSTES_SYNC, clouds=clouds,
@@ -490,7 +498,8 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         correspondences = tree_correspondences(graph, chosen, dense)
     else:
         landmark_clouds = clouds
-        correspondences = tree_correspondences(graph, chosen, clouds=clouds if partial else None)
+        correspondences = tree_correspondences(prefer_complete(graph, damaged) if damaged else graph, chosen,
+                                               clouds=clouds if partial else None, on_surface=partial)
     return CollectionResult(
         specimens=ids,
         parameters=parameters,
@@ -508,6 +517,8 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         correspondences=correspondences.order,
         landmark_clouds=landmark_clouds,
         filled_landmarks=correspondences.filled if partial else {},
+        coverage=covered,
+        damaged=damaged,
     )
 
 

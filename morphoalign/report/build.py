@@ -860,7 +860,11 @@ def page_parameters(result: CollectionResult) -> dict[str, str]:
         said["matched fraction (overlap)"] = (f"{overlap:g}: {matches_for(overlap, points)} of {points} points matched "
                                               "per pair; distances sqrt(E n / n_p), not a metric")
     chosen = p.pop("reference", None)
-    said["reference"] = f"{result.sync.reference} (chosen)" if chosen else f"medoid ({result.sync.reference})"
+    medoid = "medoid of the complete specimens" if result.damaged else "medoid"
+    said["reference"] = f"{result.sync.reference} (chosen)" if chosen else f"{medoid} ({result.sync.reference})"
+    if result.damaged:
+        said["damaged"] = ", ".join(result.damaged) + " (less of their partners' surface lands on them: leaves of the "\
+            "landmark tree, never the default reference)"
     p.pop("sync", None)
     said["synchronisation"] = result.sync.method
     said["landmark frame"] = str(p.pop("landmark_frame", None) or "common")
