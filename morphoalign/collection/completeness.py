@@ -32,6 +32,7 @@ import networkx as nx
 import numpy as np
 from scipy.spatial import cKDTree
 
+from morphoalign.collection.pairs import medoid
 from morphoalign.collection.sync import edge_rotation, edge_translation
 
 #: A point lands on a specimen's surface when it lies within this many of its sample spacings.
@@ -101,6 +102,5 @@ def prefer_complete(graph: nx.Graph, damaged) -> nx.Graph:
 def preferred_reference(ids: list[str], distances: np.ndarray, damaged) -> str:
     """The medoid of the complete specimens (least total distance to all specimens; first on ties)."""
     damaged = set(damaged)
-    totals = np.asarray(distances, dtype=float).sum(axis=1)
     rows = [r for r, v in enumerate(ids) if v not in damaged] or list(range(len(ids)))
-    return ids[min(rows, key=lambda r: (totals[r], r))]
+    return medoid([ids[r] for r in rows], np.asarray(distances, dtype=float)[rows])
