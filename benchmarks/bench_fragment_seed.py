@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
 from bench_closest_point import DATA, RESULTS, _noisy, read_points  # noqa: E402
-from machine import describe  # noqa: E402
+from machine import describe, write_results  # noqa: E402
 
 import morphoalign.registration.fragment.seed as seeding  # noqa: E402
 from morphoalign.io.meshes import load_mesh  # noqa: E402
@@ -105,9 +105,7 @@ def main() -> None:
     lines += ["", "seed s: the seed alone; seed deg: its rotation's angle from the true one (degrees, where known);",
               "fit s: the whole fit (seed and search); boxes: translation boxes evaluated (n closest points each).",
               "A fit not certified stopped at the time limit."]
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "fragment_seed.txt").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    write_results(RESULTS / "fragment_seed.txt", lines)
 
 
 if __name__ == "__main__":

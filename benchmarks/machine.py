@@ -60,3 +60,14 @@ def append_results(path, lines: list[str]) -> str:
     with open(path, "a") as fh:
         fh.write(("\n" if fh.tell() else "") + text)
     return text
+
+
+def write_results(path, lines: list[str]) -> str:
+    """Write ``lines`` to ``path`` (its folder made if needed) and print them; returns the text."""
+    from pathlib import Path
+
+    text = "\n".join(lines) + "\n"
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(text)
+    print(text, end="")
+    return text

@@ -282,3 +282,98 @@ def test_trimming_ignores_outliers():
     # the certified untrimmed optimum is another transform: it moves the surface points far off their places
     assert np.max(np.linalg.norm(plain.apply(moved[:15]) - surface, axis=1)) > 0.3
     assert trimmed.energy < 0.01 * plain.energy
+
+
+def _fixed_point(P, Q, tree, R, t, k, iterations=300):
+    """Exact trimmed ICP until its correspondences repeat: a stationary point of the frozen energy.
+
+    There the quasi-lower bounds hold as at the global minimum (the fragment
+    bounds' derivation uses only the vanishing derivatives and ``F <= E``), so
+    every ICP fixed point samples the bounds.
+    """
+    det = np.sign(np.linalg.det(R))
+    previous = None
+    for _ in range(iterations):
+        d, j = tree.query(P @ R.T + t)
+        rows = np.sort(np.argsort(d, kind="stable")[:k])
+        key = (rows.tobytes(), j[rows].tobytes())
+        if key == previous:
+            return R, t, True
+        previous = key
+        A, B = P[rows], Q[j[rows]]
+        ca, cb = A.mean(0), B.mean(0)
+        U, _, Vt = np.linalg.svd((B - cb).T @ (A - ca))
+        R = U @ np.diag([1.0, 1.0, det * np.sign(np.linalg.det(U @ Vt))]) @ Vt
+        t = cb - R @ ca
+    return R, t, False
+
+
+@pytest.mark.parametrize("trimmed", [0, 3])
+def test_inherited_leaves_bound_every_child_by_sampling(trimmed):
+    """A cube's inner leaves, and the children's bounds built on them, never exceed F at a fixed point they hold.
+
+    For ICP fixed points ``(R0, t0)`` of a noisy fragment: a rotation cube
+    holding ``R0`` is evaluated, then its children and grandchildren holding
+    it from the inherited leaves.  At every generation the leaf holding
+    ``t0`` (or the floor of the boxes left out) is at most ``F0``, and so is
+    every cube's lower bound; without this a discarded translation box could
+    hide the minimiser from a child.
+    """
+    from morphoalign.registration.fragment.fit import RotationSearch, fit_context
+    from morphoalign.registration.search import Boxes, split_boxes
+
+    rng = np.random.default_rng(40 + trimmed)
+    Q = _surface(rng, 400)
+    n = 24
+    P = Q[rng.permutation(len(Q))[:n]] + rng.normal(size=(n, 3)) * 0.02
+    P = P - P.mean(0)
+    k = n - trimmed
+    tree = cKDTree(Q)
+    index = build_model_index(Q)
+    context = fit_context(P, index, k)
+    checked = 0
+    for _ in range(12):
+        R, t, converged = _fixed_point(P, Q, tree, random_rotation(rng), Q.mean(0) + rng.normal(size=3) * 0.3, k)
+        if not converged or np.linalg.det(R) < 0:
+            continue
+        F0 = _energy(P, tree, R, t, k)
+        slack = 1e-9 * (1.0 + F0)  # grid brackets and float64 sums of n squared distances of size ~1
+        r0 = Rotation.from_matrix(R).as_rotvec()
+        ub = F0 * (1.0 + rng.uniform(0.0, 1.0))
+        outer = RotationSearch(context, reflection=False)
+        h = rng.choice([0.02, 0.05, np.pi / 16])
+        cube = Boxes.roots((r0 + rng.uniform(-0.9, 0.9, 3) * h)[None], h)
+        state = {}
+        for generation in range(3):
+            ev = outer.evaluate(cube, state, np.array([ub]), np.array([1e-3 * ub]))
+            assert ev.lower[0] <= F0 + slack
+            centres, half, bound, floor = outer._leaves[int(ev.state["leaves"][0])]
+            inside = np.all(np.abs(t - centres) <= half * (1 + 1e-12), axis=1)
+            assert min(bound[inside].min(initial=np.inf), floor) <= F0 + slack
+            checked += 1
+            children = split_boxes(cube, "all")
+            holding = np.flatnonzero(np.all(np.abs(r0 - children.centres) <= children.half_widths, axis=1))[:1]
+            state = ev.state
+            cube = children.take(holding)
+    assert checked >= 12
+
+
+def test_inherited_leaves_give_the_same_fit_with_fewer_boxes():
+    import morphoalign.registration.fragment.fit as fit_module
+
+    rng = np.random.default_rng(5)
+    Q = _surface(rng, 600)
+    P = Q[Q[:, 0] < -0.2][::4][:40] + rng.normal(size=(40, 3)) * 0.01
+    P = P @ random_rotation(rng).T + rng.normal(size=3)
+    fits = {}
+    for inherit in (False, True):
+        fit_module.INHERIT_LEAVES = inherit
+        try:
+            fits[inherit] = fit_fragment(P, Q, rtol=1e-4, reflection=False)
+        finally:
+            fit_module.INHERIT_LEAVES = True
+    assert fits[True].certified and fits[False].certified
+    tolerance = 1e-4 * fits[True].energy
+    assert abs(fits[True].energy - fits[False].energy) <= tolerance
+    assert fits[True].lower_bound <= fits[False].energy + 1e-12
+    assert fits[True].evaluations < fits[False].evaluations

@@ -258,3 +258,57 @@ def test_a_chunk_that_would_overrun_the_deadline_is_cut():
     elapsed = time.perf_counter() - start
     assert result.stop_reason == ["time limit"] and len(result.evaluations_per_round) == 5
     assert elapsed < 0.6 + 0.3
+
+
+def _inside(points: np.ndarray, boxes: Boxes) -> np.ndarray:
+    """``(points, boxes)`` mask: point i lies in box j (closed boxes)."""
+    return np.all(np.abs(points[:, None, :] - boxes.centres[None]) <= boxes.half_widths[None] * (1 + 1e-12), axis=2)
+
+
+def test_leaves_cover_the_domain_with_valid_bounds():
+    """Every point is in a leaf whose bound is at most F there, or F there is at least the floor."""
+    shift = SHIFTS[1]
+    truth, _ = grid_minimum(shift, 2)
+    retain = truth + 0.5
+    result = search(WavyProblem(shift, 2), rtol=0.0, atol=1e-2, retain=retain)
+    leaves = result.leaves
+    assert len(leaves) and np.all(leaves.lower <= retain)
+    assert np.isfinite(leaves.floor[0]) and leaves.floor[0] > retain
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (4000, 2))
+    values = wavy(points, shift)
+    inside = _inside(points, leaves.boxes)
+    covered = inside.any(axis=1)
+    assert covered.mean() < 1.0  # some of the domain was left under the floor
+    assert np.all(values[~covered] >= leaves.floor[0] - 1e-12)
+    for i in np.flatnonzero(covered):
+        assert values[i] >= leaves.lower[inside[i]].max() - 1e-12
+    # A leaf keeps its state; no leaf is one that was split.
+    np.testing.assert_array_equal(leaves.state["centre"], leaves.boxes.centres)
+
+
+def test_a_search_started_from_leaves_certifies_the_same_minimum_for_less():
+    shift = SHIFTS[0]
+    truth, _ = grid_minimum(shift, 2)
+    coarse = search(WavyProblem(shift, 2), rtol=0.0, atol=0.3, retain=truth + 1.0)
+    fresh = WavyProblem(shift, 2)
+    direct = search(fresh, rtol=0.0, atol=1e-4)
+    resumed_problem = WavyProblem(shift, 2)
+    resumed = search(resumed_problem, rtol=0.0, atol=1e-4, start=coarse.leaves)
+    assert resumed.certified[0] and direct.certified[0]
+    assert resumed.lower[0] <= truth + 1e-12 and resumed.upper[0] <= truth + 1e-4 + wavy_rounding_bound(np.zeros((1, 2)))
+    assert abs(resumed.upper[0] - direct.upper[0]) <= 1e-4
+    assert resumed.evaluations < direct.evaluations
+
+
+def test_the_floor_of_a_start_enters_the_lower_bound():
+    """Leaves whose floor is below every leaf: the search's bound cannot pass the floor."""
+    shift = SHIFTS[2]
+    truth, _ = grid_minimum(shift, 2)
+    coarse = search(WavyProblem(shift, 2), rtol=0.0, atol=0.3, retain=truth + 1.0)
+    low = truth - 0.25
+    leaves = coarse.leaves
+    leaves.floor = np.array([low])
+    resumed = search(WavyProblem(shift, 2), rtol=0.0, atol=1e-4, start=leaves)
+    assert resumed.lower[0] <= low
+    assert not resumed.certified[0] or resumed.upper[0] - low <= 1e-4

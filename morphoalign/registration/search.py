@@ -59,6 +59,22 @@ search; a problem that spends it itself (``spends_budget``, the fragment
 fit's rotation search, whose boxes are counted in another unit) is neither
 cut nor stopped by it, and the search only reports its reason.
 
+Inherited frontiers.  A search may hand its *leaves* to another one
+(``retain``, :class:`Leaves`): every box of its final partition that was
+not split, live, parked or discarded, whose bound is at most ``retain``,
+with that bound and its state, and per group the smallest bound of the
+ones above ``retain`` (the ``floor``).  A search given ``start=leaves``
+begins from those boxes instead of the problem's roots: they are
+evaluated as the children of their own rows (``parent_state`` is the
+leaves' state, so a problem can keep a bound it carries there), a box
+left unevaluated keeps its leaf's bound, and the floor enters each group's
+lower bound as a parked box would.  The leaves and the boxes left out
+(each bounded below by the floor) cover the domain, so the start is valid
+whenever each leaf's bound, and the floor, still bound what they covered
+for the new search: the caller's claim (a nested search's outer cube
+inherits its parent's inner leaves, whose bounds hold on every sub-cube;
+see the fragment fit).
+
 Determinism.  Boxes are evaluated in a fixed order in fixed-size chunks,
 and the incumbent is updated between chunks, so the result depends only on
 the inputs and options (not on threads inside ``evaluate``); only a chunk
@@ -322,6 +338,34 @@ class SearchResult:
     frontier_state: dict[str, np.ndarray] = field(default_factory=dict)
     #: What each round spent of the budget (the problem's own spending for a ``spends_budget`` problem).
     spent_per_round: list[int] = field(default_factory=list)
+    #: The partition's boxes with bounds at most ``retain`` (None when not asked for).
+    leaves: Leaves | None = None
+
+
+@dataclass
+class Leaves:
+    """The unsplit boxes a search left, each with its bound and state (:func:`search`'s ``retain`` and ``start``).
+
+    Attributes
+    ----------
+    boxes : Boxes
+        Every box of the final partition with ``lower <= retain`` of its group
+        (live, parked or discarded), in a fixed order.
+    lower : ndarray, shape (m,)
+    state : dict of str -> ndarray
+        Their state rows (leading dimension ``m``).
+    floor : ndarray, shape (G,)
+        Per group, the smallest bound of the boxes left out (``inf`` when none):
+        the part of the domain the leaves do not cover is bounded below by it.
+    """
+
+    boxes: Boxes
+    lower: np.ndarray
+    state: dict[str, np.ndarray]
+    floor: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.boxes)
 
 
 def split_boxes(boxes: Boxes, rule: str) -> Boxes:
@@ -467,7 +511,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
            time_limit: float | None = None, deadline: float | None = None, max_boxes: int | None = None,
            max_depth: int | None = None, min_half_width: float = 0.0, selection: str = "breadth",
            split: str = "all", batch: int = 1, chunk: int = 256, park: bool = True, resolution=0.0,
-           stop_above=None,
+           stop_above=None, retain=None, start: Leaves | None = None,
            incumbent=None, incumbent_state: dict[str, np.ndarray] | None = None,
            budget: Budget | None = None) -> SearchResult:
     """Minimise a problem's ``F`` by branch and bound over boxes (see the module docstring).
@@ -512,6 +556,13 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         enough to close the gap further.
     stop_above : float or ndarray, shape (G,), optional
         A group stops (``"decided"``) once its lower bound exceeds this.
+    retain : float or ndarray, shape (G,), optional
+        Return the :class:`Leaves` of the search: every unsplit box whose
+        bound is at most this (per group), whatever became of it.
+    start : Leaves, optional
+        Begin from these boxes (a partition of what is not ruled out, with
+        their bounds, state and floor) instead of ``problem.roots()``; see
+        "Inherited frontiers" in the module docstring.
     incumbent : float or ndarray, shape (G,), optional
         Known values of ``F`` (upper bounds) to start from; with
         ``incumbent_state`` holding their state rows (leading dimension ``G``).
@@ -539,9 +590,9 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         raise ValueError(f"unknown selection {selection!r}; choose one of {', '.join(SELECTIONS)}")
     if split not in SPLITS:
         raise ValueError(f"unknown split {split!r}; choose one of {', '.join(SPLITS)}")
-    start = time.perf_counter()
+    called = time.perf_counter()
     if budget is None:
-        budget = Budget.start(time_limit=time_limit, deadline=deadline, max_evaluations=max_evaluations, now=start)
+        budget = Budget.start(time_limit=time_limit, deadline=deadline, max_evaluations=max_evaluations, now=called)
     deadline = budget.deadline
     # A problem that spends the budget itself is neither cut nor stopped by it here.
     engine_spends = not getattr(problem, "spends_budget", False)
@@ -572,11 +623,34 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
     seconds_per_box = 0.0  # of the last chunk: cuts a chunk that would overrun the deadline
 
     frontier = Frontier(D)
-    pending = problem.roots()
-    if admissible is not None and len(pending):
-        pending = pending.take(np.asarray(admissible(pending), dtype=bool))
-    pending_parent_lower = np.full(len(pending), -np.inf)
-    parent_state: dict[str, np.ndarray] = {}
+    retain = None if retain is None else np.broadcast_to(np.asarray(retain, np.float64), (G,)).copy()
+    kept: list[tuple[Boxes, np.ndarray, dict[str, np.ndarray]]] = []
+    floor = np.full(G, np.inf)
+    if start is None:
+        pending = problem.roots()
+        if admissible is not None and len(pending):
+            pending = pending.take(np.asarray(admissible(pending), dtype=bool))
+        pending_parent_lower = np.full(len(pending), -np.inf)
+        parent_state: dict[str, np.ndarray] = {}
+    else:
+        # The leaves are evaluated as the children of their own rows.
+        b = start.boxes
+        pending = Boxes(b.centres, b.half_widths, b.group, b.component, b.depth, np.arange(len(b), dtype=np.int64))
+        pending_parent_lower = np.asarray(start.lower, dtype=np.float64).copy()
+        parent_state = dict(start.state)
+        floor = np.minimum(floor, start.floor)
+        parked = np.minimum(parked, start.floor)
+
+    def keep_leaves(rows: np.ndarray) -> None:
+        # Unsplit boxes leaving the frontier: kept as leaves, or under the floor.
+        if retain is None or not len(rows):
+            return
+        lows, groups = frontier.lower[rows], frontier.group[rows]
+        inside = lows <= retain[groups]
+        if inside.any():
+            kept.append((frontier.boxes(rows[inside]), lows[inside], frontier.take_state(rows[inside])))
+        if not inside.all():
+            np.minimum.at(floor, groups[~inside], lows[~inside])
 
     def adopt(values: np.ndarray, state: dict[str, np.ndarray], boxes: Boxes) -> None:
         # Per group, the best new value replaces the incumbent if lower
@@ -682,6 +756,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         if settled.any():
             np.minimum.at(parked, groups[settled], lows[settled])
         keep = alive & ~settled
+        keep_leaves(rows[~keep])
         frontier.remove(rows[~keep])
         rows, lows, groups = rows[keep], lows[keep], groups[keep]
         deep = np.zeros(len(rows), dtype=bool) if max_depth is None else frontier.depth[rows] >= max_depth
@@ -728,6 +803,8 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             reasons[g] = budget_reason or "resolution"
     certified = np.array([r == "certified" for r in reasons])
     rows = frontier.live()
+    keep_leaves(rows)
+    leaves = None if retain is None else _gather_leaves(kept, floor, D)
     rows = rows[frontier.lower[rows] <= upper[frontier.group[rows]]]
     assert all(r in STOP_REASONS or r == DECIDED for r in reasons)
     return SearchResult(upper=upper, lower=lower, certified=certified, stop_reason=reasons,
@@ -735,7 +812,22 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
                         evaluations=evaluations, screened=screened, evaluations_per_round=per_round,
                         history=history, rounds=len(per_round), live_boxes=len(rows),
                         frontier=frontier.boxes(rows), frontier_lower=frontier.lower[rows],
-                        frontier_state=frontier.take_state(rows), spent_per_round=spent_per_round)
+                        frontier_state=frontier.take_state(rows), spent_per_round=spent_per_round,
+                        leaves=leaves)
+
+
+def _gather_leaves(kept: list, floor: np.ndarray, dimension: int) -> Leaves:
+    """One :class:`Leaves` from the batches kept, ordered by group (stable: fixed order within a group)."""
+    if not kept:
+        empty = Boxes.roots(np.zeros((0, dimension)), np.zeros(dimension))
+        return Leaves(empty, np.zeros(0), {}, floor)
+    parts = [b for b, _, _ in kept]
+    boxes = Boxes(*(np.concatenate([getattr(b, name) for b in parts])
+                    for name in ("centres", "half_widths", "group", "component", "depth", "parent")))
+    lower = np.concatenate([lo for _, lo, _ in kept])
+    state = {key: np.concatenate([st[key] for _, _, st in kept]) for key in kept[0][2]}
+    order = np.argsort(boxes.group, kind="stable")
+    return Leaves(boxes.take(order), lower[order], {k: v[order] for k, v in state.items()}, floor)
 
 
 def _stack_states(chunks: list[dict[str, np.ndarray]], missing: int) -> dict[str, np.ndarray]:

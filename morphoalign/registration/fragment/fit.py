@@ -27,6 +27,9 @@ and the joint (Go-ICP) bound over the rotation cube times the box plus
 * an inner search stops once its bracket is within ``max(tol / 2, Delta_R / 4)``
   or its lower bound exceeds ``ub + Delta_R - tol`` (the rotation cube is then
   discarded or settled); inner boxes above that level are never split;
+* each inner search starts from the translation boxes its parent cube's
+  search left (its *leaves*, :class:`~morphoalign.registration.search.Leaves`),
+  not from the whole translation box, each keeping its bound (below);
 * each inner search starts from the parent cube's best translation (a
   feasible value, hence an incumbent), and a rotation cube whose value there
   is already at most ``ub + Delta_R - tol`` is split without an inner search
@@ -42,6 +45,34 @@ and the joint (Go-ICP) bound over the rotation cube times the box plus
   molar at Go-ICP's tolerance the search certifies at its first cube once
   the seed is right, and needed 23 million translation boxes to find the
   pose when it was not).
+
+Inherited leaves.  Every inner bound above is a quasi-lower bound of the
+same kind: for the rotation cube ``C`` (half-edge ``h``) and a translation
+box ``T``, ``b(C, T) <= F* + Delta_R(h)`` whenever ``(R*, t*)`` lies in
+``C x T`` (the quadratic bound needs ``t*`` in ``T`` and ``R*`` in ``C``; the
+Lipschitz bound is at most ``F(R_c, t*)``, itself at most ``F* +
+Delta_R(h)``; the joint bound is a true lower bound of ``F`` on ``C x T``
+plus ``Delta_R(h)``).  So ``b*(T) = b(C, T) - Delta_R(h)`` satisfies
+
+.. math:: (R^*, t^*) \in C \times T \implies b^*(T) \le F^* ,
+
+and for a child cube ``C' \subset C`` the hypothesis ``(R*, t*) in C' x T``
+implies ``(R*, t*) in C x T``: **``b*(T)`` holds for every child** (and for
+every sub-box of ``T``), with the child's ``Delta_R(h / 2)`` added back.  A
+child's inner search therefore starts from the parent's leaves with the
+bounds ``max(b(C', T), b*(T) + Delta_R(h / 2))``; a leaf already above the
+child's threshold costs no look-up.  What the parent discarded splits in
+two.  A box with ``b(C, T) > ub + Delta_R(h) - tol`` has ``b*(T) > ub - tol
+>= ub' - tol`` for every later incumbent ``ub'``: it stays irrelevant for
+every child and is left out, its bound kept in the leaves' floor (which
+enters each child's lower bound, so that a reported lower bound never
+exceeds ``F*``).  A box discarded only because its bound exceeded the inner
+incumbent ``min_t F(R_c, t)`` was irrelevant to the parent's question alone
+(the child's centre rotation has another inner minimum), so it is kept as a
+leaf and re-checked.  The inner search of a cube ``C`` at depth ``d`` thus
+starts at the resolution its parent reached instead of re-deriving it from
+the root (``tests/test_fragment.py`` samples the inherited bounds at ICP fixed
+points, where the same bounds hold).
 
 Budgets (``max_evaluations``, ``max_lookups``, by default
 :data:`MAX_LOOKUPS`, and ``time_limit``) are kept by the outer problem: once spent, the remaining
@@ -104,7 +135,7 @@ from morphoalign.registration.fragment.icp import icp, trimmed_energy
 from morphoalign.registration.fragment.seed import seed
 from morphoalign.registration.geometry import angle_between
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
-from morphoalign.registration.search import Boxes, Budget, Evaluation, check_search_options, search
+from morphoalign.registration.search import Boxes, Budget, Evaluation, Leaves, check_search_options, search
 
 #: Rotation cubes whose inner searches run together (one engine call).
 OUTER_CHUNK = 256
@@ -116,8 +147,11 @@ _STACK = 128
 #: Fewest translation boxes per thread worth a thread of their own.
 PARALLEL_BOXES = 256
 #: Default budget of :func:`fit_fragment` in closest-point look-ups: translation boxes times fragment points
-#: (a box costs ``n`` grid look-ups).  About 1 to 3 minutes on two cores of a 2020s Xeon.
-MAX_LOOKUPS = 2_000_000_000
+#: (a box costs ``n`` grid look-ups).  Enough for 200-point plane-cut fragments of 20% of a real molar
+#: (``benchmarks/results/fragment_real.txt``: they need 3.2e9 to 3.8e9), 25 to 35 s on two cores.
+MAX_LOOKUPS = 4_000_000_000
+#: Start each rotation cube's inner search from its parent's leaves (see the module docstring).
+INHERIT_LEAVES = True
 #: Distinct poses kept besides the returned one (:attr:`FragmentFit.alternatives`).
 ALTERNATIVES = 3
 #: Two poses are distinct when their rotations are more than this many degrees apart (or of opposite handedness).
@@ -160,8 +194,8 @@ def _box_bound(lo, norms, reach, spread, delta, rotation_delta_g, inliers, work)
 
 
 @njit(cache=True, nogil=True)
-def _translation_kernel(X, norms, group, centres, reach, delta, spread, rotation_delta, threshold, target,
-                        precision, inliers, use_grid, model, origin, spacing, distance, nearest,
+def _translation_kernel(X, U, norms, group, centres, reach, delta, spread, rotation_delta, threshold, target,
+                        precision, inherited, inliers, use_grid, model, origin, spacing, distance, nearest,
                         tree_points, tree_index, start, end, left, right, box,
                         lower_out, value_out, exact_out):
     n = X.shape[1]
@@ -177,24 +211,52 @@ def _translation_kernel(X, norms, group, centres, reach, delta, spread, rotation
     for b in range(centres.shape[0]):
         g = group[b]
         c0, c1, c2 = centres[b, 0], centres[b, 1], centres[b, 2]
+        if inherited[b] > threshold[b]:
+            # Decided by the bound it inherits: no look-up.
+            lower_out[b] = inherited[b]
+            value_out[b] = np.inf
+            exact_out[b] = False
+            continue
         exact = not use_grid
         if use_grid:
             # Lower bounds first (one grid look-up per point): most boxes are
             # decided by them and never need a feasible value.
+            # In grid units (U = (X - origin) / spacing + 1/2, see TranslationSearches):
+            # node (a, b, c) sits at u = (a, b, c) + 1/2 and the point's cell is floor(u).
+            # Without trimming the three bounds' sums are accumulated on the way.
+            s0, s1, s2 = c0 * inv, c1 * inv, c2 * inv
+            flat_distance = distance.reshape(-1)
+            r_b = reach[b]
+            spread_g = spread[g]
+            sum_low = 0.0
+            sum_lipschitz = 0.0
+            sum_joint = 0.0
             for i in range(n):
-                y0 = X[g, i, 0] + c0
-                y1 = X[g, i, 1] + c1
-                y2 = X[g, i, 2] + c2
-                a = min(max(int(np.floor((y0 - origin[0]) * inv + 0.5)), 0), size - 1)
-                bb = min(max(int(np.floor((y1 - origin[1]) * inv + 0.5)), 0), size - 1)
-                cc = min(max(int(np.floor((y2 - origin[2]) * inv + 0.5)), 0), size - 1)
-                e0 = y0 - (origin[0] + spacing * a)
-                e1 = y1 - (origin[1] + spacing * bb)
-                e2 = y2 - (origin[2] + spacing * cc)
-                r = distance[a, bb, cc] - np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * (1.0 + 1e-12)
-                lo[i] = r if r > 0.0 else 0.0
-                cand[i] = (a * size + bb) * size + cc
-            bound, low = _box_bound(lo, norms, reach[b], spread[g], delta[b], rotation_delta[g], inliers, work)
+                u0 = U[g, i, 0] + s0
+                u1 = U[g, i, 1] + s1
+                u2 = U[g, i, 2] + s2
+                a = min(max(int(np.floor(u0)), 0), size - 1)
+                bb = min(max(int(np.floor(u1)), 0), size - 1)
+                cc = min(max(int(np.floor(u2)), 0), size - 1)
+                e0 = u0 - 0.5 - a
+                e1 = u1 - 0.5 - bb
+                e2 = u2 - 0.5 - cc
+                cell = (a * size + bb) * size + cc
+                r = max(flat_distance[cell] - spacing * np.sqrt(e0 * e0 + e1 * e1 + e2 * e2) * (1.0 + 1e-12), 0.0)
+                lo[i] = r
+                cand[i] = cell
+                # Branch-free: max() compiles to a select.
+                q = max(r - r_b, 0.0)
+                w = max(q - spread_g * norms[i], 0.0)
+                sum_low += r * r
+                sum_lipschitz += q * q
+                sum_joint += w * w
+            if inliers == n:
+                low = sum_low
+                bound = max(sum_low - delta[b], sum_lipschitz, sum_joint + rotation_delta[g])
+            else:
+                bound, low = _box_bound(lo, norms, r_b, spread_g, delta[b], rotation_delta[g], inliers, work)
+            bound = max(bound, inherited[b])
             if bound > threshold[b]:
                 lower_out[b] = bound
                 value_out[b] = np.inf
@@ -248,7 +310,7 @@ def _translation_kernel(X, norms, group, centres, reach, delta, spread, rotation
             high = _smallest_sum(work, inliers)
             bound, low = _box_bound(lo, norms, reach[b], spread[g], delta[b], rotation_delta[g], inliers, work)
             exact = high - low <= 0.0
-        lower_out[b] = max(bound, 0.0)
+        lower_out[b] = max(bound, inherited[b], 0.0)
         value_out[b] = high
         exact_out[b] = exact
     return queries
@@ -302,6 +364,9 @@ class TranslationSearches:
         #: Per group: boxes whose bound exceeds this cannot matter to the outer test.
         self.threshold = np.asarray(threshold, dtype=np.float64)
         self.X = np.ascontiguousarray(X, dtype=np.float64)
+        origin, spacing = context.grid_arrays()[:2]
+        #: The rotated fragment in the distance grid's units, shifted by half a cell (the kernel's look-ups).
+        self.U = np.ascontiguousarray((self.X - origin) / spacing + 0.5)
         self.groups = len(X)
         #: ``||S - I||_op = 2 sin(theta / 2)`` of each group's rotation cube.
         self.spread = 2.0 * np.sin(0.5 * cube_angle(rotation_half_edge))
@@ -331,13 +396,17 @@ class TranslationSearches:
         exact = np.zeros(m, dtype=np.bool_)
         centres = np.ascontiguousarray(boxes.centres)
         precision = np.broadcast_to(tolerance, (self.groups,))[boxes.group].copy()
+        # The bound a box inherits (in units of F*, see the module docstring), in this search's units.
+        inherited = np.full(m, -np.inf)
+        if "bound" in parent_state:
+            inherited = parent_state["bound"][boxes.parent] + self.rotation_delta[boxes.group]
         shared = (c.inliers, c.use_grid, c.index.points, *c.grid_arrays(), *c.index.tree.arrays)
 
         def run(block: slice) -> int:
             # Row slices are contiguous views: the kernel writes each box's results in place.
-            return _translation_kernel(self.X, c.norms, boxes.group[block], centres[block], reach[block],
+            return _translation_kernel(self.X, self.U, c.norms, boxes.group[block], centres[block], reach[block],
                                        delta[block], self.spread, self.rotation_delta, threshold[block],
-                                       target[block], precision[block], *shared,
+                                       target[block], precision[block], inherited[block], *shared,
                                        lower[block], value[block], exact[block])
 
         workers = max(1, min(c.workers, m // PARALLEL_BOXES))
@@ -349,14 +418,17 @@ class TranslationSearches:
             edges = np.linspace(0, m, workers + 1).astype(int)
             futures = [_pool(workers).submit(run, slice(edges[k], edges[k + 1])) for k in range(workers)]
             queries = sum(f.result() for f in futures)
+        # Boxes decided by the bound they inherit cost no look-up: screened, not spent.
+        screened = int(np.count_nonzero(inherited > threshold))
         if bounds:
-            c.inner_evaluations += m
-            c.budget.spend(m)
+            c.inner_evaluations += m - screened
+            c.budget.spend(m - screened)
         c.exact_evaluations += int(np.count_nonzero(exact))
         c.exact_queries += int(queries)
         # A box above its group's threshold is decided: keep its bound, never split it.
-        return Evaluation(lower=lower, value=value, state={"translation": boxes.centres.copy()}, evaluations=m,
-                          split=lower <= threshold)
+        state = {"translation": boxes.centres.copy(), "bound": lower - self.rotation_delta[boxes.group]}
+        return Evaluation(lower=lower, value=value, state=state, evaluations=m - screened, split=lower <= threshold,
+                          screened=screened)
 
 
 class RotationSearch:
@@ -369,10 +441,17 @@ class RotationSearch:
     #: translation boxes, and every box keeps a valid bound when it runs out.
     spends_budget = True
 
-    def __init__(self, context: _Context, *, reflection: bool):
+    def __init__(self, context: _Context, *, reflection: bool, inherit: bool = True):
         self.context = context
         self.reflection = reflection
         self.outer_evaluations = 0
+        #: Start each cube's inner search from its parent's leaves (else from the whole translation box).
+        self.inherit = inherit
+        #: Leaves of the inner searches, by id (the cubes' state ``"leaves"``): ``(centres, half_widths, bound)``
+        #: of the translation boxes, bounds in units of ``F*``, and the floor of the rest.
+        self._leaves: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, float]] = {}
+        self._next_leaves = 0
+        self._round_parents = None
 
     @property
     def deadline(self) -> float | None:
@@ -405,11 +484,17 @@ class RotationSearch:
             bound = parent_state["bound"][parent] if "bound" in parent_state else np.full(m, -np.inf)
             bound = np.where(boxes.parent >= 0, bound, -np.inf)
             return Evaluation(lower=bound, value=np.full(m, np.inf), split=np.zeros(m, dtype=bool),
-                              state={"rotation": rotations, "translation": np.zeros((m, 3)), "bound": bound})
+                              state={"rotation": rotations, "translation": np.zeros((m, 3)), "bound": bound,
+                                     "leaves": np.full(m, -1, np.int64)})
         ub = float(incumbent[0])
         tol = float(tolerance[0])
         h = boxes.half_widths[:, 0]
         delta = rotation_delta(h, c.rotation_constant, ub)
+        self._forget_leaves(parent_state)
+        leaf_ids = np.full(m, -1, dtype=np.int64)
+        if "leaves" in parent_state:
+            has = boxes.parent >= 0
+            leaf_ids[has] = parent_state["leaves"][boxes.parent[has]]
         # An inner lower bound above ub + Delta_R discards the rotation cube,
         # one above ub + Delta_R - tol settles it: boxes beyond that never matter.
         decided = ub + delta - tol
@@ -432,6 +517,8 @@ class RotationSearch:
             skip[rows] = value[rows] <= decided[rows]
             lower[skip] = parent_state["bound"][boxes.parent[skip]]
             run = ~skip
+        # A skipped cube keeps its parent's leaves (their bounds hold on it).
+        own_leaves = np.where(run, -1, leaf_ids)
         evaluations = 0
         todo = np.flatnonzero(run)
         for s in range(0, len(todo), OUTER_CHUNK):
@@ -444,19 +531,64 @@ class RotationSearch:
             inner = TranslationSearches(c, X[rows], h[rows], delta[rows], decided[rows])
             warm = {}
             if np.isfinite(value[rows]).all():
-                warm = {"incumbent": value[rows], "incumbent_state": {"translation": translations[rows]}}
+                warm = {"incumbent": value[rows],
+                        "incumbent_state": {"translation": translations[rows], "bound": np.full(len(rows), -np.inf)}}
+            start = self._start(leaf_ids[rows], delta[rows]) if self.inherit else None
             # The deadline reaches the inner searches: a search it stops keeps a valid bound.
             result = search(inner, rtol=0.0, atol=np.maximum(0.5 * tol, 0.25 * delta[rows]),
-                            stop_above=decided[rows], chunk=INNER_CHUNK, deadline=self.deadline, **warm)
+                            stop_above=decided[rows], chunk=INNER_CHUNK, deadline=self.deadline,
+                            retain=decided[rows] if self.inherit else None, start=start, **warm)
             evaluations += result.evaluations
             lower[rows] = result.lower - delta[rows]
+            if self.inherit:
+                own_leaves[rows] = self._keep(result.leaves, delta[rows])
             better = result.upper < value[rows]
             value[rows] = np.minimum(value[rows], result.upper)
             if "translation" in result.best_state:
                 translations[rows[better]] = result.best_state["translation"][better]
         self.outer_evaluations += int(len(todo))
         return Evaluation(lower=lower, value=value, evaluations=evaluations + m - len(todo),
-                          state={"rotation": rotations, "translation": translations, "bound": lower.copy()})
+                          state={"rotation": rotations, "translation": translations, "bound": lower.copy(),
+                                 "leaves": own_leaves})
+
+    # -- inherited inner frontiers -----------------------------------------------
+
+    def _forget_leaves(self, parent_state) -> None:
+        # A new round splits new parents: only their leaves can be inherited from now on.
+        if parent_state is self._round_parents:
+            return
+        self._round_parents = parent_state
+        needed = set(np.asarray(parent_state.get("leaves", []), dtype=np.int64).tolist())
+        for key in [key for key in self._leaves if key not in needed]:
+            del self._leaves[key]
+
+    def _keep(self, leaves: Leaves, delta: np.ndarray) -> np.ndarray:
+        """Store each group's leaves (bounds to units of ``F*``); their ids, per group."""
+        G = len(delta)
+        ids = np.arange(self._next_leaves, self._next_leaves + G, dtype=np.int64)
+        self._next_leaves += G
+        edges = np.searchsorted(leaves.boxes.group, np.arange(G + 1))
+        for g in range(G):
+            rows = slice(edges[g], edges[g + 1])
+            self._leaves[int(ids[g])] = (leaves.boxes.centres[rows], leaves.boxes.half_widths[rows],
+                                         leaves.state["bound"][rows] if "bound" in leaves.state
+                                         else leaves.lower[rows] - delta[g], float(leaves.floor[g] - delta[g]))
+        return ids
+
+    def _start(self, ids: np.ndarray, delta: np.ndarray) -> Leaves | None:
+        """The inner searches' start: each cube's parent's leaves, bounds in this cube's units."""
+        if np.any(ids < 0) or any(int(i) not in self._leaves for i in ids):
+            return None
+        parts = [self._leaves[int(i)] for i in ids]
+        counts = np.array([len(p[0]) for p in parts], dtype=np.int64)
+        group = np.repeat(np.arange(len(ids), dtype=np.int64), counts)
+        centres = np.concatenate([p[0] for p in parts]).reshape(-1, 3)
+        half = np.concatenate([p[1] for p in parts]).reshape(-1, 3)
+        bound = np.concatenate([p[2] for p in parts])
+        floor = np.array([p[3] for p in parts]) + delta
+        boxes = Boxes(centres, half, group, np.zeros(len(group), np.int64), np.zeros(len(group), np.int64),
+                      np.full(len(group), -1, np.int64))
+        return Leaves(boxes, bound + delta[group], {"translation": centres.copy(), "bound": bound}, floor)
 
     def polish(self, values, state, group):
         """ICP (exact closest points) from the round's best rotation cube: an early, exact incumbent."""
@@ -464,7 +596,8 @@ class RotationSearch:
         R, t, energy, iterations = icp(c.P, c.index, state["rotation"][0], state["translation"][0], c.inliers,
                                        deadline=self.deadline)
         c.poses.append((energy, R, t))
-        return (np.array([energy]), {"rotation": R[None], "translation": t[None], "bound": state["bound"][:1]}, 0)
+        return (np.array([energy]), {"rotation": R[None], "translation": t[None], "bound": state["bound"][:1],
+                                     "leaves": np.full(1, -1, np.int64)}, 0)
 
 
 # ---------------------------------------------------------------------------
@@ -749,6 +882,15 @@ def locality_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     return np.argsort(code, kind="stable")
 
 
+def fit_context(P: np.ndarray, index: ModelIndex, inliers: int, *, workers: int = 1) -> _Context:
+    """What the two searches of a fit share: the centred fragment ``P`` (``n x 3``), the model's index, the
+    bounds' constants and the translation box (:func:`~morphoalign.registration.fragment.bounds.translation_box`)."""
+    box_centre, box_half = translation_box(index.points, P, inliers)
+    return _Context(P=P, index=index, inliers=inliers, rotation_constant=rotation_constant(P),
+                    outlier_sum=outlier_norm_sum(P, inliers), box_centre=box_centre, box_half=box_half,
+                    use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
+
+
 def inlier_count(n: int, trim: float) -> int:
     """``k = n - floor(trim n)``, at least 1."""
     return max(1, n - int(np.floor(trim * n + 1e-12)))
@@ -785,9 +927,9 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
         Budget in closest-point look-ups, ``n`` per translation box: the search
         stops after ``floor(max_lookups / n)`` boxes (the smaller budget of the
         two counts), ``certified=False`` with the gap reached.  The default
-        :data:`MAX_LOOKUPS` ends a 100-point half-tooth fragment of a real
-        molar in about a minute and a half on two cores; None (with
-        ``max_evaluations`` None) searches until certified.
+        :data:`MAX_LOOKUPS` certifies 200-point fragments of 20% of a real
+        molar (25 to 35 s on two cores); None (with ``max_evaluations``
+        None) searches until certified.
     time_limit : float, optional
         Budget in seconds from the call (the seed's ICP, the final exact
         evaluation and the model's index included; pass ``index`` to keep the
@@ -843,10 +985,7 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     P = P0[order] - centroid
     n = len(P)
     k = inlier_count(n, trim)
-    box_centre, box_half = translation_box(Q, P, k)
-    context = _Context(P=P, index=index, inliers=k, rotation_constant=rotation_constant(P),
-                       outlier_sum=outlier_norm_sum(P, k), box_centre=box_centre, box_half=box_half,
-                       use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
+    context = fit_context(P, index, k, workers=workers)
 
     budget = max_evaluations
     if max_lookups is not None:
@@ -855,10 +994,10 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
     deadline = context.budget.deadline
     R_seed, t_seed, e_seed = seed(P, Q, index, k, reflection=reflection, deadline=deadline, poses=context.poses)
 
-    outer = RotationSearch(context, reflection=reflection)
+    outer = RotationSearch(context, reflection=reflection, inherit=INHERIT_LEAVES)
     result = search(outer, rtol=rtol, atol=atol, chunk=OUTER_CHUNK * 4, budget=context.budget, incumbent=e_seed,
                     incumbent_state={"rotation": R_seed[None], "translation": t_seed[None],
-                                     "bound": np.full(1, -np.inf)})
+                                     "bound": np.full(1, -np.inf), "leaves": np.full(1, -1, np.int64)})
 
     R = np.asarray(result.best_state["rotation"][0], dtype=np.float64)
     t = np.asarray(result.best_state["translation"][0], dtype=np.float64)
