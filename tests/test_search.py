@@ -312,3 +312,15 @@ def test_the_floor_of_a_start_enters_the_lower_bound():
     resumed = search(WavyProblem(shift, 2), rtol=0.0, atol=1e-4, start=leaves)
     assert resumed.lower[0] <= low
     assert not resumed.certified[0] or resumed.upper[0] - low <= 1e-4
+
+
+def test_a_start_with_no_leaves_keeps_its_floor():
+    """Every box above ``retain``: no leaves, and a search started from them reports the floor, not more."""
+    shift = SHIFTS[0]
+    truth, _ = grid_minimum(shift, 2)
+    coarse = search(WavyProblem(shift, 2), rtol=0.0, atol=0.3, retain=-1e9)
+    assert len(coarse.leaves) == 0 and coarse.leaves.floor[0] <= truth + 1e-12
+    problem = WavyProblem(shift, 2)
+    resumed = search(problem, rtol=0.0, atol=1e-4, start=coarse.leaves)
+    assert problem.calls == 0
+    assert resumed.lower[0] == coarse.leaves.floor[0] and not resumed.certified[0]
