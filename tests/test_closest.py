@@ -111,3 +111,22 @@ def test_bad_grid_options():
         build_model_index(np.zeros((0, 3)))
     with pytest.raises(ValueError, match="grid"):
         grid_brackets(build_model_index(M, grid_size=None), M)
+
+
+@pytest.mark.parametrize("size", [8, 33])
+def test_cells_find_the_exact_closest_point_within_the_candidates_ball(size):
+    """Scanning the grid's cells from the grid's candidate gives the exact distance, near and far from the model."""
+    from morphoalign.registration.fragment.closest import nearest_in_cells_nb
+
+    rng = np.random.default_rng(3)
+    M = _model(rng)
+    Y = _queries(rng, 800)
+    index = build_model_index(M, grid_size=size)
+    lower, upper, candidate = grid_brackets(index, Y)
+    reference = reference_distances(M, Y)
+    grid = index.grid
+    assert np.array_equal(np.sort(grid.cell_index), np.arange(len(M)))
+    for y, up, j, d2_true in zip(Y, upper, candidate, reference):
+        d2, k = nearest_in_cells_nb(*grid.cells, grid.origin, grid.spacing, grid.size, y[0], y[1], y[2], up * up, j)
+        assert abs(d2 - d2_true) <= distance_rounding_bound(d2_true, power=2)
+        assert abs(np.sum((M[k] - y) ** 2) - d2) <= distance_rounding_bound(d2, power=2)

@@ -46,7 +46,7 @@ functions can be called from other jitted code.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -167,6 +167,20 @@ def _box_distance2(box, node, y0, y1, y2):
     return a * a + b * b + c * c
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _scan_nb(points, index, first, last, y0, y1, y2, best2, best):
+    """The nearest of rows ``first:last`` of ``points`` if nearer than ``best2``: ``(d^2, index)``."""
+    for p in range(first, last):
+        a = points[p, 0] - y0
+        b = points[p, 1] - y1
+        c = points[p, 2] - y2
+        d2 = a * a + b * b + c * c
+        if d2 < best2:
+            best2 = d2
+            best = index[p]
+    return best2, best
+
+
 @njit(cache=True, nogil=True)
 def nearest_nb(tree_points, tree_index, start, end, left, right, box,
                y0, y1, y2, best2, best, stack_node, stack_bound):
@@ -188,14 +202,7 @@ def nearest_nb(tree_points, tree_index, start, end, left, right, box,
             continue
         lo = left[node]
         if lo < 0:
-            for p in range(start[node], end[node]):
-                a = tree_points[p, 0] - y0
-                b = tree_points[p, 1] - y1
-                c = tree_points[p, 2] - y2
-                d2 = a * a + b * b + c * c
-                if d2 < best2:
-                    best2 = d2
-                    best = tree_index[p]
+            best2, best = _scan_nb(tree_points, tree_index, start[node], end[node], y0, y1, y2, best2, best)
             continue
         hi = right[node]
         bl = _box_distance2(box, lo, y0, y1, y2)
@@ -252,6 +259,13 @@ class DistanceGrid:
         Index of a closest model point of each node.
     build_seconds : float
         Wall-clock time of the build.
+    cell_start : ndarray of int32, shape (size^3 + 1,)
+        The model's points by the node nearest to them (each node's cell is the
+        cube of half-edge ``s / 2`` about it): those of node ``f`` (flat index)
+        are rows ``cell_start[f]:cell_start[f + 1]`` of ``cell_points``.
+    cell_points : ndarray, shape (m, 3)
+    cell_index : ndarray of int64, shape (m,)
+        Each row's index in the model.
     """
 
     origin: np.ndarray
@@ -260,11 +274,20 @@ class DistanceGrid:
     distance: np.ndarray
     nearest: np.ndarray
     build_seconds: float
+    cell_start: np.ndarray = field(default_factory=lambda: np.zeros(1, np.int32))
+    cell_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    cell_index: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def nbytes(self) -> int:
-        """Memory of the two node arrays (bytes)."""
-        return int(self.distance.nbytes + self.nearest.nbytes)
+        """Memory of the node arrays and the cells (bytes)."""
+        return int(self.distance.nbytes + self.nearest.nbytes + self.cell_start.nbytes + self.cell_points.nbytes
+                   + self.cell_index.nbytes)
+
+    @property
+    def cells(self) -> tuple:
+        """``(cell_start, cell_points, cell_index)`` in the order :func:`nearest_in_cells_nb` takes them."""
+        return (self.cell_start, self.cell_points, self.cell_index)
 
     @property
     def arrays(self) -> tuple:
@@ -335,8 +358,40 @@ def build_distance_grid(model: np.ndarray, tree: KDTree, *, size: int = GRID_SIZ
     # float32 rounding may round up; the bound needs D <= d.
     up = distance.astype(np.float64) > exact
     distance[up] = np.nextafter(distance[up], np.float32(-np.inf))
+    # The points by their nearest node (clamped: every point is inside the grid's box anyway).
+    node = np.clip(np.floor((model - origin) / spacing + 0.5).astype(np.int64), 0, size - 1)
+    flat = (node[:, 0] * size + node[:, 1]) * size + node[:, 2]
+    order = np.argsort(flat, kind="stable")
+    cell_start = np.searchsorted(flat[order], np.arange(size**3 + 1)).astype(np.int32)
     return DistanceGrid(origin=origin, spacing=float(spacing), size=int(size), distance=distance,
-                        nearest=nearest, build_seconds=time.perf_counter() - t0)
+                        nearest=nearest, build_seconds=time.perf_counter() - t0, cell_start=cell_start,
+                        cell_points=np.ascontiguousarray(model[order]), cell_index=order.astype(np.int64))
+
+
+@njit(cache=True, nogil=True)
+def nearest_in_cells_nb(cell_start, cell_points, cell_index, origin, spacing, size, y0, y1, y2, best2, best):
+    """Exact closest point of ``y`` within the ball of squared radius ``best2`` (candidate ``best``), by cells.
+
+    Every model point within ``r = sqrt(best2)`` of ``y`` lies in a node cell
+    whose index range per axis is ``floor((y -+ r - origin) / s + 1/2)``
+    (clamped to the grid): those cells are scanned.  Returns ``(d^2, index)``
+    as :func:`nearest_nb`; ``O(((2 r / s) + 2)^3)`` cells, so meant for
+    ``r`` of a few spacings (the k-d tree serves the rest).
+    """
+    r = np.sqrt(best2) * (1.0 + 1e-12)
+    inv = 1.0 / spacing
+    a0 = min(max(int(np.floor((y0 - r - origin[0]) * inv + 0.5)), 0), size - 1)
+    a1 = min(max(int(np.floor((y0 + r - origin[0]) * inv + 0.5)), 0), size - 1)
+    b0 = min(max(int(np.floor((y1 - r - origin[1]) * inv + 0.5)), 0), size - 1)
+    b1 = min(max(int(np.floor((y1 + r - origin[1]) * inv + 0.5)), 0), size - 1)
+    c0 = min(max(int(np.floor((y2 - r - origin[2]) * inv + 0.5)), 0), size - 1)
+    c1 = min(max(int(np.floor((y2 + r - origin[2]) * inv + 0.5)), 0), size - 1)
+    for a in range(a0, a1 + 1):
+        for b in range(b0, b1 + 1):
+            row = (a * size + b) * size
+            best2, best = _scan_nb(cell_points, cell_index, cell_start[row + c0], cell_start[row + c1 + 1],
+                                   y0, y1, y2, best2, best)
+    return best2, best
 
 
 @njit(cache=True, nogil=True)

@@ -129,6 +129,7 @@ from morphoalign.registration.fragment.closest import (
     GRID_SIZE,
     ModelIndex,
     build_model_index,
+    nearest_in_cells_nb,
     nearest_nb,
 )
 from morphoalign.registration.fragment.icp import icp, trimmed_energy
@@ -146,6 +147,9 @@ RESOLUTION = 1e-12
 _STACK = 128
 #: Fewest translation boxes per thread worth a thread of their own.
 PARALLEL_BOXES = 256
+#: Exact closest points of a point whose candidate lies within this many grid spacings are found by scanning the
+#: grid's cells (at most ``(2 CELL_REACH + 2)^3`` of them), farther ones by the k-d tree.
+CELL_REACH = 3.0
 #: Default budget of :func:`fit_fragment` in closest-point look-ups: translation boxes times fragment points
 #: (a box costs ``n`` grid look-ups).  Enough for 200-point plane-cut fragments of 20% of a real molar
 #: (``benchmarks/results/fragment_real.txt``: they need 3.2e9 to 3.8e9), 25 to 35 s on two cores.
@@ -195,8 +199,8 @@ def _box_bound(lo, norms, reach, spread, delta, rotation_delta_g, inliers, work)
 
 @njit(cache=True, nogil=True)
 def _translation_kernel(X, U, norms, group, centres, reach, delta, spread, rotation_delta, threshold, target,
-                        precision, inherited, inliers, use_grid, model, origin, spacing, distance, nearest,
-                        tree_points, tree_index, start, end, left, right, box,
+                        precision, inherited, inliers, use_grid, cell_reach, model, origin, spacing, distance,
+                        nearest, cell_start, cell_points, cell_index, tree_points, tree_index, start, end, left, right, box,
                         lower_out, value_out, exact_out):
     n = X.shape[1]
     lo = np.empty(n)
@@ -291,9 +295,15 @@ def _translation_kernel(X, U, norms, group, centres, reach, delta, spread, rotat
             order = np.argsort(-work)
             for j in range(n):
                 i = order[j]
-                d2, _ = nearest_nb(tree_points, tree_index, start, end, left, right, box,
-                                   X[g, i, 0] + c0, X[g, i, 1] + c1, X[g, i, 2] + c2,
-                                   up[i] * up[i], cand[i], stack_node, stack_bound)
+                if use_grid and up[i] <= cell_reach:
+                    # A small ball: the model's points by cell beat a descent of the tree.
+                    d2, _ = nearest_in_cells_nb(cell_start, cell_points, cell_index, origin, spacing, size,
+                                                X[g, i, 0] + c0, X[g, i, 1] + c1, X[g, i, 2] + c2,
+                                                up[i] * up[i], cand[i])
+                else:
+                    d2, _ = nearest_nb(tree_points, tree_index, start, end, left, right, box,
+                                       X[g, i, 0] + c0, X[g, i, 1] + c1, X[g, i, 2] + c2,
+                                       up[i] * up[i], cand[i], stack_node, stack_bound)
                 queries += 1
                 lo[i] = np.sqrt(d2)
                 up[i] = lo[i]
@@ -345,8 +355,9 @@ class _Context:
     def grid_arrays(self) -> tuple:
         grid = self.index.grid
         if grid is None:
-            return (np.zeros(3), 1.0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1), np.int32))
-        return grid.arrays
+            return (np.zeros(3), 1.0, np.zeros((1, 1, 1), np.float32), np.zeros((1, 1, 1), np.int32),
+                    np.zeros(2, np.int32), np.zeros((0, 3)), np.zeros(0, np.int64))
+        return grid.arrays + grid.cells
 
 
 class TranslationSearches:
@@ -400,7 +411,8 @@ class TranslationSearches:
         inherited = np.full(m, -np.inf)
         if "bound" in parent_state:
             inherited = parent_state["bound"][boxes.parent] + self.rotation_delta[boxes.group]
-        shared = (c.inliers, c.use_grid, c.index.points, *c.grid_arrays(), *c.index.tree.arrays)
+        grid = c.grid_arrays()
+        shared = (c.inliers, c.use_grid, CELL_REACH * grid[1], c.index.points, *grid, *c.index.tree.arrays)
 
         def run(block: slice) -> int:
             # Row slices are contiguous views: the kernel writes each box's results in place.
