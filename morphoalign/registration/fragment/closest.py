@@ -33,7 +33,15 @@ to lie inside the grid, so the bracket holds everywhere, and inside the grid
 Go-ICP's transform (whose correction term is left out), the bracket is what
 the search uses, so a certificate computed from it holds for exact distances.
 
-Memory: 8 bytes per node (``size = 128``: 16.8 MB; ``300``: 216 MB).  Build:
+**Cells**: the grid also holds the model's points sorted by their nearest node
+(each node's cell is the cube of half-edge ``s / 2`` about it).  A query whose
+candidate lies at ``u(y)`` needs only the points within ``u(y)``, which lie in
+the cells whose node indices are ``floor((y -+ u(y) - origin) / s + 1/2)`` per
+axis: for ``u(y)`` of a few spacings scanning those cells
+(:func:`nearest_in_cells_nb`) is exact and cheaper than a descent of the tree.
+
+Memory: 12 bytes per node (``size = 128``: 25 MB; ``300``: 324 MB) and the sorted
+model (32 bytes per point).  Build:
 one seeded exact query per node, visited in raster order so that the previous
 node's closest point seeds the next (``O(size^3 log m)``; measured in
 ``benchmarks/bench_closest_point.py``).
