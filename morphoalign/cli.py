@@ -716,7 +716,7 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     click.option("--max-lookups", "max_lookups", type=click.FloatRange(min=0.0), default=float(MAX_LOOKUPS),
                  show_default=True, metavar="N",
                  help="Budget per fragment in closest-point look-ups (translation boxes times --points; the default "
-                      "is enough to certify 200-point fragments of 20% of a real molar, in 25-35 s on two cores); a fit "
+                      "is enough to certify 200-point fragments of 20% of a real molar, in 22-29 s on two cores); a fit "
                       "that runs out is reported uncertified, with the gap reached. 0: no budget."),
     workers_option(2, "Threads sharing the translation boxes of each round (the results do not depend on it)."),
     quiet_option(),

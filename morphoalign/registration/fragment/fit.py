@@ -152,7 +152,7 @@ PARALLEL_BOXES = 256
 CELL_REACH = 3.0
 #: Default budget of :func:`fit_fragment` in closest-point look-ups: translation boxes times fragment points
 #: (a box costs ``n`` grid look-ups).  Enough for 200-point plane-cut fragments of 20% of a real molar
-#: (``benchmarks/results/fragment_real.txt``: they need 3.2e9 to 3.8e9), 25 to 35 s on two cores.
+#: (``benchmarks/results/fragment_real.txt``: they need 3.2e9 to 3.8e9), 22 to 29 s on two cores.
 MAX_LOOKUPS = 4_000_000_000
 #: Start each rotation cube's inner search from its parent's leaves (see the module docstring).
 INHERIT_LEAVES = True
@@ -210,6 +210,7 @@ def _translation_kernel(X, U, norms, group, centres, reach, delta, spread, rotat
     stack_node = np.empty(_STACK, dtype=np.int64)
     stack_bound = np.empty(_STACK)
     size = distance.shape[0]
+    flat_distance = distance.reshape(-1)
     inv = 1.0 / spacing
     queries = 0
     for b in range(centres.shape[0]):
@@ -229,7 +230,6 @@ def _translation_kernel(X, U, norms, group, centres, reach, delta, spread, rotat
             # node (a, b, c) sits at u = (a, b, c) + 1/2 and the point's cell is floor(u).
             # Without trimming the three bounds' sums are accumulated on the way.
             s0, s1, s2 = c0 * inv, c1 * inv, c2 * inv
-            flat_distance = distance.reshape(-1)
             r_b = reach[b]
             spread_g = spread[g]
             sum_low = 0.0
@@ -940,7 +940,7 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
         stops after ``floor(max_lookups / n)`` boxes (the smaller budget of the
         two counts), ``certified=False`` with the gap reached.  The default
         :data:`MAX_LOOKUPS` certifies 200-point fragments of 20% of a real
-        molar (25 to 35 s on two cores); None (with ``max_evaluations``
+        molar (22 to 29 s on two cores); None (with ``max_evaluations``
         None) searches until certified.
     time_limit : float, optional
         Budget in seconds from the call (the seed's ICP, the final exact
