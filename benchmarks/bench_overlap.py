@@ -81,13 +81,18 @@ def write_collection(folder: Path, n: int, count: int, removed: float) -> dict:
 
 
 def collection_rows(plan) -> list[str]:
-    rows = ["points specimens removed overlap  seconds certified  max_angle_deg  max_rms_position"]
+    from morphoalign.registration.partial import search as partial
+
+    rows = ["points specimens removed overlap  seconds certified  max_angle_deg  max_rms_position  partial search"]
     with tempfile.TemporaryDirectory() as tmp:
         for n, count, removed in plan:
             folder = Path(tmp) / f"in_{n}_{count}"
             truth = write_collection(folder, n, count, removed)
-            for overlap in (1.0, round(1.0 - 2 * removed, 6)):
-                out = Path(tmp) / f"out_{n}_{count}_{overlap:g}"
+            # Below 1, the default (nested) partial search and the six-dimensional one, side by side.
+            for overlap, nested in ((1.0, None), (round(1.0 - 2 * removed, 6), None), (round(1.0 - 2 * removed, 6),
+                                                                                        False)):
+                partial.NESTED = nested
+                out = Path(tmp) / f"out_{n}_{count}_{overlap:g}_{nested}"
                 start = time.perf_counter()
                 align_collection(folder, out, points=n, sampling="vertices", overlap=overlap, workers=1, quiet=True,
                                  time_limit=TIME_LIMIT)
@@ -95,9 +100,11 @@ def collection_rows(plan) -> list[str]:
                 result = read_results(out)
                 certified = sum(p.certified for p in result.pairs.values())
                 angle, position = errors_against_truth(result, truth)
+                kind = "-" if overlap == 1.0 else ("six-dimensional" if nested is False else "nested")
                 rows.append(f"{n:6d} {count:9d} {removed:7.2f} {overlap:7.2f} {seconds:8.2f} {certified:4d}/"
-                            f"{len(result.pairs):<4d} {angle:14.3g} {position:17.3g}")
+                            f"{len(result.pairs):<4d} {angle:14.3g} {position:17.3g}  {kind}")
                 print(rows[-1], flush=True)
+    partial.NESTED = None
     return rows
 
 

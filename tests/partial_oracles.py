@@ -7,6 +7,9 @@ from itertools import combinations, permutations
 
 import numpy as np
 from registration_oracles import energy_rounding_bound
+from scipy.spatial.transform import Rotation
+
+from morphoalign.assignment.partial import scipy_partial_assignment
 
 
 @dataclass
@@ -76,3 +79,33 @@ def reports_its_energy(result, X: np.ndarray, Y: np.ndarray) -> bool:
     diff = X[matched] @ np.asarray(result.rotation).T + result.translation - Y[result.permutation[matched]]
     direct = float(np.sum(diff * diff))
     return abs(result.energy - direct) <= energy_rounding_bound(direct, X[matched], Y[result.permutation[matched]])
+
+
+def expm(r):
+    """The rotation of exponential coordinates ``r``."""
+    return Rotation.from_rotvec(r).as_matrix()
+
+
+def F(X, Y, k, R, t):
+    """min over k-matchings at a fixed motion, by scipy on the padded problem (independent of our kernel)."""
+    C = (((X @ R.T + t)[:, None, :] - Y[None, :, :]) ** 2).sum(-1)
+    return scipy_partial_assignment(C, k)[1]
+
+
+def G(X, Y, matchings, R):
+    """min over t and k-matchings at a fixed rotation, by enumeration, and the minimising translation."""
+    xs = X[matchings[:, 0]] @ R.T
+    ys = Y[matchings[:, 1]]
+    d = (xs - xs.mean(axis=1, keepdims=True)) - (ys - ys.mean(axis=1, keepdims=True))
+    energies = np.sum(d * d, axis=(1, 2))
+    m = int(np.argmin(energies))
+    return float(energies[m]), ys[m].mean(0) - xs[m].mean(0)
+
+
+def shared_part_problem(rng, nx, ny, k):
+    """A shared part under a random motion, plus unrelated points and noise (centred clouds)."""
+    X = rng.normal(size=(nx, 3)) * [1.4, 1.0, 0.6]
+    R, t = expm(rng.normal(size=3)), rng.normal(size=3)
+    Y = rng.normal(size=(ny, 3))
+    Y[:k] = X[:k] @ R.T + t + 0.1 * rng.normal(size=(k, 3))
+    return centred(X), centred(Y[rng.permutation(ny)])

@@ -4,43 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from partial_oracles import all_matchings, brute_force_partial, centred
+from partial_oracles import F, G, all_matchings, brute_force_partial, centred, expm, shared_part_problem
 from registration_oracles import energy_rounding_bound
 from scipy.spatial.transform import Rotation
 
-from morphoalign.assignment.partial import scipy_partial_assignment
 from morphoalign.registration.partial.bounds import largest_squares, make_partial_bound, subset_mean_bound, translation_box
 from morphoalign.registration.partial.fit import fit_matched, partial_energy
 from morphoalign.registration.procrustes import procrustes_rotation
 
-
-def expm(r):
-    return Rotation.from_rotvec(r).as_matrix()
-
-
-def F(X, Y, k, R, t):
-    """min over k-matchings at a fixed motion, by scipy on the padded problem (independent of our kernel)."""
-    C = (((X @ R.T + t)[:, None, :] - Y[None, :, :]) ** 2).sum(-1)
-    return scipy_partial_assignment(C, k)[1]
-
-
-def G(X, Y, matchings, R):
-    """min over t and k-matchings at a fixed rotation, by enumeration, and the minimising translation."""
-    xs = X[matchings[:, 0]] @ R.T
-    ys = Y[matchings[:, 1]]
-    d = (xs - xs.mean(axis=1, keepdims=True)) - (ys - ys.mean(axis=1, keepdims=True))
-    energies = np.sum(d * d, axis=(1, 2))
-    m = int(np.argmin(energies))
-    return float(energies[m]), ys[m].mean(0) - xs[m].mean(0)
-
-
-def tiny_problem(rng, nx, ny, k):
-    """A shared part under a random motion, plus unrelated points, noise."""
-    X = rng.normal(size=(nx, 3)) * [1.4, 1.0, 0.6]
-    R, t = expm(rng.normal(size=3)), rng.normal(size=3)
-    Y = rng.normal(size=(ny, 3))
-    Y[:k] = X[:k] @ R.T + t + 0.1 * rng.normal(size=(k, 3))
-    return centred(X), centred(Y[rng.permutation(ny)])
+tiny_problem = shared_part_problem
 
 
 def test_fit_matched_is_optimal_for_its_matching():

@@ -210,7 +210,7 @@ class PartialAssignment:
 
 
 @njit(cache=True, nogil=True)
-def _sum_smallest(values, k):
+def sum_smallest_nb(values, k):
     """Sum of the ``k`` smallest entries (``O(m log m)``)."""
     if k == 0:
         return 0.0
@@ -244,7 +244,7 @@ def partial_dual_bound_nb(cost, k, prices):
         a = abs(prices[j])
         if a > vmax:
             vmax = a
-    total = _sum_smallest(u, k) + _sum_smallest(prices.copy(), k)
+    total = sum_smallest_nb(u, k) + sum_smallest_nb(prices.copy(), k)
     # Each u_i is one rounded subtraction; the 2k-term sum adds 2k roundings
     # of partial sums bounded by 2 k (cmax + vmax).
     margin = 4.0 * (k + 2) * _U * k * (cmax + 2.0 * vmax)

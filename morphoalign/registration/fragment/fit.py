@@ -117,7 +117,6 @@ from numba import njit
 
 from morphoalign.registration.bijective.bounds import cube_angle
 from morphoalign.registration.bijective.evaluate import _pool
-from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.fragment.bounds import (
     outlier_norm_sum,
     rotation_constant,
@@ -136,6 +135,7 @@ from morphoalign.registration.fragment.icp import icp, trimmed_energy
 from morphoalign.registration.fragment.seed import seed
 from morphoalign.registration.geometry import angle_between
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
+from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, in_rotation_ball
 from morphoalign.registration.search import Boxes, Budget, Evaluation, Leaves, check_search_options, search
 
 #: Rotation cubes whose inner searches run together (one engine call).
@@ -474,16 +474,13 @@ class RotationSearch:
         return self.context.budget.exhausted()
 
     def roots(self) -> Boxes:
-        copies = 2 if self.reflection else 1
-        return Boxes.roots(np.zeros((copies, 3)), np.pi, component=np.arange(copies))
+        return cube_roots(self.reflection)
 
     def admissible(self, boxes: Boxes) -> np.ndarray:
-        gap = np.maximum(np.abs(boxes.centres) - boxes.half_widths, 0.0)
-        return np.sum(gap * gap, axis=1) <= np.pi * np.pi
+        return in_rotation_ball(boxes)
 
     def rotations(self, boxes: Boxes) -> np.ndarray:
-        signs = np.where(boxes.component == 1, -1.0, 1.0)
-        return signs[:, None, None] * rotations_from_exponential(boxes.centres)
+        return cube_rotations(boxes)
 
     def evaluate(self, boxes: Boxes, parent_state, incumbent, tolerance) -> Evaluation:
         c = self.context

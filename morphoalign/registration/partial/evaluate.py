@@ -17,6 +17,7 @@ from morphoalign.assignment.partial import (
     clock_nb,
     partial_assignment_nb,
     partial_dual_bound_nb,
+    sum_smallest_nb,
 )
 
 #: Unit roundoff of float64.
@@ -52,12 +53,27 @@ def _cost_matrix_nb(X, Y, R, t, C):
 
 
 @njit(cache=True, nogil=True)
+def _screened_nb(b, bound, delta, p, parent_prices, status, lower, value, prices, centre_lower):
+    """Record box ``b`` as decided without a solve by ``bound`` (on the exact ``F`` at its centre)."""
+    status[b] = SCREENED
+    centre_lower[b] = bound
+    lower[b] = max(bound - delta, 0.0)
+    value[b] = np.inf
+    if p >= 0 and parent_prices.shape[0] > 0:
+        # its parent's prices, for whatever evaluates it next
+        for j in range(prices.shape[1]):
+            prices[b, j] = parent_prices[p, j]
+
+
+@njit(cache=True, nogil=True)
 def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices,
-                      screen, status, lower, value, row_to_col, prices, fit_rotation,
-                      fit_translation, deadline=np.inf):
+                      screen, inherited, fit_below, status, lower, value, row_to_col, prices, fit_rotation,
+                      fit_translation, centre_lower, centre_value, deadline=np.inf):
     """Bound ``F`` at ``m`` box centres (outputs written in place, see :func:`evaluate_boxes`)."""
     nx, ny = X.shape[0], Y.shape[0]
     C = np.empty((nx, ny))
+    row_min = np.empty(nx)
+    col_min = np.empty(ny)
     timed = deadline < np.inf
     work = 0
     for b in range(rotations.shape[0]):
@@ -70,23 +86,46 @@ def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, paren
                     lower[rest] = np.nan
                     value[rest] = np.inf
                 return
+        centre_value[b] = np.inf
+        p = parent_of[b]
+        if inherited[b] - deltas[b] > incumbent[b]:
+            # A bound carried from a nearby evaluation (a bound on the exact F)
+            # decides the box before any cost is computed.
+            _screened_nb(b, inherited[b], deltas[b], p, parent_prices, status, lower, value, prices, centre_lower)
+            continue
         R = rotations[b]
         cmax = _cost_matrix_nb(X, Y, R, translations[b], C)
         # float64 rounding of the costs (relative ~4u each) over k terms.
         rounding = 16.0 * (k + 4) * _U * k * cmax
         margin = deltas[b] + rounding
         # Discard iff F(c) - margin > incumbent.
-        threshold = incumbent + margin
-        p = parent_of[b]
+        threshold = incumbent[b] + margin
+        # Each matched pair costs at least its row's (and its column's) minimum:
+        # a bound from the cost matrix alone, which decides most far boxes.
+        for i in range(nx):
+            m = C[i, 0]
+            for j in range(1, ny):
+                m = min(m, C[i, j])
+            row_min[i] = m
+        for j in range(ny):
+            col_min[j] = C[0, j]
+        for i in range(1, nx):
+            for j in range(ny):
+                col_min[j] = min(col_min[j], C[i, j])
+        minima = max(sum_smallest_nb(row_min, k), sum_smallest_nb(col_min, k))
+        if minima > threshold:
+            _screened_nb(b, max(minima - rounding, inherited[b]), deltas[b], p, parent_prices, status, lower, value,
+                         prices, centre_lower)
+            continue
         if screen and p >= 0:
             bound = partial_dual_bound_nb(C, k, parent_prices[p])
             if bound > threshold:
-                status[b] = SCREENED
-                lower[b] = max(bound - margin, 0.0)
-                value[b] = np.inf
+                _screened_nb(b, max(bound - rounding, inherited[b]), deltas[b], p, parent_prices, status, lower, value,
+                             prices, centre_lower)
                 continue
         rec = partial_assignment_nb(C, k, threshold, deadline)
-        lower[b] = max(rec.lower - margin, 0.0)
+        centre_lower[b] = max(rec.lower - rounding, inherited[b])
+        lower[b] = max(centre_lower[b] - deltas[b], 0.0)
         for j in range(ny):
             prices[b, j] = rec.prices[j]
         if rec.stop == STOP_TIME:
@@ -100,10 +139,11 @@ def evaluate_boxes_nb(X, Y, k, rotations, translations, deltas, incumbent, paren
             value[b] = np.inf
             continue
         status[b] = SOLVED
+        centre_value[b] = rec.cost
         for i in range(nx):
             row_to_col[b, i] = rec.row_to_col[i]
-        if lower[b] > incumbent:
-            # discarded after all: no fit needed, its matching is far from the best
+        if lower[b] > incumbent[b] or rec.cost > fit_below[b]:
+            # discarded after all, or too far from the best for its fit to be worth one
             continue
         # The matching's own best motion (same component) is a feasible point
         # at least as good as the centre.
@@ -134,6 +174,12 @@ class BoxEvaluations:
     rotation : ndarray, shape (m, 3, 3)
         Best orthogonal map for the matching, with the determinant of the box's ``R_b``.
     translation : ndarray, shape (m, 3)
+    centre_lower : ndarray, shape (m,)
+        A certified lower bound on the exact ``F(R_b, t_b)`` (rounding of the
+        costs taken out): the solve's, the screening dual bound's or the
+        ``inherited`` one, whichever decided.
+    centre_value : ndarray, shape (m,)
+        ``F(R_b, t_b)`` itself for a solved box (the optimal matching's cost), ``inf`` otherwise.
     """
 
     status: np.ndarray
@@ -143,10 +189,13 @@ class BoxEvaluations:
     prices: np.ndarray
     rotation: np.ndarray
     translation: np.ndarray
+    centre_lower: np.ndarray
+    centre_value: np.ndarray
 
 
 def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_of, parent_prices, *,
-                   screen: bool = True, deadline: float | None = None) -> BoxEvaluations:
+                   screen: bool = True, inherited=None, fit_below=np.inf,
+                   deadline: float | None = None) -> BoxEvaluations:
     """Certified lower bounds of ``F(R, t) = min_M E(R, t, M)`` minus each box's ``delta``, and feasible values.
 
     For box ``b`` with centre motion ``(R_b, t_b)`` the cost matrix is
@@ -166,11 +215,18 @@ def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_o
     translations : ndarray, shape (m, 3)
     deltas : ndarray, shape (m,)
         Quasi-lower-bound margins of the boxes (energy units).
-    incumbent : float
+    incumbent : float or ndarray, shape (m,)
+        Discard level, one for all boxes or one per box.
     parent_of : ndarray of int64, shape (m,)
         Row of ``parent_prices`` for screening, ``-1`` for none.
     parent_prices : ndarray, shape (p, n_y)
     screen : bool
+    inherited : ndarray, shape (m,), optional
+        A lower bound on the exact ``F(R_b, t_b)`` already known (carried from
+        a nearby centre); a box it decides costs no cost matrix.
+    fit_below : float or ndarray, shape (m,)
+        Fit a solved matching's own motion only when its cost is at most this
+        (the fit is what offers incumbents; default: always).
     deadline : float, optional
         ``time.perf_counter()`` value: the clock is read every
         :data:`~morphoalign.assignment.partial.CLOCK_EVERY` cost entries
@@ -189,12 +245,17 @@ def evaluate_boxes(X, Y, k, rotations, translations, deltas, incumbent, parent_o
     m, nx, ny = len(rotations), len(X), len(Y)
     out = BoxEvaluations(status=np.zeros(m, np.int8), lower=np.zeros(m), value=np.full(m, np.inf),
                          row_to_col=np.full((m, nx), -1, np.int64), prices=np.zeros((m, ny)),
-                         rotation=np.zeros((m, 3, 3)), translation=np.zeros((m, 3)))
+                         rotation=np.zeros((m, 3, 3)), translation=np.zeros((m, 3)),
+                         centre_lower=np.zeros(m), centre_value=np.full(m, np.inf))
+    inherited = np.full(m, -np.inf) if inherited is None else np.asarray(inherited, dtype=np.float64)
     evaluate_boxes_nb(X, Y, int(k), np.ascontiguousarray(rotations, dtype=np.float64),
                       np.ascontiguousarray(translations, dtype=np.float64),
-                      np.ascontiguousarray(deltas, dtype=np.float64), float(incumbent),
+                      np.ascontiguousarray(deltas, dtype=np.float64),
+                      np.ascontiguousarray(np.broadcast_to(np.asarray(incumbent, dtype=np.float64), (m,))),
                       np.ascontiguousarray(parent_of, dtype=np.int64),
                       np.ascontiguousarray(parent_prices, dtype=np.float64), bool(screen),
+                      np.ascontiguousarray(np.broadcast_to(inherited, (m,))),
+                      np.ascontiguousarray(np.broadcast_to(np.asarray(fit_below, dtype=np.float64), (m,))),
                       out.status, out.lower, out.value, out.row_to_col, out.prices, out.rotation, out.translation,
-                      np.inf if deadline is None else float(deadline))
+                      out.centre_lower, out.centre_value, np.inf if deadline is None else float(deadline))
     return out

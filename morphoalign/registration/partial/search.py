@@ -30,8 +30,15 @@ The modules of the family: :mod:`~morphoalign.registration.partial.fit` (a fixed
 
 Algorithm
 ---------
-:func:`partial_search` runs the shared engine
-(:mod:`morphoalign.registration.search`) over :class:`PartialProblem`:
+When ``k < min(n_x, n_y)`` (:data:`NESTED`) :func:`partial_search` runs the nested search of
+:mod:`~morphoalign.registration.partial.nested`: rotation cubes bounded by
+the rotation-only bound ``4 sin^2(theta/2) B`` (no coupling to the
+translation), each evaluated by a translation search at its centre that
+starts from its parent's leaves; on real damaged molars it certifies pairs
+the six-dimensional search below leaves at a lower bound of 0 (measured in
+``benchmarks/results/partial_nested.txt``).  With a full match, or
+``nested=False``, it runs
+the shared engine (:mod:`morphoalign.registration.search`) over :class:`PartialProblem`:
 6-dimensional boxes of ``(r, t)`` (the translation in units scaled so that
 a unit of it weighs in ``Delta`` about as much as a radian), one copy per
 component of ``O(3)``, breadth first, each round bisecting every live box
@@ -66,6 +73,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from morphoalign.registration.partial.align import solve_partial
+from morphoalign.registration.partial.nested import nested_search
 
 #: Unit roundoff of float64.
 from morphoalign.registration.partial.problem import PartialProblem
@@ -104,11 +112,16 @@ class PartialSearch(SolverResult):
 
 #: Memory allowed for the live boxes' state (bytes); the default ``max_boxes`` follows from it.
 FRONTIER_MEMORY = 1 << 30
+#: Search rotation cubes, each with its translation search, rather than six-dimensional boxes: ``None`` decides by
+#: the matches (nested below ``min(n_x, n_y)``, where it certified real damaged molars the six-dimensional search
+#: did not; six-dimensional for a full match, 1.5x faster there: ``benchmarks/results/partial_nested.txt``).
+NESTED: bool | None = None
 
 
 def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, reflection: bool = True,
                    max_evaluations: int | None = None, deadline: float | None = None,
-                   max_boxes: int | None = None, polish_iterations: int = 20) -> PartialSearch:
+                   max_boxes: int | None = None, polish_iterations: int = 20,
+                   nested: bool | None = None) -> PartialSearch:
     """Certified minimum of the partial energy by qBnB over ``(r, t)`` (module docstring).
 
     Seeded with :func:`seed_partial`; the search is
@@ -131,6 +144,11 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
         Live boxes at most (default: what fits in :data:`FRONTIER_MEMORY`).
     polish_iterations : int
         Alternation steps from each round's best box (0: off).
+    nested : bool, optional
+        Search rotation cubes with an inner translation search each
+        (:mod:`~morphoalign.registration.partial.nested`) rather than
+        six-dimensional boxes; default :data:`NESTED`, or, where that is
+        ``None``, nested when ``k < min(n_x, n_y)``.
 
     Returns
     -------
@@ -141,6 +159,14 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
     X = np.ascontiguousarray(X, dtype=np.float64)
     Y = np.ascontiguousarray(Y, dtype=np.float64)
     seed = seed_partial(X, Y, k, reflection=reflection, deadline=deadline)
+    if nested is None:
+        nested = NESTED if NESTED is not None else k < min(len(X), len(Y))
+    if nested:
+        budget = None if max_evaluations is None else max(max_evaluations - seed.evaluations, 1)
+        result, context = nested_search(X, Y, k, seed, rtol=rtol, atol=atol, reflection=reflection,
+                                        max_evaluations=budget, deadline=deadline,
+                                        polish_iterations=polish_iterations)
+        return _result(result, seed, rtol, atol, screened=context.inner_screened)
     problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations, deadline=deadline)
     if max_boxes is None:
         max_boxes = max(1024, FRONTIER_MEMORY // (8 * (len(X) + len(Y)) + 256))
@@ -149,13 +175,18 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
     result = search(problem, rtol=rtol, atol=atol, max_evaluations=None if max_evaluations is None else
                     max(max_evaluations - seed.evaluations, 0), deadline=deadline, max_boxes=max_boxes,
                     selection="breadth", split="longest", chunk=256, incumbent=seed.energy, incumbent_state=state)
+    return _result(result, seed, rtol, atol, screened=result.screened)
+
+
+def _result(result, seed, rtol: float, atol: float, *, screened: int) -> PartialSearch:
+    """The engine's result as a :class:`PartialSearch` (state ``rotation``, ``translation``, ``row_to_col``)."""
     best = result.best_state
     found = certify(result, float(result.upper[0]), rtol=rtol, atol=atol, trust_engine=True,
                     seed_evaluations=seed.evaluations)
     history = [(seed.evaluations + e, float(u[0]), float(lo[0])) for e, u, lo in result.history]
     return PartialSearch(**found.solver_fields(), rotation=best["rotation"][0].copy(),
                          translation=best["translation"][0].copy(), permutation=best["row_to_col"][0].copy(),
-                         screened=result.screened, history=history)
+                         screened=screened, history=history)
 
 
 #: Methods of :func:`align_partial`.

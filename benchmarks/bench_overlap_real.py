@@ -1,0 +1,123 @@
+"""Real damaged molars in a study: ``align --overlap`` against the intact study's frames.
+
+Seven to ten molars of ``../shared/data/pnas40``; a third of them lose 20-30% of
+their surface to a plane cut (the way a fossil crown breaks).  Every file is
+moved by a known rigid motion and written as PLY.  The study is aligned from
+the command line at ``--overlap`` F and at ``--overlap 1``; the frame of each
+specimen (its transform applied to its intact mesh) is compared with the frame
+the intact study gives it (``--points 200``, bijective), after the one common
+orthogonal transform between two studies' frames is taken out.
+
+Writes ``results/overlap_real.txt``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from machine import describe, write_results
+from scipy.spatial.transform import Rotation
+
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "pnas40" / "meshes"
+CUT = {1: 0.75, 3: 0.70, 5: 0.80}  # specimen index -> fraction of the faces kept
+
+
+def cut(mesh: trimesh.Trimesh, keep: float, rng: np.random.Generator) -> trimesh.Trimesh:
+    """The faces on one side of a random plane, ``keep`` of them (a broken crown)."""
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    u = rng.normal(size=3)
+    side = (V[F].mean(1) - V.mean(0)) @ u
+    part = trimesh.Trimesh(V, F[side <= np.quantile(side, keep)], process=False)
+    part.remove_unreferenced_vertices()
+    return part
+
+
+def align(folder: Path, out: Path, *options: str) -> float:
+    start = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "morphoalign", "align", str(folder), "--out", str(out), "--workers", "2",
+                    "--no-report", *options], check=True, capture_output=True)
+    return time.perf_counter() - start
+
+
+def rotations(out: Path) -> dict[str, np.ndarray]:
+    doc = json.loads((out / "transforms.json").read_text())
+    return {name: np.asarray(s["rotation"]) for name, s in doc["specimens"].items()}
+
+
+def frame_errors(study: dict[str, np.ndarray], truth: dict[str, np.ndarray], motion: dict[str, np.ndarray]):
+    """Per specimen, degrees between its frame and the truth's after the best common orthogonal map."""
+    names = sorted(truth)
+    D = {k: study[k] @ motion[k] @ truth[k].T for k in names}
+    U, _, Vt = np.linalg.svd(sum(D.values()))
+    G = U @ Vt
+    out = {}
+    for k in names:
+        E = D[k] @ G.T
+        if np.linalg.det(E) < 0:
+            out[k] = float("nan")  # handedness wrong
+        else:
+            out[k] = float(np.degrees(Rotation.from_matrix(E).magnitude()))
+    return out
+
+
+def pairs_summary(out: Path) -> str:
+    import csv
+    rows = list(csv.DictReader(open(out / "pairs.csv")))
+    cert = sum(r.get("certified", "").upper() == "TRUE" for r in rows)
+    secs = sorted(float(r["seconds"]) for r in rows if r.get("seconds"))
+    med = secs[len(secs) // 2] if secs else float("nan")
+    return f"{cert}/{len(rows)} certified, per pair median {med:.2f} s, max {max(secs) if secs else float('nan'):.2f} s"
+
+
+def main() -> None:
+    if not DATA.is_dir():
+        print("needs ../shared/data/pnas40")
+        return
+    count = int(sys.argv[1]) if len(sys.argv) > 1 else 7
+    points = sys.argv[2] if len(sys.argv) > 2 else "30"
+    limit = sys.argv[3] if len(sys.argv) > 3 else "10"
+    rng = np.random.default_rng(7)
+    files = sorted(DATA.glob("*.off"))[:count]
+    lines = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        intact, damaged = tmp / "intact", tmp / "damaged"
+        intact.mkdir(), damaged.mkdir()
+        motion = {}
+        for i, f in enumerate(files):
+            mesh = trimesh.load(f, process=False)
+            mesh.export(intact / (f.stem + ".ply"))
+            part = cut(mesh, CUT[i], rng) if i in CUT else mesh.copy()
+            R = Rotation.random(random_state=rng).as_matrix()
+            part.apply_transform(np.block([[R, rng.normal(size=(3, 1)) * 5], [np.zeros((1, 3)), np.ones((1, 1))]]))
+            part.export(damaged / (f.stem + ".ply"))
+            motion[f.stem] = R
+        identity = {k: np.eye(3) for k in motion}
+        t = align(intact, tmp / "truth", "--points", "200")
+        truth = rotations(tmp / "truth")
+        lines.append(f"intact study, 200 points: {t:.1f} s; {pairs_summary(tmp / 'truth')}")
+        t = align(intact, tmp / "intact30", "--points", points)
+        err = frame_errors(rotations(tmp / "intact30"), truth, identity)
+        lines.append(f"intact study, {points} points: {t:.1f} s; {pairs_summary(tmp / 'intact30')}")
+        lines.append("   " + "  ".join(f"{k[:3]} {v:.2f}" for k, v in err.items()))
+        for F in ("1", "0.7"):
+            out = tmp / f"damaged{F}"
+            t = align(damaged, out, "--points", points, "--overlap", F, "--time-limit", limit)
+            err = frame_errors(rotations(out), truth, motion)
+            ref = json.loads((out / "transforms.json").read_text())["reference"]
+            lines.append(f"damaged study, --overlap {F}, {points} points, --time-limit {limit}: {t:.1f} s; "
+                         f"{pairs_summary(out)}; reference {ref}")
+            lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}" for i, (k, v) in enumerate(err.items())))
+    title = "Real damaged molars in a study (benchmarks/bench_overlap_real.py)"
+    write_results(Path(__file__).parent / "results" / "overlap_real.txt", [title, "", describe(), ""] + lines)
+
+
+if __name__ == "__main__":
+    main()

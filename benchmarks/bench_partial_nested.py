@@ -1,0 +1,119 @@
+"""The certified partial search, nested (rotation cubes, each with an inherited translation search) against the
+six-dimensional search, side by side on the same instances in one run.
+
+1. The 3D synthetic protocol of ``bench_partial.py`` at n = 50 (instance 0 of
+   every test and level, n_p = 1/2, 3/4 and 1/1 of the inliers), rotations
+   only, 10 s per run.
+2. Real damaged molars: ``../shared/data/pnas40`` meshes, some with 20-30%
+   of the surface cut away by a plane (as ``bench_overlap_real.py`` makes
+   them), moved, 30-point surface samples at unit centroid size, overlap 0.7,
+   reflections allowed, 60 s per run.  The truth is the certified bijective
+   alignment of the two intact meshes at 200 points.
+
+Writes ``results/partial_nested.txt``.  Run ``.venv/bin/python benchmarks/bench_partial_nested.py``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_overlap_real import CUT, DATA, cut  # noqa: E402
+from bench_partial import PLAN, molar_clouds  # noqa: E402
+from machine import describe, write_results  # noqa: E402
+
+from morphoalign.io import load_mesh  # noqa: E402
+from morphoalign.registration.pair import align_pair  # noqa: E402
+from morphoalign.registration.partial import search as partial  # noqa: E402
+from morphoalign.sampling import normalise, sample_specimen, sample_surface  # noqa: E402
+from morphoalign.synthetic.damage import protocol_pair  # noqa: E402
+
+RESULTS = Path(__file__).resolve().parent / "results"
+#: (specimen, specimen) index pairs of the real study: damaged-intact, damaged-damaged, intact-intact.
+REAL_PAIRS = ((3, 6), (1, 6), (3, 5), (0, 2))
+
+
+def solve(X, Y, k, nested: bool, **options):
+    partial.NESTED = nested
+    start = time.perf_counter()
+    result = partial.align_partial(X, Y, matches=k, **options)
+    return result, time.perf_counter() - start
+
+
+def row(result, seconds, extra=""):
+    return f"{seconds:6.2f} s {'cert' if result.certified else 'open'} gap {result.relative_gap:8.2g}{extra}"
+
+
+def synthetic(lines):
+    n, tests, _, fractions, limit = PLAN[0]
+    cloud = molar_clouds(n, 1)[0]
+    radius = float(np.sqrt(np.mean(np.sum(cloud**2, axis=1))))
+    lines.append(f"1. Synthetic protocol, n = {n}, instance 0, rotations only, {limit:g} s per run "
+                 "(error in RMS radii)")
+    lines.append(f"   {'test':<12}{'level':>6}{'n_p':>6}   {'six-dimensional':<40}   nested")
+    totals = {False: [], True: []}
+    for test, levels in tests.items():
+        for level in levels:
+            rng = np.random.default_rng(1000 * n + int(1000 * level))
+            pair = protocol_pair(cloud, rng, test, level)
+            for fraction in fractions:
+                k = max(3, int(round(fraction * pair.inliers)))
+                cells = []
+                for nested in (False, True):
+                    result, seconds = solve(pair.model, pair.scene, k, nested, reflection=False, time_limit=limit)
+                    error = pair.registration_error(result.rotation, result.translation) / radius
+                    cells.append(row(result, seconds, f" err {error:7.2g}"))
+                    totals[nested].append((result.certified, seconds))
+                lines.append(f"   {test:<12}{level:>6g}{fraction:>6g}   {cells[0]:<40}   {cells[1]}")
+    for nested, name in ((False, "six-dimensional"), (True, "nested")):
+        cert = sum(c for c, _ in totals[nested])
+        med = np.median([s for _, s in totals[nested]])
+        lines.append(f"   {name}: {cert} of {len(totals[nested])} certified, median {med:.2f} s")
+
+
+def real(lines):
+    files = sorted(DATA.glob("*.off"))[:7]
+    rng = np.random.default_rng(7)
+    meshes, clouds, motions = [], [], []
+    for i, f in enumerate(files):
+        mesh = trimesh.load(f, process=False)
+        part = cut(mesh, CUT[i], rng) if i in CUT else mesh.copy()
+        R = Rotation.random(random_state=rng).as_matrix()
+        part.apply_transform(np.block([[R, rng.normal(size=(3, 1)) * 5], [np.zeros((1, 3)), np.ones((1, 1))]]))
+        meshes.append(load_mesh(f))
+        clouds.append(normalise(sample_surface(part.vertices, part.faces, 30)).points)
+        motions.append(R)
+    lines.append("")
+    lines.append("2. Real damaged molars (pnas40, * = 20-30% cut away by a plane), 30 points, overlap 0.7 (k = 21), "
+                 "reflections, 60 s per run; degrees from the intact meshes' certified 200-point alignment")
+    for a, b in REAL_PAIRS:
+        P = sample_specimen(meshes[a], 200).points
+        Q = sample_specimen(meshes[b], 200).points
+        truth = motions[b] @ align_pair(P, Q).rotation @ motions[a].T
+        cells = []
+        for nested in (False, True):
+            result, seconds = solve(clouds[a], clouds[b], 21, nested, time_limit=60)
+            D = result.rotation @ truth.T
+            angle = (f"{np.degrees(Rotation.from_matrix(D).magnitude()):6.1f} deg" if np.linalg.det(D) > 0
+                     else "mirrored")
+            cells.append(row(result, seconds, f" {angle}"))
+        name = f"{files[a].stem[:3]}{'*' if a in CUT else ''} - {files[b].stem[:3]}{'*' if b in CUT else ''}"
+        lines.append(f"   {name:<12} six-dimensional {cells[0]:<40} nested {cells[1]}")
+
+
+def main() -> None:
+    lines = ["Partial search, nested against six-dimensional (benchmarks/bench_partial_nested.py)", "", describe(), ""]
+    synthetic(lines)
+    if DATA.is_dir():
+        real(lines)
+    write_results(RESULTS / "partial_nested.txt", lines)
+
+
+if __name__ == "__main__":
+    main()
