@@ -681,6 +681,10 @@ def pair_command(mesh_a, mesh_b, points, method, bound, rtol, atol, no_reflectio
     if not result.certified:
         click.echo(f"  verdict     {pair.summary()['verdict']}")
     click.echo(f"  reflection  {'yes' if result.is_reflection else 'no'}")
+    for j, pose in enumerate(result.alternatives, start=1):
+        ratio = f" ({pose.energy / result.energy:.3g} x this one's)" if result.energy > 0 else ""
+        click.echo(f"  other pose {j}: energy {pose.energy:.6g}{ratio}, {pose.angle:.0f} degrees from this one"
+                   + (", mirrored" if pose.is_reflection != result.is_reflection else ""))
     click.echo(f"  evaluations {result.evaluations}")
     click.echo(f"  seconds     {result.seconds:.3f}")
     if json_path:

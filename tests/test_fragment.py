@@ -12,7 +12,7 @@ from morphoalign import FragmentFit, fit_fragment
 from morphoalign.errors import ParameterError
 from morphoalign.io.meshes import load_mesh
 from morphoalign.registration.fragment.closest import build_model_index
-from morphoalign.registration.fragment.fit import DISTINCT_ANGLE, distinct_poses
+from morphoalign.registration.geometry import DISTINCT_ANGLE, distinct_poses
 from morphoalign.registration.result import NO_BOUND
 from morphoalign.sampling import farthest_point_sampling
 

@@ -9,8 +9,9 @@ from partial_oracles import F, G, all_matchings, brute_force_partial, centred, e
 
 from morphoalign.registration.partial import nested
 from morphoalign.registration.partial.bounds import largest_squares
-from morphoalign.registration.partial.search import partial_search
+from morphoalign.registration.partial.search import align_partial, partial_search
 from morphoalign.registration.partial.seed import seed_partial
+from morphoalign.registration.result import PairAlignment
 
 tiny_problem = shared_part_problem
 
@@ -132,3 +133,36 @@ def test_inheriting_leaves_gives_the_same_optimum_for_fewer_solves():
     assert abs(plain.upper[0] - inherited.upper[0]) <= tol
     assert inherited.lower[0] <= plain.upper[0] and plain.lower[0] <= inherited.upper[0]
     assert c1.inner_evaluations < c0.inner_evaluations
+
+
+def test_a_symmetric_specimen_lists_its_other_pose():
+    # Two-fold symmetric about z (each point and its half-turn image), moved, noisy, two points lost:
+    # the half-turned pose fits as well as the returned one, and the result must say so.
+    rng = np.random.default_rng(8)
+    half = rng.normal(size=(7, 3)) * [1.5, 1.0, 0.5]
+    X = np.r_[half, half * [-1.0, -1.0, 1.0]]
+    R, t = expm(rng.normal(size=3)), rng.normal(size=3)
+    Y = (X @ R.T + t + 0.01 * rng.normal(size=X.shape))[rng.permutation(14)][:12]
+    result = align_partial(X, Y, matches=11, reflection=False, time_limit=60)
+    assert result.certified
+    assert result.alternatives, "the half-turned pose is not listed"
+    other = result.alternatives[0]
+    assert other.angle > 150.0 and not other.is_reflection
+    assert result.energy * (1 - 1e-4) <= other.energy <= 1.5 * result.energy
+    for pose in result.alternatives:
+        # each stated energy is that of a matching at its motion: never below the best matching's there
+        assert F(X, Y, 11, pose.rotation, pose.translation) <= pose.energy * (1 + 1e-9) + 1e-12
+    energies = [pose.energy for pose in result.alternatives]
+    assert energies == sorted(energies) and min(pose.angle for pose in result.alternatives) > 15.0
+    assert PairAlignment.from_dict(result.to_dict()) == result
+
+
+@pytest.mark.parametrize("limit", [0.05, 0.3, 0.8, 1.5])
+def test_a_deadline_at_any_point_of_the_nested_search_leaves_a_valid_answer(limit):
+    # (deadlines falling before, inside and between the inner searches of a round)
+    rng = np.random.default_rng(9)
+    X, Y = tiny_problem(rng, 40, 36, 16)
+    result = align_partial(X, Y, matches=16, time_limit=limit)
+    assert 0.0 <= result.lower_bound <= result.energy
+    assert result.stop_reason in ("time limit", "certified")
+    assert result.seconds <= limit + 1.0

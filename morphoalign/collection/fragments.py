@@ -44,13 +44,13 @@ from morphoalign.errors import MeshError, MorphoalignError, ParameterError, Poin
 from morphoalign.io.meshes import MESH_EXTENSIONS, atomic_write_text, load_mesh, write_ply
 from morphoalign.io.pointfiles import POINT_EXTENSIONS, read_point_file
 from morphoalign.registration.fragment.fit import (
-    ALTERNATIVES,
     MAX_LOOKUPS,
     FragmentFit,
     check_clouds,
     fit_fragment,
     inlier_count,
 )
+from morphoalign.registration.geometry import ALTERNATIVES
 from morphoalign.registration.search import check_search_options
 from morphoalign.sampling import DENSE_SURFACE_POINTS, check_sample_size, dense_surface_sample, sample_surface
 

@@ -94,3 +94,32 @@ def normalising_scale(Pc: np.ndarray, Qc: np.ndarray) -> float:
     if not math.isfinite(16.0 * len(Pc) * scale * scale):
         raise ValueError(f"P and Q: coordinates up to {largest:.3g} give energies beyond float64; rescale the clouds")
     return scale
+
+
+#: Distinct poses a result lists besides its own (a fit's or a partial pair's ``alternatives``).
+ALTERNATIVES = 3
+#: Two poses are distinct when their rotations are more than this many degrees apart (or of opposite handedness).
+DISTINCT_ANGLE = 15.0
+
+
+def distinct_poses(best: tuple, poses: list, *, count: int = ALTERNATIVES,
+                   angle: float = DISTINCT_ANGLE) -> list[tuple[float, np.ndarray, np.ndarray, float]]:
+    """The lowest-energy ``poses`` more than ``angle`` degrees from ``best`` and from each other.
+
+    ``best`` and each pose are ``(energy, R, t)``; poses are taken in order of
+    energy (ties in the order given), and one is kept when its rotation is
+    more than ``angle`` degrees (:func:`~morphoalign.registration.geometry.angle_between`, opposite handedness
+    always counts as distinct) from the best's and from every pose already
+    kept.  Returns at most ``count`` tuples ``(energy, R, t, degrees to best)``.
+    """
+    kept: list[tuple[float, np.ndarray, np.ndarray, float]] = []
+    order = sorted(range(len(poses)), key=lambda i: (poses[i][0], i))
+    for i in order:
+        energy, R, t = poses[i]
+        if len(kept) >= count:
+            break
+        apart = [angle_between(other, R) for other in [best[1]] + [k[1] for k in kept]]
+        differs = [np.linalg.det(other) * np.linalg.det(R) < 0 for other in [best[1]] + [k[1] for k in kept]]
+        if all(a > angle or d for a, d in zip(apart, differs)):
+            kept.append((float(energy), R, t, apart[0]))
+    return kept

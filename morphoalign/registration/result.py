@@ -239,6 +239,52 @@ def homogeneous_matrix(linear: np.ndarray, translation: np.ndarray) -> np.ndarra
     return matrix
 
 
+@dataclass(eq=False)
+class OtherPose:
+    """Another pose a search met, distinct from the one it returned (:attr:`PairAlignment.alternatives`).
+
+    Attributes
+    ----------
+    rotation : ndarray, shape (d, d)
+    translation : ndarray, shape (d,)
+        The map ``x -> R x + t`` of ``P`` onto ``Q``, in the input's units.
+    energy : float
+        ``E`` of that motion with the matching it was found with (``>=`` the
+        best energy at that motion).
+    angle : float
+        Degrees from the returned rotation (opposite handedness compared as shapes).
+    """
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    energy: float
+    angle: float
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, OtherPose):
+            return NotImplemented
+        return (np.array_equal(self.rotation, other.rotation) and np.array_equal(self.translation, other.translation)
+                and self.energy == other.energy and self.angle == other.angle)
+
+    __hash__ = None
+
+    @property
+    def is_reflection(self) -> bool:
+        """True when this pose reverses orientation (``det < 0``)."""
+        return bool(np.linalg.det(self.rotation) < 0)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"rotation": np.asarray(self.rotation, dtype=float).tolist(),
+                "translation": np.asarray(self.translation, dtype=float).tolist(),
+                "energy": float(self.energy), "angle": float(self.angle)}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "OtherPose":
+        rotation = np.asarray(d["rotation"], dtype=float)
+        return cls(rotation=rotation, translation=np.asarray(d["translation"], dtype=float).reshape(len(rotation)),
+                   energy=float(d["energy"]), angle=float(d["angle"]))
+
+
 @dataclass(eq=False, repr=False)
 class PairAlignment:
     """The optimal alignment of point cloud ``P`` onto point cloud ``Q``.
@@ -308,6 +354,12 @@ class PairAlignment:
         Evaluations spent after the last round (a polish, a final matching):
         ``seed_evaluations + sum(evaluations_per_depth) + final_evaluations
         == evaluations`` for every solver.
+    alternatives : list of OtherPose
+        The best other poses the search met, each more than
+        :data:`~morphoalign.registration.geometry.DISTINCT_ANGLE` degrees from
+        the returned one and from each other, lowest energy first (partial
+        matching's nested search; empty for the other solvers).  An energy
+        near :attr:`energy` says the answer is one of several near-equal poses.
     """
 
     rotation: np.ndarray
@@ -332,6 +384,7 @@ class PairAlignment:
     transform: str = "rigid"
     seed_evaluations: int = 0
     final_evaluations: int = 0
+    alternatives: list[OtherPose] = field(default_factory=list)
 
     # -- derived quantities -------------------------------------------------
     @property
@@ -429,6 +482,7 @@ class PairAlignment:
             "linear": None if self.linear is None else np.asarray(self.linear, dtype=float).tolist(),
             "transform": str(self.transform),
             "distance": self.distance,
+            "alternatives": [pose.to_dict() for pose in self.alternatives],
             "seed_evaluations": int(self.seed_evaluations),
             "final_evaluations": int(self.final_evaluations),
         }
@@ -467,6 +521,7 @@ class PairAlignment:
             transform=str(d.get("transform", "rigid")),
             seed_evaluations=int(d.get("seed_evaluations", 0)),
             final_evaluations=int(d.get("final_evaluations", 0)),
+            alternatives=[OtherPose.from_dict(pose) for pose in d.get("alternatives", [])],
         )
 
     @classmethod

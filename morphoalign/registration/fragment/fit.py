@@ -133,7 +133,7 @@ from morphoalign.registration.fragment.closest import (
 )
 from morphoalign.registration.fragment.icp import icp, trimmed_energy
 from morphoalign.registration.fragment.seed import seed
-from morphoalign.registration.geometry import angle_between
+from morphoalign.registration.geometry import distinct_poses
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
 from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, in_rotation_ball
 from morphoalign.registration.search import Boxes, Budget, Evaluation, Leaves, check_search_options, search
@@ -156,10 +156,6 @@ CELL_REACH = 3.0
 MAX_LOOKUPS = 4_000_000_000
 #: Start each rotation cube's inner search from its parent's leaves (see the module docstring).
 INHERIT_LEAVES = True
-#: Distinct poses kept besides the returned one (:attr:`FragmentFit.alternatives`).
-ALTERNATIVES = 3
-#: Two poses are distinct when their rotations are more than this many degrees apart (or of opposite handedness).
-DISTINCT_ANGLE = 15.0
 
 
 # ---------------------------------------------------------------------------
@@ -653,29 +649,6 @@ class FragmentPose:
                    translation=np.asarray(d["translation"], dtype=float).reshape(3), energy=float(d["energy"]),
                    rmse=float(d["rmse"]), angle=float(d["angle"]),
                    is_reflection=bool(d["is_reflection"] if "is_reflection" in d else d["reflection"]))
-
-
-def distinct_poses(best: tuple, poses: list, *, count: int = ALTERNATIVES,
-                   angle: float = DISTINCT_ANGLE) -> list[tuple[float, np.ndarray, np.ndarray, float]]:
-    """The lowest-energy ``poses`` more than ``angle`` degrees from ``best`` and from each other.
-
-    ``best`` and each pose are ``(energy, R, t)``; poses are taken in order of
-    energy (ties in the order given), and one is kept when its rotation is
-    more than ``angle`` degrees (:func:`~morphoalign.registration.geometry.angle_between`, opposite handedness
-    always counts as distinct) from the best's and from every pose already
-    kept.  Returns at most ``count`` tuples ``(energy, R, t, degrees to best)``.
-    """
-    kept: list[tuple[float, np.ndarray, np.ndarray, float]] = []
-    order = sorted(range(len(poses)), key=lambda i: (poses[i][0], i))
-    for i in order:
-        energy, R, t = poses[i]
-        if len(kept) >= count:
-            break
-        apart = [angle_between(other, R) for other in [best[1]] + [k[1] for k in kept]]
-        differs = [np.linalg.det(other) * np.linalg.det(R) < 0 for other in [best[1]] + [k[1] for k in kept]]
-        if all(a > angle or d for a, d in zip(apart, differs)):
-            kept.append((float(energy), R, t, apart[0]))
-    return kept
 
 
 @dataclass

@@ -18,7 +18,7 @@ import numpy as np
 from morphoalign.errors import ParameterError
 from morphoalign.registration.geometry import normalising_scale
 from morphoalign.registration.partial.fit import _cloud, partial_energy
-from morphoalign.registration.result import PairAlignment, certify
+from morphoalign.registration.result import OtherPose, PairAlignment, certify
 from morphoalign.registration.search import Budget, check_search_options
 
 #: Smallest certifiable gap relative to ``||X - xbar||^2 + ||Y - ybar||^2`` (the default ``atol``).
@@ -120,4 +120,7 @@ def solve_partial(P, Q, solver: PartialSolver, *, matches: int | None, overlap: 
         evaluations_per_depth=list(cert.evaluations_per_round),
         seconds=time.perf_counter() - start, method=method, bound=bound, history=history,
         stop_reason=cert.stop_reason, tolerance=cert.tolerance * unit, reflection_allowed=bool(reflection),
-        target_size=len(Q), seed_evaluations=cert.seed_evaluations, final_evaluations=cert.final_evaluations)
+        target_size=len(Q), seed_evaluations=cert.seed_evaluations, final_evaluations=cert.final_evaluations,
+        alternatives=[OtherPose(rotation=R, translation=centroid_q - R @ centroid_p + scale * t, energy=e * unit,
+                                angle=float(degrees))
+                      for e, R, t, degrees in found.alternatives])

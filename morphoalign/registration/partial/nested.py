@@ -68,10 +68,13 @@ Cost: one ``k``-cardinality assignment per inner box evaluated
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from morphoalign.assignment import SCREENED, SOLVED, TIMED
 from morphoalign.registration.bijective.bounds import cube_angle
+from morphoalign.registration.geometry import ALTERNATIVES, distinct_poses
 from morphoalign.registration.partial.bounds import largest_squares, make_partial_bound, translation_box
 from morphoalign.registration.partial.evaluate import evaluate_boxes
 from morphoalign.registration.partial.seed import refine_partial
@@ -87,6 +90,9 @@ INNER_CHUNK = 2048
 #: A solved inner box's matching is fitted (an incumbent offered) when its cost is at most this times the
 #: outer incumbent: the fit costs about half a solve, and the boxes far above the incumbent never offer a better one.
 FIT_BELOW = 2.0
+#: Candidate poses kept for the result's alternatives, and the band of energies (times the incumbent) they come from.
+POSES = 4096
+POSE_BAND = 1.5
 #: Memory for the stored leaves (bytes): past it, the cubes of a round start their inner searches from the
 #: whole translation box (slower, never wrong).
 LEAF_MEMORY = 256 << 20
@@ -111,6 +117,18 @@ class _Context:
         self.skipped = 0
         #: The outer incumbent while its cubes are evaluated.
         self.upper: float | None = None
+        #: ``(energy, R, t)`` of the cubes' best feasible solutions within POSE_BAND of the incumbent: the
+        #: candidates for the result's other poses.
+        self.poses: list = []
+
+    def offer_poses(self, energies: np.ndarray, rotations: np.ndarray, translations: np.ndarray) -> None:
+        """Keep the solutions within :data:`POSE_BAND` times the incumbent (at most :data:`POSES` of them)."""
+        band = POSE_BAND * (self.upper if self.upper is not None else np.inf)
+        for e in np.flatnonzero(energies <= band):
+            self.poses.append((float(energies[e]), rotations[e].copy(), translations[e].copy()))
+        if len(self.poses) > 2 * POSES:
+            self.poses.sort(key=lambda pose: pose[0])
+            del self.poses[POSES:]
 
 
 class TranslationSearches:
@@ -296,6 +314,7 @@ class RotationCubes:
             state["translation"][pick] = inner.best_translation[better]
             state["row_to_col"][pick] = inner.best_matching[better]
         state["bound"] = lower.copy()
+        c.offer_poses(value, state["rotation"], state["translation"])
         return Evaluation(lower=lower, value=value, evaluations=evaluations, state=state)
 
     # -- inherited inner frontiers -------------------------------------------
@@ -314,7 +333,8 @@ class RotationCubes:
         """Store each cube's leaves, dropping those no descendant can need (module docstring); their ids."""
         c = self.context
         G = len(rotations)
-        if self._bytes > LEAF_MEMORY:
+        if self._bytes > LEAF_MEMORY or "root" not in leaves.state:
+            # (no box evaluated at all: a deadline passed first) the children start from the whole box
             return np.full(G, -1, np.int64)
         ids = np.arange(self._next, self._next + G, dtype=np.int64)
         self._next += G
@@ -386,3 +406,38 @@ def nested_search(X, Y, k: int, seed, *, rtol: float, atol: float, reflection: b
     result = search(outer, rtol=rtol, atol=atol, max_evaluations=max_evaluations, deadline=deadline,
                     chunk=OUTER_CHUNK, incumbent=seed.energy, incumbent_state=state)
     return result, context
+
+
+def other_poses(context: _Context, energy: float, rotation: np.ndarray, translation: np.ndarray,
+                iterations: int = 20):
+    """The best poses the search met that differ from ``(rotation, translation)``, each refined to a local optimum.
+
+    The cubes' solutions (:meth:`_Context.offer_poses`) are thinned to
+    distinct poses (:func:`~morphoalign.registration.geometry.distinct_poses`),
+    twice as many as kept, each refined by alternation
+    (:func:`refine_partial`), and thinned again: a candidate that climbs back
+    into the returned pose's basin drops out.  Returns ``(best, others)``:
+    ``best`` is ``None``, or a refined solution below ``energy`` (a search
+    stopped early can meet one), as ``LocalPartial``; ``others`` is a list of
+    ``(energy, R, t, degrees)``.
+    """
+    c = context
+    candidates = distinct_poses((energy, rotation, translation), c.poses, count=2 * ALTERNATIVES)
+    refined = [refine_partial(c.X, c.Y, c.k, R, t, max_iterations=iterations) for _, R, t, _ in candidates]
+    better = min(refined, key=lambda r: r.energy, default=None)
+    best = None
+    if better is not None and better.energy < energy:
+        best = better
+        refined.append(_Refined(energy, rotation, translation))
+        energy, rotation, translation = better.energy, better.rotation, better.translation
+    poses = [(r.energy, r.rotation, r.translation) for r in refined if r is not best]
+    return best, distinct_poses((energy, rotation, translation), poses)
+
+
+@dataclass
+class _Refined:
+    """A pose in the shape of :func:`refine_partial`'s result (energy and motion)."""
+
+    energy: float
+    rotation: np.ndarray
+    translation: np.ndarray

@@ -73,7 +73,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from morphoalign.registration.partial.align import solve_partial
-from morphoalign.registration.partial.nested import nested_search
+from morphoalign.registration.partial.nested import nested_search, other_poses
 
 #: Unit roundoff of float64.
 from morphoalign.registration.partial.problem import PartialProblem
@@ -99,6 +99,9 @@ class PartialSearch(SolverResult):
         Boxes discarded by a parent's dual bound without a solve.
     history : list of (int, float, float)
         ``(evaluations, upper, lower)`` after each round.
+    alternatives : list of (float, ndarray, ndarray, float)
+        ``(energy, R, t, degrees)`` of the best other distinct poses met
+        (:func:`~morphoalign.registration.partial.nested.other_poses`; the nested search only).
     """
 
     rotation: np.ndarray
@@ -106,6 +109,7 @@ class PartialSearch(SolverResult):
     permutation: np.ndarray
     screened: int = 0
     history: list[tuple[int, float, float]] = field(default_factory=list)
+    alternatives: list = field(default_factory=list)
 
     row_to_col = deprecated_alias("row_to_col", "permutation")
 
@@ -166,7 +170,13 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
         result, context = nested_search(X, Y, k, seed, rtol=rtol, atol=atol, reflection=reflection,
                                         max_evaluations=budget, deadline=deadline,
                                         polish_iterations=polish_iterations)
-        return _result(result, seed, rtol, atol, screened=context.inner_screened)
+        found = _result(result, seed, rtol, atol, screened=context.inner_screened)
+        better, found.alternatives = other_poses(context, found.energy, found.rotation, found.translation)
+        if better is not None:
+            # A refined candidate below the incumbent (a search stopped early): it is the answer.
+            found.rotation, found.translation = better.rotation, better.translation
+            found.permutation = better.row_to_col.copy()
+        return found
     problem = PartialProblem(X, Y, k, reflection=reflection, polish_iterations=polish_iterations, deadline=deadline)
     if max_boxes is None:
         max_boxes = max(1024, FRONTIER_MEMORY // (8 * (len(X) + len(Y)) + 256))
