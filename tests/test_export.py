@@ -219,3 +219,25 @@ def test_morphologika_reader_reads_auto3dgm_output(shared_data):
     assert names == ["a01", "a02", "a03", "a04", "a05"]
     assert points.shape == (5, 128, 3)
     assert points[0, 0, 0] == pytest.approx(-5.7106990e-02)
+
+
+def test_pairs_csv_states_the_best_other_pose_and_reads_back(tmp_path):
+    from morphoalign.collection.export import PairRecord, read_records_csv, write_records_csv
+    from morphoalign.registration.partial.search import align_partial
+    from morphoalign.registration.result import PairAlignment
+
+    # two-fold symmetric about z: the half-turned pose fits about as well, and the row says so
+    rng = np.random.default_rng(8)
+    half = rng.normal(size=(7, 3)) * [1.5, 1.0, 0.5]
+    X = np.r_[half, half * [-1.0, -1.0, 1.0]]
+    Y = (X @ random_orthogonal(rng).T + 0.01 * rng.normal(size=X.shape))[:12]
+    listed = align_partial(X, Y, matches=11, reflection=False, time_limit=60)
+    plain = PairAlignment.from_dict({**listed.to_dict(), "alternatives": []})
+    rows = [PairRecord.of("a", "b", listed), PairRecord.of("a", "c", plain)]
+    assert rows[0].other_pose_ratio == listed.alternatives[0].energy / listed.energy >= 1 - 1e-4
+    assert rows[0].other_pose_degrees == listed.alternatives[0].angle > 15.0
+    assert rows[1].other_pose_ratio is None and rows[1].other_pose_degrees is None
+    write_records_csv(tmp_path / "pairs.csv", rows)
+    text = (tmp_path / "pairs.csv").read_text().splitlines()
+    assert text[2].endswith(",,")  # NA for R, NaN for pandas
+    assert read_records_csv(tmp_path / "pairs.csv", PairRecord) == rows

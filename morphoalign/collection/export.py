@@ -93,7 +93,11 @@ class PairRecord:
     ``relative_gap`` is :func:`morphoalign.registration.result.relative_gap`,
     ``tolerance`` the gap the certificate was asked for, ``depths`` the
     rounds of the search, ``seconds`` the solve time stored when the pair
-    finished.
+    finished.  ``other_pose_ratio`` and ``other_pose_degrees`` describe the
+    best other distinct pose the search met (its energy over this one's, and
+    its angle from this one; empty, NA, where none was listed: see
+    :attr:`~morphoalign.registration.result.PairAlignment.alternatives`): a
+    ratio near 1 says the pair's answer is one of several near-equal poses.
     """
 
     a: str
@@ -112,14 +116,19 @@ class PairRecord:
     seconds: float
     method: str
     bound: str
+    other_pose_ratio: float | None = None
+    other_pose_degrees: float | None = None
 
     @classmethod
     def of(cls, a: str, b: str, p: PairAlignment) -> "PairRecord":
+        other = p.alternatives[0] if p.alternatives else None
+        ratio = None if other is None or not p.energy > 0 else float(other.energy / p.energy)
         return cls(a=a, b=b, energy=float(p.energy), distance=float(p.distance), lower_bound=float(p.lower_bound),
                    gap=float(p.gap), relative_gap=float(p.relative_gap), tolerance=float(p.tolerance),
                    certified=bool(p.certified), stop_reason=str(p.stop_reason), reflection=bool(p.is_reflection),
                    evaluations=int(p.evaluations), depths=len(p.evaluations_per_depth), seconds=float(p.seconds),
-                   method=str(p.method), bound=str(p.bound))
+                   method=str(p.method), bound=str(p.bound), other_pose_ratio=ratio,
+                   other_pose_degrees=None if other is None else float(other.angle))
 
 
 @dataclass(frozen=True)
@@ -216,6 +225,10 @@ def _parse_bool(text: str) -> bool:
     return text.strip().lower() == "true"
 
 
+def _parse_optional_float(text: str) -> float | None:
+    return float(text) if text.strip() else None
+
+
 def _cell(value) -> str:
     if value is None:
         return ""  # read as NA by R's read.csv and as NaN by pandas
@@ -252,7 +265,7 @@ def read_records_csv(path: str | Path, kind: type) -> list:
         reader = csv.DictReader(fh)
         if tuple(reader.fieldnames or ()) != tuple(columns):
             raise MorphoalignError(f"{path}: unexpected columns {reader.fieldnames}")
-        parse = {"bool": _parse_bool, "int": int, "float": float, "str": str}
+        parse = {"bool": _parse_bool, "int": int, "float": float, "float | None": _parse_optional_float, "str": str}
         return [kind(**{k: parse[columns[k]](r[k]) for k in columns}) for r in reader]
 
 
