@@ -31,3 +31,14 @@ def cube_rotations(boxes: Boxes) -> np.ndarray:
     """``exp([r_c])``, or ``-exp([r_c])`` on component 1, at each cube's centre: shape (m, 3, 3)."""
     signs = np.where(boxes.component == 1, -1.0, 1.0)
     return signs[:, None, None] * rotations_from_exponential(boxes.centres)
+
+
+def drop_unneeded_leaves(store: dict, parent_state) -> list:
+    """Remove from ``store`` (leaves by id) every entry the round's parents do not name; returns the removed.
+
+    A nested search keeps each cube's inner leaves for its children; once a
+    new round splits new parents (``parent_state["leaves"]``, their ids),
+    only their leaves can be inherited.
+    """
+    needed = set(np.asarray(parent_state.get("leaves", []), dtype=np.int64).tolist())
+    return [store.pop(key) for key in [key for key in store if key not in needed]]

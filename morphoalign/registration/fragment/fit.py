@@ -135,7 +135,7 @@ from morphoalign.registration.fragment.icp import icp, trimmed_energy
 from morphoalign.registration.fragment.seed import seed
 from morphoalign.registration.geometry import distinct_poses
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
-from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, in_rotation_ball
+from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, drop_unneeded_leaves, in_rotation_ball
 from morphoalign.registration.search import Boxes, Budget, Evaluation, Leaves, check_search_options, search
 
 #: Rotation cubes whose inner searches run together (one engine call).
@@ -563,9 +563,7 @@ class RotationSearch:
         if parent_state is self._round_parents:
             return
         self._round_parents = parent_state
-        needed = set(np.asarray(parent_state.get("leaves", []), dtype=np.int64).tolist())
-        for key in [key for key in self._leaves if key not in needed]:
-            del self._leaves[key]
+        drop_unneeded_leaves(self._leaves, parent_state)
 
     def _keep(self, leaves: Leaves, delta: np.ndarray) -> np.ndarray:
         """Store each group's leaves (bounds to units of ``F*``); their ids, per group."""

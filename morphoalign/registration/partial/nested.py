@@ -78,7 +78,7 @@ from morphoalign.registration.geometry import ALTERNATIVES, distinct_poses
 from morphoalign.registration.partial.bounds import largest_squares, make_partial_bound, translation_box
 from morphoalign.registration.partial.evaluate import evaluate_boxes
 from morphoalign.registration.partial.seed import refine_partial
-from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, in_rotation_ball
+from morphoalign.registration.rotation_cubes import cube_roots, cube_rotations, drop_unneeded_leaves, in_rotation_ball
 from morphoalign.registration.search import Boxes, Evaluation, Leaves, search
 
 #: Unit roundoff of float64.
@@ -324,10 +324,8 @@ class RotationCubes:
         if parent_state is self._round_parents:
             return
         self._round_parents = parent_state
-        needed = set(np.asarray(parent_state.get("leaves", []), dtype=np.int64).tolist())
-        for key in [key for key in self._leaves if key not in needed]:
-            self._bytes -= self._leaves[key][0].nbytes * 7 // 3
-            del self._leaves[key]
+        for centres, *_ in drop_unneeded_leaves(self._leaves, parent_state):
+            self._bytes -= centres.nbytes * 7 // 3
 
     def _keep(self, leaves: Leaves, rotations: np.ndarray, half_edge: np.ndarray, level: np.ndarray) -> np.ndarray:
         """Store each cube's leaves, dropping those no descendant can need (module docstring); their ids."""
@@ -409,7 +407,7 @@ def nested_search(X, Y, k: int, seed, *, rtol: float, atol: float, reflection: b
 
 
 def other_poses(context: _Context, energy: float, rotation: np.ndarray, translation: np.ndarray,
-                iterations: int = 20):
+                iterations: int = 20, deadline: float | None = None):
     """The best poses the search met that differ from ``(rotation, translation)``, each refined to a local optimum.
 
     The cubes' solutions (:meth:`_Context.offer_poses`) are thinned to
@@ -419,11 +417,14 @@ def other_poses(context: _Context, energy: float, rotation: np.ndarray, translat
     into the returned pose's basin drops out.  Returns ``(best, others)``:
     ``best`` is ``None``, or a refined solution below ``energy`` (a search
     stopped early can meet one), as ``LocalPartial``; ``others`` is a list of
-    ``(energy, R, t, degrees)``.
+    ``(energy, R, t, degrees)``; ``evaluations`` the assignment solves spent.
+    Past ``deadline`` each refinement stops after its first matching.
     """
     c = context
     candidates = distinct_poses((energy, rotation, translation), c.poses, count=2 * ALTERNATIVES)
-    refined = [refine_partial(c.X, c.Y, c.k, R, t, max_iterations=iterations) for _, R, t, _ in candidates]
+    refined = [refine_partial(c.X, c.Y, c.k, R, t, max_iterations=iterations, deadline=deadline)
+               for _, R, t, _ in candidates]
+    evaluations = sum(r.evaluations for r in refined)
     better = min(refined, key=lambda r: r.energy, default=None)
     best = None
     if better is not None and better.energy < energy:
@@ -431,7 +432,7 @@ def other_poses(context: _Context, energy: float, rotation: np.ndarray, translat
         refined.append(_Refined(energy, rotation, translation))
         energy, rotation, translation = better.energy, better.rotation, better.translation
     poses = [(r.energy, r.rotation, r.translation) for r in refined if r is not best]
-    return best, distinct_poses((energy, rotation, translation), poses)
+    return best, distinct_poses((energy, rotation, translation), poses), evaluations
 
 
 @dataclass

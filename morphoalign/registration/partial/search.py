@@ -171,7 +171,10 @@ def partial_search(X, Y, k: int, *, rtol: float = 1e-4, atol: float = 0.0, refle
                                         max_evaluations=budget, deadline=deadline,
                                         polish_iterations=polish_iterations)
         found = _result(result, seed, rtol, atol, screened=context.inner_screened)
-        better, found.alternatives = other_poses(context, found.energy, found.rotation, found.translation)
+        better, found.alternatives, spent = other_poses(context, found.energy, found.rotation, found.translation,
+                                                        deadline=deadline)
+        found.evaluations += spent
+        found.final_evaluations += spent
         if better is not None:
             # A refined candidate below the incumbent (a search stopped early): it is the answer.
             found.rotation, found.translation = better.rotation, better.translation
