@@ -10,7 +10,9 @@ ratio baseline / variant per pair, their geometric mean and range.  Several
 of :func:`morphoalign.registration.bijective.evaluate.evaluate_cubes` that the search
 then passes (``precision='int64'``, ``subsample=True``),
 ``single_screen=False`` (no float32 screening), or ``evaluate.NAME=value`` (a
-module constant of :mod:`morphoalign.registration.bijective.evaluate`, e.g. ``SUBSAMPLE_MAX_FRACTION``).
+module constant of :mod:`morphoalign.registration.bijective.evaluate`, e.g. ``SUBSAMPLE_MAX_FRACTION``), or
+``options.NAME=value`` (a field of :class:`~morphoalign.registration.bijective.qbnb.SearchOptions`, e.g.
+``options.anisotropic=False``).
 
 Pairs: :func:`bench_profile.spread_pairs` of the 55 specimens, the clouds
 sampled once here (surface FPS, seed 0, as ``morphoalign align`` samples
@@ -55,6 +57,9 @@ SERVER = textwrap.dedent("""
         evaluate.screen_in_single = lambda *args: False
     for key in [k for k in options if k.startswith("evaluate.")]:
         setattr(evaluate, key.split(".", 1)[1], options.pop(key))
+    search_options = {k.split(".", 1)[1]: options.pop(k) for k in [k for k in options if k.startswith("options.")]}
+    if search_options:
+        qbnb.SearchOptions = functools.partial(qbnb.SearchOptions, **search_options)
     if options:
         qbnb.evaluate_cubes = functools.partial(evaluate.evaluate_cubes, **options)
     warm = np.random.default_rng(0).normal(size=(40, 3))

@@ -2,13 +2,20 @@
 
 import numpy as np
 import pytest
-from registration_oracles import brute_force_optimum, normalised, random_rotation
+from registration_oracles import (
+    EPS,
+    brute_force_optimum,
+    normalised,
+    random_rotation,
+    symmetric_configurations,
+)
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial.transform import Rotation
 
 from morphoalign.registration.bijective.bounds import (
     SQRT3,
     cube_angle,
+    make_anisotropic_bound,
     make_bound,
     pair_norm_bound,
     psi2,
@@ -16,6 +23,7 @@ from morphoalign.registration.bijective.bounds import (
     sorted_norm_bound,
     tight_remainder,
 )
+from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.procrustes import alignment_energy, procrustes_rotation
 
 
@@ -190,3 +198,134 @@ def test_tight_and_paper_bounds_are_attained_and_not_exceeded(theta):
     assert excess >= tight * (1 - 1e-9)
     assert excess <= paper
     assert excess >= paper * (1.0 - np.cos(theta)) / psi2(theta) * (1 - 1e-9)
+
+
+def _audit_clouds(rng):
+    """Cloud pairs of the audit families: anisotropic and isotropic gaussians, a grid, symmetric and flat
+    configurations, a collinear cloud, repeated points, extreme scales."""
+    grid = np.stack(np.meshgrid(*[np.arange(3.0)] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
+    line = np.c_[np.linspace(-1, 1, 9), np.zeros(9), np.zeros(9)]
+    families = {
+        "gaussian": _clouds(rng, 40),
+        "grid": (normalised(grid), normalised(grid + rng.normal(scale=0.05, size=grid.shape))),
+        "flat": (normalised(rng.normal(size=(30, 3)) * [2.0, 1.0, 0.0]), normalised(rng.normal(size=(30, 3)))),
+        "collinear": (normalised(line), normalised(rng.normal(size=(9, 3)))),
+        "repeated": (normalised(np.repeat(rng.normal(size=(5, 3)), 4, axis=0)), normalised(rng.normal(size=(20, 3)))),
+        "tiny": tuple(1e-4 * X for X in _clouds(rng, 25)),
+        "huge": tuple(1e4 * X for X in _clouds(rng, 25)),
+    }
+    for name, X in symmetric_configurations().items():
+        families[name] = (X, X[rng.permutation(len(X))] @ random_rotation(rng).T)
+    return families
+
+
+def _cube_of(rng, r_star, h):
+    """A cube of half-edge h that holds r_star, its centre uniform (corners included)."""
+    offset = rng.uniform(-h, h, 3)
+    offset[rng.random(3) < 0.3] = h * rng.choice([-1.0, 1.0])  # push to faces and corners
+    return r_star + offset
+
+
+def test_anisotropic_quasi_bound_at_correspondence_optima_by_sampling():
+    """E(R_c, pi) - E(R*, pi) <= Delta(c, h) for R* optimal for pi (over its component) in the cube (c, h):
+    every audit family, both components, every depth from the root's children down."""
+    rng = np.random.default_rng(40)
+    worst, tighter, count = 0.0, 0, 0
+    for name, (P, Q) in _audit_clouds(rng).items():
+        n = len(P)
+        anisotropic = make_anisotropic_bound(P, Q)
+        tight = make_bound("tight", P, Q)
+        scale = float(np.sum(P * P) + np.sum(Q * Q))
+        for _ in range(60):
+            Qp = Q[rng.permutation(n)]
+            determinant = rng.choice([1, -1])
+            R_star = procrustes_rotation(P, Qp, determinant)
+            r_star = Rotation.from_matrix(determinant * R_star).as_rotvec()
+            h = rng.choice([np.pi / 2, np.pi / 4, np.pi / 8, np.pi / 16, np.pi / 64, 1e-3])
+            c = _cube_of(rng, r_star, h)
+            R_c = determinant * rotations_from_exponential(c[None])[0]
+            delta = float(anisotropic.deltas(c[None], R_c[None], h)[0])
+            excess = alignment_energy(P, Qp, R_c) - alignment_energy(P, Qp, R_star)
+            # both energies are sums of n terms of size ||p||^2 + ||q||^2
+            assert excess <= delta + 8 * n * EPS * scale, (name, h)
+            worst = max(worst, excess / delta)
+            tighter += delta < tight.delta(h)
+            count += 1
+    assert worst > 0.3  # the samples come close enough to the bound to test it
+    assert tighter > count / 2  # and the bound is tighter than the isotropic one on most cubes
+
+
+@pytest.mark.parametrize("subdivisions", [1, 2])
+def test_anisotropic_bound_holds_over_the_whole_cube_by_sampling(subdivisions):
+    """4 nu^T H nu (the quantity bounded) at points throughout cubes, corners included, never exceeds the
+    cube's Delta(c, h); on the coarsest grid the supremum lies above the grid's own maximum in some cubes,
+    so the remainder term is what keeps the bound."""
+    rng = np.random.default_rng(41)
+    P, Q = _clouds(rng, 50)
+    bound = make_anisotropic_bound(P, Q, subdivisions=subdivisions)
+    for h in (np.pi, np.pi / 2, np.pi / 8, np.pi / 32):
+        centres = rng.uniform(-np.pi, np.pi, size=(100, 3))
+        sign = rng.choice([1.0, -1.0], size=100)
+        R_c = sign[:, None, None] * rotations_from_exponential(centres)
+        deltas = bound.deltas(centres, R_c, h)
+        for c, R, delta in zip(centres, R_c, deltas):
+            H = bound.source + R.T @ bound.target @ R
+            points = c + rng.uniform(-h, h, size=(1000, 3))
+            points[:8] = c + h * np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
+            # vector part of the quaternion of exp(-[x]) exp([c]), sign-free in the quadratic form
+            nu = (Rotation.from_rotvec(points).inv() * Rotation.from_rotvec(c)).as_quat()[:, :3]
+            assert np.max(4.0 * np.einsum("ij,jk,ik->i", nu, H, nu)) <= delta * (1 + 1e-9)
+
+
+def test_anisotropic_bound_semiconvexity_constant_by_sampling():
+    """The lemma behind the grid: D^2 psi[u, u] >= -mu, mu = Lambda sin(theta(h)/2) / 2, in any cube
+    (second differences of psi along random unit directions, at random points of random cubes)."""
+    rng = np.random.default_rng(42)
+    P, Q = _clouds(rng, 30)
+    bound = make_anisotropic_bound(P, Q)
+    step = 1e-4
+    lowest = np.inf
+    for h in (np.pi / 2, np.pi / 4, np.pi / 8, np.pi / 16):
+        mu = 0.5 * bound.largest * np.sin(0.5 * min(SQRT3 * h, np.pi))
+        for _ in range(300):
+            c = rng.uniform(-np.pi, np.pi, 3)
+            R = rotations_from_exponential(c[None])[0]
+            H = bound.source + R.T @ bound.target @ R
+            x = c + rng.uniform(-h, h, 3)
+            u = rng.normal(size=3)
+            u /= np.linalg.norm(u)
+
+            def psi(y):
+                nu = (Rotation.from_rotvec(y).inv() * Rotation.from_rotvec(c)).as_quat()[:3]
+                return nu @ H @ nu
+
+            second = (psi(x + step * u) - 2.0 * psi(x) + psi(x - step * u)) / step**2
+            # second differences err by O(step^2) and by rounding, 4 eps psi / step^2
+            assert second >= -mu - 1e-6 - 4 * EPS * bound.largest / step**2
+            lowest = min(lowest, second / mu)
+    assert lowest < -0.02  # psi is not convex: the constant is needed
+
+
+def test_quaternion_curvature_lemma():
+    """phi^2 + 2 phi'^2 <= 1 for phi = sin(rho)/rho, on which |D^2 q[u, u]| <= 1/4 rests."""
+    rho = np.linspace(1e-6, 60.0, 600001)
+    phi = np.sin(rho) / rho
+    dphi = (rho * np.cos(rho) - np.sin(rho)) / rho**2
+    assert np.max(phi**2 + 2.0 * dphi**2) <= 1.0
+
+
+def test_anisotropic_cube_containing_global_minimiser_is_never_cut():
+    """F(c) - Delta(c, h) <= F* for every cube holding the brute-force global minimiser r*."""
+    rng = np.random.default_rng(43)
+    for _ in range(25):
+        P, Q = _clouds(rng, 6)
+        f_star, perm, determinant = brute_force_optimum(P, Q)
+        R_star = procrustes_rotation(P, Q[perm], determinant)
+        r_star = Rotation.from_matrix(determinant * R_star).as_rotvec()
+        bound = make_anisotropic_bound(P, Q)
+        for h in (0.02, 0.2, 0.6, 1.5):
+            for _ in range(10):
+                c = _cube_of(rng, r_star, h)
+                R_c = determinant * expm(c)
+                delta = bound.deltas(c[None], R_c[None], h)[0]
+                assert F(P, Q, R_c) - delta <= f_star + 1e-12

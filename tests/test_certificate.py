@@ -130,6 +130,7 @@ OPTION_VARIANTS = {
     "coarse-kept": SearchOptions(gap_fraction=0.5),
     "polish": SearchOptions(polish_iterations=5),
     "no-parking": SearchOptions(park_settled=False),
+    "isotropic": SearchOptions(anisotropic=False),
     "nothing": SearchOptions(screen=False, warm_start=False, early_decisions=False, park_settled=False),
 }
 

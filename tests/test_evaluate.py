@@ -216,3 +216,31 @@ def test_search_in_reduced_precision_against_brute_force(monkeypatch, reflection
     monkeypatch.setattr(qbnb, "evaluate_cubes", reduced)
     assert_certified_against_brute_force(np.random.default_rng(67), reflection)
     assert sum(screened) > 50
+
+
+def test_each_cube_is_decided_by_its_own_bound():
+    """With one Delta_i per cube, a cube is discarded exactly when F(c) - Delta_i > incumbent is certain:
+    the same cubes, at the same incumbent, are kept under a large Delta_i and discarded under a small one,
+    and every row agrees with a scalar run at that cube's Delta_i."""
+    rng = np.random.default_rng(67)
+    n = 40
+    P, Q = molar_like(rng, n), molar_like(rng, n)
+    R = rotations_from_exponential(rng.uniform(-2.0, 2.0, size=(16, 3)))
+    exact = np.array([exact_energy(P, Q, r) for r in R])
+    incumbent = float(np.min(exact))
+    # cubes well above the incumbent: discarded under a small bound, kept under one past their excess
+    excess = exact - incumbent
+    deltas = np.where(np.arange(16) % 2 == 0, 0.25 * excess, excess + 0.1)
+    args = (P, Q, R, np.ones(16), np.full(16, -1), np.zeros((0, n)), np.zeros((0, n), dtype=np.int64))
+    mixed = evaluate_cubes(*args, delta=deltas, incumbent=incumbent, target_gap=1e-4 * excess.max(), subsample=False)
+    far = excess > 1e-3
+    assert np.count_nonzero(far) >= 10
+    assert np.all(mixed.status[(np.arange(16) % 2 == 0) & far] == DISCARDED)
+    assert np.all(mixed.status[np.arange(16) % 2 == 1] == SOLVED)
+    for i in range(16):
+        alone = evaluate_cubes(*[a[i:i + 1] if k in (2, 3, 4) else a for k, a in enumerate(args)],
+                               delta=float(deltas[i]), incumbent=incumbent, target_gap=1e-4 * excess.max(),
+                               subsample=False)
+        assert alone.status[0] == mixed.status[i]
+        assert alone.lower[0] == mixed.lower[i]
+        assert mixed.lower[i] <= exact[i] + 1e-12

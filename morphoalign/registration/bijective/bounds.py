@@ -61,6 +61,63 @@ Three bounds (``B`` below is :func:`pair_norm_bound`):
 A quasi-lower bound stays valid when ``F(c)`` is replaced by any lower bound
 of ``F(c)`` (for example a dual bound of an early-stopped assignment).
 All deltas are in the squared length units of ``E``.
+
+Anisotropic refinement of ``"tight"`` (3-D cubes, :class:`AnisotropicBound`).
+    The constant ``B`` takes the worst axis and the angle ``theta(h)`` the
+    worst corner, in every cube alike.  Per cube both can be taken together.
+    With ``Pi_w`` idempotent and ``u = R* w``,
+
+    .. math::
+
+        B_w = \\sum_i \\langle \\Pi_w p_i, \\Pi_w R^{*T} q_i \\rangle
+            \\le \\sum_i \\|\\Pi_w p_i\\| \\, \\|\\Pi_u q_i\\|
+            \\le \\tfrac12 \\left( \\tau\\, w^T A_P w + \\tau^{-1} u^T A_Q u \\right)
+
+    for every ``tau > 0`` and every permutation, where ``A_X = tr(X^T X) I -
+    X^T X`` (so ``w^T A_X w = sum_i ||Pi_w x_i||^2``) and ``tau = ||Q|| /
+    ||P||``.  ``S w = w`` gives ``u = R* w = R_c w``, known at the centre.
+    With the unit quaternion ``(cos(theta/2), nu)`` of ``S``, ``nu = sin(theta/2)
+    w``, and ``4 sin^2(theta/2) B_w <= 4 psi`` with
+
+    .. math::
+
+        \\psi = \\nu^T H \\nu, \\qquad
+        H = \\tfrac12 \\left( \\tau A_P + \\tau^{-1} R_c^T A_Q R_c \\right) .
+
+    (For the reflected copy ``R = exp([r]) (-I)`` the same holds: ``A_{-P} =
+    A_P`` and ``Pi_{-v} = Pi_v``.)  ``nu`` is the vector part of ``q(r*)^-1
+    q(c)``, where ``q(x) = (cos(|x|/2), sin(|x|/2) x/|x|)`` is the quaternion
+    of ``exp([x])``: linear in ``q(r*)`` through an isometry followed by a
+    projection.  So ``psi`` is a smooth function of ``x = r*`` on the cube, and
+    its supremum there is bounded from values at a grid:
+
+    * ``D^2 psi[u, u] = 2 |H^{1/2} D nu[u]|^2 + 2 nu^T H D^2 nu[u, u] >= -2
+      Lambda |nu| |D^2 q[u, u]|`` with ``Lambda >= lambda_max(H)`` (here
+      ``(tau lambda_max(A_P) + lambda_max(A_Q) / tau) / 2``);
+    * ``q(x) = e(x / 2)`` with ``e(y) = (cos|y|, sin|y| y/|y|)``.  For unit
+      ``u = a y/|y| + b v`` (``v`` perpendicular to ``y``), ``|D^2 e[u, u]|^2 =
+      a^4 + 2 a^2 b^2 (phi^2 + 2 phi'^2) + b^4 (phi^2 + phi'^2) <= 1`` with
+      ``phi(rho) = sin(rho)/rho = int_0^1 cos(rho t) dt``: by Cauchy-Schwarz
+      ``phi^2 <= int cos^2`` and ``phi'^2 = (int t sin(rho t) dt)^2 <= (1/3)
+      int sin^2``, so ``phi^2 + 2 phi'^2 <= 1``.  Hence ``|D^2 q[u, u]| <=
+      1/4``;
+    * ``|nu| <= sin(theta(h) / 2)`` inside the cube (the angle lemma).
+
+    So ``psi + (mu / 2) |x - x_0|^2`` with ``mu = Lambda sin(theta(h)/2) / 2``
+    is convex on every sub-cube, and its maximum lies at a vertex: dividing
+    the cube into ``s^3`` sub-cubes of half-edge ``h / s`` (vertices at ``|x -
+    x_0| = sqrt(3) h / s`` from their centres ``x_0``),
+
+    .. math::
+
+        \\sup_{\\text{cube}} \\psi \\le \\max_{\\text{grid}} \\psi
+            + \\tfrac32 \\mu (h / s)^2 .
+
+    ``Delta(c, h) = 4 (max_grid psi + 1.5 mu (h/s)^2)``, taken with the
+    isotropic ``Delta(h)`` as the smaller of the two, is again a quasi-lower
+    bound.  On the molars of ``../shared/data`` its exact supremum is a median
+    0.69 of ``Delta(h)`` (``A_P`` has eigenvalues in a ratio near 2: a molar
+    turns least about its long axis); ``O(s^3)`` per cube.
 """
 
 from __future__ import annotations
@@ -68,6 +125,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 BOUND_NAMES = ("tight", "paper", "lipschitz")
 
@@ -180,3 +238,106 @@ def make_bound(name: str, P: np.ndarray, Q: np.ndarray, dimension: int = 3) -> C
         return CubeBound(name="lipschitz", constant=pair_norm_bound(P, Q), is_true_lower_bound=True,
                          dimension=dimension)
     raise ValueError(f"unknown bound {name!r}; choose one of {', '.join(BOUND_NAMES)}")
+
+
+#: Sub-cubes per edge of the grid on which the anisotropic bound is evaluated ((s + 1)^3 points).
+ANISOTROPIC_SUBDIVISIONS = 2
+
+
+def turning_matrix(X: np.ndarray) -> np.ndarray:
+    """``A_X = tr(X^T X) I - X^T X`` (3 x 3): ``w^T A_X w = sum_i ||Pi_w x_i||^2`` for unit ``w``."""
+    X = np.asarray(X, dtype=np.float64)
+    C = X.T @ X
+    return np.trace(C) * np.eye(3) - C
+
+
+@dataclass(frozen=True)
+class AnisotropicBound:
+    """Per-cube ``Delta(c, h)`` of the anisotropic refinement (module docstring), for 3-D cubes.
+
+    Attributes
+    ----------
+    source : ndarray, shape (3, 3)
+        ``tau A_P / 2``.
+    target : ndarray, shape (3, 3)
+        ``A_Q / (2 tau)``.
+    largest : float
+        ``Lambda``, an upper bound on ``lambda_max(H)`` for every centre.
+    subdivisions : int
+        ``s``: the grid has ``(s + 1)^3`` points per cube.
+    """
+
+    source: np.ndarray
+    target: np.ndarray
+    largest: float
+    subdivisions: int = ANISOTROPIC_SUBDIVISIONS
+
+    def deltas(self, centres: np.ndarray, rotations: np.ndarray, half_edge: float) -> np.ndarray:
+        """``Delta(c, h)`` for cubes with exponential-coordinate ``centres`` (m, 3) and centre ``rotations``
+        (m, 3, 3; a reflected copy's sign does not matter), all of half-edge ``half_edge``; shape (m,)."""
+        centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+        rotations = np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        out = np.empty(len(centres))
+        _anisotropic_deltas_nb(centres, rotations, float(half_edge), self.source, self.target, float(self.largest),
+                               int(self.subdivisions), out)
+        return out
+
+
+def make_anisotropic_bound(P: np.ndarray, Q: np.ndarray, subdivisions: int = ANISOTROPIC_SUBDIVISIONS
+                           ) -> AnisotropicBound:
+    """The :class:`AnisotropicBound` of centred 3-D clouds ``P``, ``Q`` (``O(n)``)."""
+    norm_p, norm_q = float(np.linalg.norm(P)), float(np.linalg.norm(Q))
+    tau = norm_q / norm_p if norm_p > 0.0 and norm_q > 0.0 else 1.0
+    A_P, A_Q = turning_matrix(P), turning_matrix(Q)
+    largest = 0.5 * (tau * np.linalg.eigvalsh(A_P)[-1] + np.linalg.eigvalsh(A_Q)[-1] / tau)
+    return AnisotropicBound(source=0.5 * tau * A_P, target=0.5 * A_Q / tau, largest=float(largest),
+                            subdivisions=subdivisions)
+
+
+@njit(cache=True)
+def _quaternion_nb(x0, x1, x2):
+    """The unit quaternion ``(w, v)`` of ``exp([x])``."""
+    rho = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    half = 0.5 * rho
+    # sin(rho/2) / rho, continuous at 0
+    k = np.sin(half) / rho if rho > 1e-8 else 0.5 - rho * rho / 48.0
+    return np.cos(half), k * x0, k * x1, k * x2
+
+
+@njit(cache=True)
+def _anisotropic_deltas_nb(centres, rotations, h, source, target, largest, s, out):
+    H = np.empty((3, 3))
+    nu = np.empty(3)
+    theta = min(np.sqrt(3.0) * h, np.pi)
+    reach = np.sin(0.5 * theta)
+    remainder = 1.5 * (0.5 * largest * reach) * (h / s) ** 2
+    for i in range(centres.shape[0]):
+        R = rotations[i]
+        for a in range(3):
+            for b in range(3):
+                acc = source[a, b]
+                for k in range(3):
+                    for j in range(3):
+                        acc += R[k, a] * target[k, j] * R[j, b]
+                H[a, b] = acc
+        cw, c0, c1, c2 = _quaternion_nb(centres[i, 0], centres[i, 1], centres[i, 2])
+        best = 0.0
+        for ia in range(s + 1):
+            x0 = centres[i, 0] + h * (2.0 * ia / s - 1.0)
+            for ib in range(s + 1):
+                x1 = centres[i, 1] + h * (2.0 * ib / s - 1.0)
+                for ic in range(s + 1):
+                    x2 = centres[i, 2] + h * (2.0 * ic / s - 1.0)
+                    qw, q0, q1, q2 = _quaternion_nb(x0, x1, x2)
+                    # vector part of conj(q) q_c = qw b_c - cw b - b x b_c
+                    nu[0] = qw * c0 - cw * q0 - (q1 * c2 - q2 * c1)
+                    nu[1] = qw * c1 - cw * q1 - (q2 * c0 - q0 * c2)
+                    nu[2] = qw * c2 - cw * q2 - (q0 * c1 - q1 * c0)
+                    psi = 0.0
+                    for a in range(3):
+                        for b in range(3):
+                            psi += nu[a] * H[a, b] * nu[b]
+                    if psi > best:
+                        best = psi
+        # relative allowance for the rounding of psi
+        out[i] = 4.0 * (best + remainder) * (1.0 + 1e-12)

@@ -128,7 +128,7 @@ ALL_SPEEDUPS = SCREEN | WARM | DECIDE
 
 @njit(cache=True, nogil=True)
 def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                   sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
+                   sum_sq, deltas, incumbent, target_gap, flags, single, rows, cols, precision,
                    status, lower, value, prices, perms, phases):
     n = P.shape[0]
     R = rotations[i]
@@ -137,8 +137,8 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
     for a in range(n):
         for b in range(3):
             X[a, b] = s * (R[b, 0] * P[a, 0] + R[b, 1] * P[a, 1] + R[b, 2] * P[a, 2])
-    # Discard iff F(c) - delta > incumbent, i.e. max benefit < decide_below.
-    decide_below = 0.5 * (sum_sq - delta - incumbent)
+    # Discard iff F(c) - delta_i > incumbent, i.e. max benefit < decide_below.
+    decide_below = 0.5 * (sum_sq - deltas[i] - incumbent)
     k = parent_of[i]
     if k >= 0 and flags & SCREEN:
         # The parent's prices bound the child's benefit; when that fails,
@@ -190,12 +190,12 @@ def _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_p
 
 @njit(cache=True, nogil=True)
 def _evaluate_cubes_serial(order, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                           sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
+                           sum_sq, deltas, incumbent, target_gap, flags, single, rows, cols, precision,
                            status, lower, value, prices, perms, phases):
     """Evaluate the cubes ``order`` (indices into the batch), writing their rows of the outputs."""
     for i in order:
         _evaluate_cube(i, P, Q, rotations, signs, parent_of, parent_prices, parent_perms,
-                       sum_sq, delta, incumbent, target_gap, flags, single, rows, cols, precision,
+                       sum_sq, deltas, incumbent, target_gap, flags, single, rows, cols, precision,
                        status, lower, value, prices, perms, phases)
 
 
@@ -239,7 +239,7 @@ class CubeEvaluations:
 
 def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: np.ndarray,
                    parent_of: np.ndarray, parent_prices: np.ndarray, parent_perms: np.ndarray,
-                   *, delta: float, incumbent: float, target_gap: float,
+                   *, delta: "float | np.ndarray", incumbent: float, target_gap: float,
                    flags: int = ALL_SPEEDUPS, workers: int = 1, subsample: bool = True,
                    precision: str = "auto") -> CubeEvaluations:
     """Bound ``F`` at the centres of ``m`` cubes of one depth, stopping each solve once decided.
@@ -247,7 +247,7 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     For cube ``i`` with centre rotation ``R_i`` and copy sign ``s_i`` (``-1``
     for the reflected component), ``X = s_i P R_i^T`` and
     ``F = ||P||^2 + ||Q||^2 - 2 max_pi sum <x_k, q_pi(k)>``.  The cube is
-    discarded when ``F - delta > incumbent`` is certain:
+    discarded when ``F - delta_i > incumbent`` is certain:
 
     1. first (flag :data:`SCREEN`), without solving, from the dual bound of
        the parent's prices and, when that fails, of one dual sweep
@@ -268,7 +268,7 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
        feasible value shows that the cube cannot be discarded.
 
     Every discard compares a certified upper bound on the maximum benefit
-    with ``decide_below = (||P||^2 + ||Q||^2 - delta - incumbent) / 2``, so
+    with ``decide_below = (||P||^2 + ||Q||^2 - delta_i - incumbent) / 2``, so
     reduced precision changes how often a cube is discarded, never whether
     a discard is right.  The float32 dual bounds add their own rounding
     allowance, ``8 n 2^-24 (sqrt(3) max|x| max|y| + max|v - centre|)`` per
@@ -289,8 +289,11 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
         Row of ``parent_prices`` / ``parent_perms`` to warm-start from, or ``-1``.
     parent_prices : ndarray, shape (k, n)
     parent_perms : ndarray of int64, shape (k, n)
-    delta : float
-        The cube bound ``Delta(h)`` (energy units).
+    delta : float or ndarray, shape (m,)
+        The cube bound (energy units): one ``Delta(h)`` for every cube, or
+        each cube's own ``Delta_i``.  The heuristics that depend on the
+        bound's size (coarse evaluations, float32 screening) take the largest
+        and the smallest of them.
     incumbent : float
         Current upper bound on ``min F`` (energy units).
     flags : int
@@ -331,11 +334,14 @@ def evaluate_cubes(P: np.ndarray, Q: np.ndarray, rotations: np.ndarray, signs: n
     parent_prices = np.ascontiguousarray(parent_prices, dtype=np.float64)
     parent_perms = np.ascontiguousarray(parent_perms, dtype=np.int64)
     sum_sq = float(sum_sq_of(P, Q))
-    size = subsample_size(n, delta, sum_sq) if subsample else 0
+    deltas = np.ascontiguousarray(np.broadcast_to(np.asarray(delta, dtype=np.float64), (m,)))
+    largest = float(np.max(deltas)) if m else 0.0
+    smallest = float(np.min(deltas)) if m else 0.0
+    size = subsample_size(n, largest, sum_sq) if subsample else 0
     rows = farthest_point_sampling(P, size) if size else np.zeros(0, dtype=np.int64)
     cols = farthest_point_sampling(Q, size) if size else np.zeros(0, dtype=np.int64)
-    scalars = (sum_sq, float(delta), float(incumbent), float(target_gap), int(flags),
-               bool(screen_in_single(P, Q, parent_prices, delta)), rows, cols, PRECISIONS[precision])
+    scalars = (sum_sq, deltas, float(incumbent), float(target_gap), int(flags),
+               bool(screen_in_single(P, Q, parent_prices, smallest)), rows, cols, PRECISIONS[precision])
 
     def run(order: np.ndarray) -> None:
         # Each thread writes only the rows of its own cubes.

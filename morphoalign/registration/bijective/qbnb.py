@@ -65,7 +65,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from morphoalign.assignment import SCREENED, SOLVED
-from morphoalign.registration.bijective.bounds import CubeBound, make_bound
+from morphoalign.registration.bijective.bounds import AnisotropicBound, CubeBound, make_anisotropic_bound, make_bound
 from morphoalign.registration.bijective.evaluate import (
     DECIDE,
     SCREEN,
@@ -121,6 +121,10 @@ class SearchOptions:
     park_settled : bool
         Do not split cubes whose quasi-lower bound already lies within the
         tolerance of the incumbent; keep only their bound.
+    anisotropic : bool
+        With the ``"tight"`` bound in 3-D, give each cube the smaller of
+        ``Delta(h)`` and its own anisotropic ``Delta(c, h)``
+        (:class:`~morphoalign.registration.bijective.bounds.AnisotropicBound`).
     """
 
     screen: bool = True
@@ -130,6 +134,7 @@ class SearchOptions:
     gap_fraction: float = 0.05
     polish_iterations: int = 0
     park_settled: bool = True
+    anisotropic: bool = True
 
     @property
     def flags(self) -> int:
@@ -278,12 +283,15 @@ class RigidBijectiveProblem:
     workers : int
     planar : bool
         2-D clouds (embedded with ``z = 0``).
+    anisotropic : AnisotropicBound, optional
+        Per-cube bounds, each cube taking the smaller of it and ``cube_bound``'s
+        (3-D cubes of the full exponential coordinates only).
     """
 
     groups = 1
 
     def __init__(self, P, Q, basis, components, cube_bound: CubeBound, options: "SearchOptions", workers: int = 1,
-                 planar: bool = False):
+                 planar: bool = False, anisotropic: AnisotropicBound | None = None):
         self.P = np.ascontiguousarray(P, dtype=np.float64)
         self.Q = np.ascontiguousarray(Q, dtype=np.float64)
         self.n = len(self.P)
@@ -294,6 +302,7 @@ class RigidBijectiveProblem:
         self.options = options
         self.workers = workers
         self.planar = bool(planar)
+        self.anisotropic = anisotropic
         self.sum_sq = sum_sq_of(self.P, self.Q)
         # Rounding of sum_sq - 2 upper - delta in float64.
         self.rounding = 1e-13 * max(self.sum_sq, 1e-300)
@@ -315,14 +324,14 @@ class RigidBijectiveProblem:
         # Cubes of one breadth-first round share their half-edge; any mix is
         # evaluated correctly, one half-edge at a time.
         if np.all(half_edges == half_edges[0]):
-            return self._evaluate_cubes(rotations, boxes.parent, float(half_edges[0]), parent_state, incumbent,
-                                        tolerance)
+            return self._evaluate_cubes(rotations, boxes.centres, boxes.parent, float(half_edges[0]), parent_state,
+                                        incumbent, tolerance)
         sizes = np.unique(half_edges)
         parts = []
         for h in sizes:
             rows = np.flatnonzero(half_edges == h)
-            parts.append((rows, self._evaluate_cubes(rotations[rows], boxes.parent[rows], float(h), parent_state,
-                                                     incumbent, tolerance)))
+            parts.append((rows, self._evaluate_cubes(rotations[rows], boxes.centres[rows], boxes.parent[rows], float(h),
+                                                     parent_state, incumbent, tolerance)))
         order = np.argsort(np.concatenate([rows for rows, _ in parts]), kind="stable")
         return Evaluation(
             lower=np.concatenate([e.lower for _, e in parts])[order],
@@ -331,15 +340,19 @@ class RigidBijectiveProblem:
             evaluations=sum(e.evaluations for _, e in parts), screened=sum(e.screened for _, e in parts),
             state={k: np.concatenate([e.state[k] for _, e in parts])[order] for k in parts[0][1].state})
 
-    def _evaluate_cubes(self, rotations, parent, half_edge, parent_state, incumbent, tolerance) -> Evaluation:
+    def _evaluate_cubes(self, rotations, centres, parent, half_edge, parent_state, incumbent, tolerance
+                        ) -> Evaluation:
         n = self.n
         parent_prices = parent_state.get("prices", np.zeros((0, n)))
         parent_perms = parent_state.get("permutation", np.zeros((0, n), dtype=np.int64))
         tol = float(tolerance[0])
         delta = float(self.cube_bound.delta(half_edge))
+        deltas = delta
+        if self.anisotropic is not None:
+            deltas = np.minimum(self.anisotropic.deltas(centres, rotations, half_edge), delta)
         # The discard test F - (delta + rounding) > incumbent is the
         # quasi-lower bound's own test, margin included.
-        margin_delta = delta + self.rounding
+        margin_delta = deltas + self.rounding
         flags = self.options.flags if delta > 2.0 * tol else self.options.flags & ~STOP_WHEN_KEPT
         result = evaluate_cubes(
             self.P, self.Q, rotations, np.ones(len(rotations)), parent, parent_prices, parent_perms,
@@ -454,7 +467,11 @@ def qbnb_search(P: np.ndarray, Q: np.ndarray, *, bound: str | CubeBound = "tight
         cube_bound = replace(bound, dimension=dimension)
     else:
         cube_bound = make_bound(bound, P3, Q3, dimension=dimension)
-    problem = RigidBijectiveProblem(P3, Q3, basis, components, cube_bound, options, workers, planar=d == 2)
+    anisotropic = None
+    if options.anisotropic and cube_bound.name == "tight" and d == 3 and dimension == 3:
+        anisotropic = make_anisotropic_bound(P3, Q3)
+    problem = RigidBijectiveProblem(P3, Q3, basis, components, cube_bound, options, workers, planar=d == 2,
+                                    anisotropic=anisotropic)
     # The assignment kernel certifies F to about 2e-9 (||P||^2 + ||Q||^2):
     # below this gap the bounds cannot make progress.
     floor = RESOLUTION * max(problem.sum_sq, 1e-300)
