@@ -1,4 +1,4 @@
-"""Fragments of real molars at the command line's defaults: inner searches from the root, or from the parent's leaves.
+"""Fragments of real molars at the command line's defaults: the outer bound isotropic, or each cube's own.
 
 The protocol of the fragment targets: real molars (teeth15 and pnas40) cut
 by a random plane keeping 20, 30, 50 and 70% of the surface (the meshes are
@@ -11,9 +11,11 @@ builds from the mesh (``model_cloud``: the vertices plus a dense surface
 sample).  Each fit uses ``fit``'s defaults (rtol 1e-4, the look-up budget
 ``MAX_LOOKUPS``, reflections allowed, two threads).
 
-Side by side in one run, the same code with ``INHERIT_LEAVES`` off (every
-rotation cube's inner search from the whole translation box) and on (from
-its parent's leaves).  Reported per fit: seconds (the model's index
+Side by side in one run, the same code with ``ANISOTROPIC`` off (every
+rotation cube of half-edge ``h`` bounded by ``Delta_R(h)``) and on (each cube
+by the smaller of that and its own anisotropic bound); inner searches from
+the parent's leaves in both (``INHERIT_LEAVES``, measured against searches from
+the root in an earlier run: 2.4x).  Reported per fit: seconds (the model's index
 prebuilt, not counted), whether certified, translation boxes, the angle of
 the fitted rotation from the true one, and the energy of the best distinct
 other pose over the fit's (a ratio near 1 marks a fragment that is nearly
@@ -46,7 +48,7 @@ from morphoalign.sampling import sample_surface  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 RESULTS = ROOT / "benchmarks" / "results"
-CONFIGURATIONS = (("from the root", False), ("inherited", True))
+CONFIGURATIONS = (("isotropic", False), ("anisotropic", True))
 TEETH = (("teeth15", "001"), ("teeth15", "005"), ("pnas40", "D09_sas"))
 FRACTIONS = (0.2, 0.3, 0.5, 0.7)
 POINTS = 200
@@ -86,8 +88,8 @@ def main() -> None:
             problems.append((f"{folder} {tooth} 50% mirrored", Q, index, points, R))
     first = problems[0]
     fitting.fit_fragment(first[3][:20], first[1], index=first[2], time_limit=2)  # compile first
-    lines = ["fit_fragment on plane-cut real molars at fit's defaults: inner searches from the root against from the "
-             "parent's leaves, side by side", "", describe(), "",
+    lines = ["fit_fragment on plane-cut real molars at fit's defaults: the outer bound isotropic against each cube's "
+             "own (anisotropic), side by side", "", describe(), "",
              f"{POINTS} points sampled from the kept mesh, noise {NOISE:.1%} of the model's size, rtol 1e-4, "
              f"max_lookups {fitting.MAX_LOOKUPS:.0e}, reflections allowed, {WORKERS} threads; model index prebuilt.", "",
              f"{'fragment':<28}{'search':<15}{'seconds':>8}{'certified':>10}{'boxes':>11}{'degrees':>9}"
@@ -95,8 +97,8 @@ def main() -> None:
     seconds: dict[str, list[float]] = {label: [] for label, _ in CONFIGURATIONS}
     certified: dict[str, list[bool]] = {label: [] for label, _ in CONFIGURATIONS}
     for name, Q, index, points, R_true in problems:
-        for label, inherit in CONFIGURATIONS:
-            fitting.INHERIT_LEAVES = inherit
+        for label, anisotropic in CONFIGURATIONS:
+            fitting.ANISOTROPIC = anisotropic
             began = time.perf_counter()
             fit = fitting.fit_fragment(points, Q, index=index, workers=WORKERS)
             elapsed = time.perf_counter() - began
@@ -108,17 +110,17 @@ def main() -> None:
             lines.append(f"{name:<28}{label:<15}{elapsed:>8.2f}{'yes' if fit.certified else 'no':>10}"
                          f"{fit.evaluations:>11d}{degrees:>9.2f}{ratio:>7.2f}  {fit.verdict[:60]}")
             print(lines[-1], flush=True)
-    fitting.INHERIT_LEAVES = True
+    fitting.ANISOTROPIC = True
     lines.append("")
     for label, _ in CONFIGURATIONS:
         values = seconds[label]
         lines.append(f"{label:<15} {sum(certified[label])} of {len(values)} certified; median {statistics.median(values):.2f}"
                      f" s, worst {max(values):.2f} s")
-    (root, _), (inherited, _) = CONFIGURATIONS
-    both = [k for k in range(len(problems)) if certified[root][k] and certified[inherited][k]]
+    (first, _), (second, _) = CONFIGURATIONS
+    both = [k for k in range(len(problems)) if certified[first][k] and certified[second][k]]
     if both:
-        ratios = [seconds[root][k] / seconds[inherited][k] for k in both]
-        lines.append(f"where both certified ({len(both)}): time from the root / inherited median "
+        ratios = [seconds[first][k] / seconds[second][k] for k in both]
+        lines.append(f"where both certified ({len(both)}): time {first} / {second} median "
                      f"{statistics.median(ratios):.2f}x, range {min(ratios):.2f}-{max(ratios):.2f}x")
     lines += ["",
               "degrees: fitted rotation against the true one (nan: wrong handedness); alt/E: energy of the best other "

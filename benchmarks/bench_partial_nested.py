@@ -1,5 +1,6 @@
 """The certified partial search, nested (rotation cubes, each with an inherited translation search) against the
-six-dimensional search, side by side on the same instances in one run.
+six-dimensional search, side by side on the same instances in one run; the nested search also with its outer
+bound isotropic (``nested.ANISOTROPIC`` off: ``Delta_R = 4 sin^2(theta/2) B`` alone).
 
 1. The 3D synthetic protocol of ``bench_partial.py`` at n = 50 (instance 0 of
    every test and level, n_p = 1/2, 3/4 and 1/1 of the inliers), rotations
@@ -10,11 +11,13 @@ six-dimensional search, side by side on the same instances in one run.
    reflections allowed, 60 s per run.  The truth is the certified bijective
    alignment of the two intact meshes at 200 points.
 
-Writes ``results/partial_nested.txt``.  Run ``.venv/bin/python benchmarks/bench_partial_nested.py``.
+Writes ``results/partial_nested.txt``.  Run ``.venv/bin/python benchmarks/bench_partial_nested.py
+[--variants six-dimensional nested-isotropic nested]`` (the columns, in that order; all three by default).
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 import time
 from pathlib import Path
@@ -30,6 +33,7 @@ from machine import describe, write_results  # noqa: E402
 
 from morphoalign.io import load_mesh  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
+from morphoalign.registration.partial import nested as nesting  # noqa: E402
 from morphoalign.registration.partial import search as partial  # noqa: E402
 from morphoalign.sampling import normalise, sample_specimen, sample_surface  # noqa: E402
 from morphoalign.synthetic.damage import protocol_pair  # noqa: E402
@@ -37,10 +41,12 @@ from morphoalign.synthetic.damage import protocol_pair  # noqa: E402
 RESULTS = Path(__file__).resolve().parent / "results"
 #: (specimen, specimen) index pairs of the real study: damaged-intact, damaged-damaged, intact-intact.
 REAL_PAIRS = ((3, 6), (1, 6), (3, 5), (0, 2))
+#: Columns: (nested search, anisotropic outer bound) of each variant.
+VARIANTS = {"six-dimensional": (False, True), "nested-isotropic": (True, False), "nested": (True, True)}
 
 
-def solve(X, Y, k, nested: bool, **options):
-    partial.NESTED = nested
+def solve(X, Y, k, variant: str, **options):
+    partial.NESTED, nesting.ANISOTROPIC = VARIANTS[variant]
     start = time.perf_counter()
     result = partial.align_partial(X, Y, matches=k, **options)
     return result, time.perf_counter() - start
@@ -50,14 +56,14 @@ def row(result, seconds, extra=""):
     return f"{seconds:6.2f} s {'cert' if result.certified else 'open'} gap {result.relative_gap:8.2g}{extra}"
 
 
-def synthetic(lines):
+def synthetic(lines, variants):
     n, tests, _, fractions, limit = PLAN[0]
     cloud = molar_clouds(n, 1)[0]
     radius = float(np.sqrt(np.mean(np.sum(cloud**2, axis=1))))
     lines.append(f"1. Synthetic protocol, n = {n}, instance 0, rotations only, {limit:g} s per run "
                  "(error in RMS radii)")
-    lines.append(f"   {'test':<12}{'level':>6}{'n_p':>6}   {'six-dimensional':<40}   nested")
-    totals = {False: [], True: []}
+    lines.append(f"   {'test':<12}{'level':>6}{'n_p':>6}   " + "   ".join(f"{v:<40}" for v in variants))
+    totals = {v: [] for v in variants}
     for test, levels in tests.items():
         for level in levels:
             rng = np.random.default_rng(1000 * n + int(1000 * level))
@@ -65,19 +71,20 @@ def synthetic(lines):
             for fraction in fractions:
                 k = max(3, int(round(fraction * pair.inliers)))
                 cells = []
-                for nested in (False, True):
-                    result, seconds = solve(pair.model, pair.scene, k, nested, reflection=False, time_limit=limit)
+                for variant in variants:
+                    result, seconds = solve(pair.model, pair.scene, k, variant, reflection=False, time_limit=limit)
                     error = pair.registration_error(result.rotation, result.translation) / radius
                     cells.append(row(result, seconds, f" err {error:7.2g}"))
-                    totals[nested].append((result.certified, seconds))
-                lines.append(f"   {test:<12}{level:>6g}{fraction:>6g}   {cells[0]:<40}   {cells[1]}")
-    for nested, name in ((False, "six-dimensional"), (True, "nested")):
-        cert = sum(c for c, _ in totals[nested])
-        med = np.median([s for _, s in totals[nested]])
-        lines.append(f"   {name}: {cert} of {len(totals[nested])} certified, median {med:.2f} s")
+                    totals[variant].append((result.certified, seconds))
+                lines.append(f"   {test:<12}{level:>6g}{fraction:>6g}   " + "   ".join(f"{c:<40}" for c in cells))
+                print(lines[-1], flush=True)
+    for variant in variants:
+        cert = sum(c for c, _ in totals[variant])
+        med = np.median([s for _, s in totals[variant]])
+        lines.append(f"   {variant}: {cert} of {len(totals[variant])} certified, median {med:.2f} s")
 
 
-def real(lines):
+def real(lines, variants):
     files = sorted(DATA.glob("*.off"))[:7]
     rng = np.random.default_rng(7)
     meshes, clouds, motions = [], [], []
@@ -97,21 +104,25 @@ def real(lines):
         Q = sample_specimen(meshes[b], 200).points
         truth = motions[b] @ align_pair(P, Q).rotation @ motions[a].T
         cells = []
-        for nested in (False, True):
-            result, seconds = solve(clouds[a], clouds[b], 21, nested, time_limit=60)
+        for variant in variants:
+            result, seconds = solve(clouds[a], clouds[b], 21, variant, time_limit=60)
             D = result.rotation @ truth.T
             angle = (f"{np.degrees(Rotation.from_matrix(D).magnitude()):6.1f} deg" if np.linalg.det(D) > 0
                      else "mirrored")
             cells.append(row(result, seconds, f" {angle}"))
         name = f"{files[a].stem[:3]}{'*' if a in CUT else ''} - {files[b].stem[:3]}{'*' if b in CUT else ''}"
-        lines.append(f"   {name:<12} six-dimensional {cells[0]:<40} nested {cells[1]}")
+        lines.append(f"   {name:<12} " + " ".join(f"{v} {c:<40}" for v, c in zip(variants, cells)))
+        print(lines[-1], flush=True)
 
 
-def main() -> None:
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", nargs="*", choices=sorted(VARIANTS), default=list(VARIANTS))
+    variants = parser.parse_args(argv).variants
     lines = ["Partial search, nested against six-dimensional (benchmarks/bench_partial_nested.py)", "", describe(), ""]
-    synthetic(lines)
+    synthetic(lines, variants)
     if DATA.is_dir():
-        real(lines)
+        real(lines, variants)
     write_results(RESULTS / "partial_nested.txt", lines)
 
 

@@ -9,7 +9,8 @@ spread-out subset of the 1,485 (every k-th in sorted order), fewer at large n.
 For every pair, ``align_pair`` (tight bound, rtol 1e-4, one thread) runs with
 :func:`morphoalign.registration.bijective.evaluate.evaluate_cubes` and its jitted
 kernel wrapped by timers, which gives per depth: cubes, solves, screened
-cubes, auction phases and seconds; and per pair: time in the kernel, in the
+cubes, auction phases and seconds, and the cubes' mean own bound over the
+depth's isotropic ``Delta(h)`` (``own/D``: the anisotropic bound's share); and per pair: time in the kernel, in the
 wrapper of ``evaluate_cubes``, in the local seeding and in the Python search
 loop.  On one pair per size the depth calls are replayed with every cube
 forced through the screening test (``incumbent = -inf``), which times the
@@ -98,6 +99,7 @@ def centred(points: np.ndarray) -> np.ndarray:
 @dataclass
 class DepthRecord:
     delta: float
+    own_delta: float = 0.0  # sum over the cubes of their own Delta_i / Delta(h)
     cubes: int = 0
     solves: int = 0
     screened: int = 0
@@ -121,6 +123,8 @@ class Probe:
         self.local = 0.0
         self.kernel = 0.0
         self.original = (qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.seed_alignment)
+        self.problem_evaluate = qbnb.RigidBijectiveProblem._evaluate_cubes
+        self.isotropic = 0.0
 
     def __enter__(self):
         evaluate, pair, qbnb = self.modules
@@ -136,7 +140,10 @@ class Probe:
             t0 = time.perf_counter()
             result = evaluate_cubes(*args, **kwargs)
             seconds = time.perf_counter() - t0
-            record = self.depths.setdefault(kwargs["delta"], DepthRecord(delta=kwargs["delta"]))
+            # the depth's isotropic Delta(h) (the cubes' own bounds are at most it)
+            key = self.isotropic
+            record = self.depths.setdefault(key, DepthRecord(delta=key))
+            record.own_delta += float(np.sum(np.asarray(kwargs["delta"]) / key))
             record.cubes += len(result.status)
             record.screened += int(np.count_nonzero(result.status == SCREENED))
             record.discarded += int(np.count_nonzero(result.status == DISCARDED))
@@ -154,6 +161,12 @@ class Probe:
             self.local += time.perf_counter() - t0
             return result
 
+        def noted(problem, rotations, centres, parent, half_edge, *args):
+            self.isotropic = float(problem.cube_bound.delta(half_edge))
+            return problem_evaluate(problem, rotations, centres, parent, half_edge, *args)
+
+        problem_evaluate = qbnb.RigidBijectiveProblem._evaluate_cubes
+        qbnb.RigidBijectiveProblem._evaluate_cubes = noted
         qbnb.evaluate_cubes = timed_evaluate
         evaluate._evaluate_cubes_serial = timed_serial
         pair.seed_alignment = timed_local
@@ -161,6 +174,7 @@ class Probe:
 
     def __exit__(self, *exc):
         evaluate, pair, qbnb = self.modules
+        qbnb.RigidBijectiveProblem._evaluate_cubes = self.problem_evaluate
         qbnb.evaluate_cubes, evaluate._evaluate_cubes_serial, pair.seed_alignment = self.original
 
 
@@ -298,11 +312,12 @@ def growth_lines(profiles: list[PairProfile]) -> list[str]:
 
 
 def depth_table(p: PairProfile, screen_s: list[float] | None) -> list[str]:
-    lines = [f"  {'depth':>5} {'Delta':>9} {'cubes':>6} {'solves':>6} {'screened':>8} {'discarded':>9} "
+    lines = [f"  {'depth':>5} {'Delta':>9} {'own/D':>6} {'cubes':>6} {'solves':>6} {'screened':>8} {'discarded':>9} "
              f"{'phases/solve':>12} {'ms':>8} {'kernel ms':>9}" + (f" {'screen ms':>9}" if screen_s else "")]
     for g, d in enumerate(p.depths):
-        row = (f"  {g:>5} {d.delta:>9.3g} {d.cubes:>6} {d.solves:>6} {d.screened:>8} {d.discarded:>9} "
-               f"{d.phases / max(d.solves, 1):>12.2f} {1e3 * d.seconds:>8.1f} {1e3 * d.kernel:>9.1f}")
+        row = (f"  {g:>5} {d.delta:>9.3g} {d.own_delta / max(d.cubes, 1):>6.2f} {d.cubes:>6} {d.solves:>6} "
+               f"{d.screened:>8} {d.discarded:>9} {d.phases / max(d.solves, 1):>12.2f} {1e3 * d.seconds:>8.1f} "
+               f"{1e3 * d.kernel:>9.1f}")
         if screen_s:
             row += f" {1e3 * screen_s[g]:>9.1f}"
         lines.append(row)

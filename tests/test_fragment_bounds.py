@@ -6,8 +6,10 @@ from registration_oracles import random_rotation
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from morphoalign.registration.bijective.bounds import psi2
+from morphoalign.registration.bijective.bounds import make_turning_bound, psi2
+from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.fragment.bounds import (
+    anisotropic_rotation_delta,
     outlier_norm_sum,
     rotation_constant,
     rotation_delta,
@@ -88,6 +90,37 @@ def test_rotation_bound_by_sampling(trimmed):
                 assert _closest(P, Q, R @ Srot, t, k) - E0 <= delta * (1 + 1e-12) + 1e-12
                 worst = max(worst, rise / delta)
     assert worst > 0.1
+
+
+@pytest.mark.parametrize("trimmed", [0, 7])
+def test_anisotropic_rotation_bound_by_sampling(trimmed):
+    """F(R_c, t*) <= E* + Delta_R(c, h) for every cube (c, h) holding r* (the optimum's exponential coordinates),
+    both components, from the root's children down; tighter than Delta_R(h) on most cubes."""
+    rng = np.random.default_rng(11)
+    worst, tighter, count = 0.0, 0, 0
+    for _ in range(60):
+        P, Q, S, pi, R, t, k = _problem(rng, trimmed=trimmed)
+        P = P * rng.choice([[1.0, 1.0, 1.0], [1.0, 1.0, 0.05]])  # flat fragments too (a cut's surface)
+        P -= P.mean(0)
+        A_S, B_S = P[S], Q[pi]
+        determinant = int(np.sign(np.linalg.det(R)))
+        R = procrustes_rotation(A_S - A_S.mean(0), B_S - B_S.mean(0), determinant)
+        t = B_S.mean(0) - R @ A_S.mean(0)
+        E0 = _frozen(P, Q, S, pi, R, t)
+        turning = make_turning_bound(P)
+        r_star = Rotation.from_matrix(determinant * R).as_rotvec()
+        for h in (np.pi / 2, np.pi / 8, np.pi / 32, 1e-3):
+            for _ in range(5):
+                c = r_star + rng.uniform(-h, h, 3)
+                R_c = determinant * rotations_from_exponential(c[None])[0]
+                delta = float(anisotropic_rotation_delta(turning, c[None], R_c[None], h, E0)[0])
+                rise = _frozen(P, Q, S, pi, R_c, t) - E0
+                assert rise <= delta * (1 + 1e-12) + 1e-12
+                worst = max(worst, rise / delta)
+                tighter += delta < rotation_delta(h, rotation_constant(P), E0)
+                count += 1
+    assert worst > 0.1
+    assert tighter > count / 2
 
 
 def test_rotation_bound_is_attained():

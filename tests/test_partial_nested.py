@@ -166,3 +166,40 @@ def test_a_deadline_at_any_point_of_the_nested_search_leaves_a_valid_answer(limi
     assert 0.0 <= result.lower_bound <= result.energy
     assert result.stop_reason in ("time limit", "certified")
     assert result.seconds <= limit + 1.0
+
+
+@pytest.mark.parametrize("kind", sorted(CLOUDS))
+def test_the_outer_anisotropic_bound_by_sampling(kind):
+    # For a matching M and its optimal motion (R*, t*), every cube (c, h) holding r* has
+    # E(R_c, ybar_M - R_c xbar_M, M) - E(R*, t*, M) <= Delta(c, h): the outer bound's chain for G(R_c).
+    from scipy.spatial.transform import Rotation
+
+    from morphoalign.registration.bijective.qbnb import rotations_from_exponential
+    from morphoalign.registration.procrustes import procrustes_rotation
+
+    rng = np.random.default_rng(50 + sorted(CLOUDS).index(kind))
+    X, Y = CLOUDS[kind](rng)
+    X, Y = centred(X), centred(Y)
+    context = nested._Context(X, Y, 5, reflection=True, deadline=None, polish_iterations=0)
+    scale = float(np.sum(X * X) + np.sum(Y * Y))
+    worst = 0.0
+    for _ in range(200):
+        k = int(rng.integers(2, 9))
+        rows, cols = rng.permutation(len(X))[:k], rng.permutation(len(Y))[:k]
+        A, B = X[rows], Y[cols]
+        determinant = int(rng.choice([1, -1]))
+        R = procrustes_rotation(A - A.mean(0), B - B.mean(0), determinant)
+
+        def energy(M):
+            d = (A - A.mean(0)) @ M.T - (B - B.mean(0))
+            return float(np.sum(d * d))
+
+        r_star = Rotation.from_matrix(determinant * R).as_rotvec()
+        h = rng.choice([np.pi / 2, np.pi / 8, np.pi / 32, 1e-3])
+        c = r_star + rng.uniform(-h, h, 3)
+        R_c = determinant * rotations_from_exponential(c[None])[0]
+        delta = float(context.anisotropic.deltas(c[None], R_c[None], h)[0])
+        rise = energy(R_c) - energy(R)
+        assert rise <= delta + 16 * k * np.finfo(float).eps * scale
+        worst = max(worst, rise / delta)
+    assert worst > 0.1

@@ -680,6 +680,7 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
         new_value = np.full(m, np.inf)
         new_split = np.zeros(m, dtype=bool)
         chunk_states: list[dict[str, np.ndarray]] = []
+        kept_rows: list[np.ndarray] = []
         evaluated = 0
         round_evaluations = 0
         spent_before = budget.spent
@@ -703,18 +704,29 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
             new_lower[rows] = np.where(np.isnan(result.lower), new_lower[rows], result.lower)
             new_value[rows] = result.value
             new_split[rows] = True if result.split is None else result.split
-            chunk_states.append(result.state)
             evaluations += int(result.evaluations)
             round_evaluations += int(result.evaluations)
             if engine_spends:
                 budget.spend(result.evaluations)
             screened += int(result.screened)
             adopt(result.value, result.state, boxes)
+            if retain is None:
+                # A box already above its group's incumbent is pruned below without being read again
+                # (no leaves are kept): its state is not stored.
+                alive_here = ~(new_lower[rows] > upper[boxes.group])
+                kept_rows.append(np.flatnonzero(alive_here) + evaluated)
+                chunk_states.append({key: value[alive_here] for key, value in result.state.items()}
+                                    if not alive_here.all() else result.state)
+            else:
+                kept_rows.append(np.arange(evaluated, evaluated + size))
+                chunk_states.append(result.state)
             evaluated += size
+        kept_rows.append(np.arange(evaluated, m))
+        stored = np.concatenate(kept_rows)
         new_state = _stack_states(chunk_states, m - evaluated)
         if polish is not None and evaluated:
-            values = new_value[:evaluated]
-            groups_here = pending.group[:evaluated]
+            values = new_value[stored[stored < evaluated]]
+            groups_here = pending.group[stored[stored < evaluated]]
             best_rows = _group_argmin(values, groups_here, G)
             if len(best_rows):
                 polished = polish(values[best_rows], {k: v[best_rows] for k, v in new_state.items()},
@@ -725,11 +737,12 @@ def search(problem: Problem, *, rtol: float = 1e-4, atol=0.0, max_evaluations: i
                     round_evaluations += int(p_evaluations)
                     if engine_spends:
                         budget.spend(p_evaluations)
-                    adopt(np.asarray(p_values, dtype=np.float64), p_state, pending.take(best_rows))
+                    adopt(np.asarray(p_values, dtype=np.float64), p_state,
+                          pending.take(stored[stored < evaluated][best_rows]))
         per_round.append(round_evaluations)
         spent_per_round.append(budget.spent - spent_before)
         frontier.tidy()
-        frontier.append(pending, new_lower, new_split, np.arange(m) < evaluated, new_state)
+        frontier.append(pending.take(stored), new_lower[stored], new_split[stored], stored < evaluated, new_state)
 
         # -- the bound of every group after this round ----------------------
         rows = frontier.live()

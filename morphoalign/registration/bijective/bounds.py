@@ -272,13 +272,15 @@ class AnisotropicBound:
     largest: float
     subdivisions: int = ANISOTROPIC_SUBDIVISIONS
 
-    def deltas(self, centres: np.ndarray, rotations: np.ndarray, half_edge: float) -> np.ndarray:
-        """``Delta(c, h)`` for cubes with exponential-coordinate ``centres`` (m, 3) and centre ``rotations``
-        (m, 3, 3; a reflected copy's sign does not matter), all of half-edge ``half_edge``; shape (m,)."""
+    def deltas(self, centres: np.ndarray, rotations: np.ndarray, half_edge) -> np.ndarray:
+        """``Delta(c, h)`` for cubes with exponential-coordinate ``centres`` (m, 3), centre ``rotations``
+        (m, 3, 3; a reflected copy's sign does not matter) and half-edges ``half_edge`` (scalar or (m,));
+        shape (m,)."""
         centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
         rotations = np.ascontiguousarray(rotations, dtype=np.float64).reshape(-1, 3, 3)
+        half_edges = np.ascontiguousarray(np.broadcast_to(np.asarray(half_edge, dtype=np.float64), (len(centres),)))
         out = np.empty(len(centres))
-        _anisotropic_deltas_nb(centres, rotations, float(half_edge), self.source, self.target, float(self.largest),
+        _anisotropic_deltas_nb(centres, rotations, half_edges, self.source, self.target, float(self.largest),
                                int(self.subdivisions), out)
         return out
 
@@ -294,6 +296,19 @@ def make_anisotropic_bound(P: np.ndarray, Q: np.ndarray, subdivisions: int = ANI
                             subdivisions=subdivisions)
 
 
+def make_turning_bound(P: np.ndarray, subdivisions: int = ANISOTROPIC_SUBDIVISIONS) -> AnisotropicBound:
+    """The :class:`AnisotropicBound` of one cloud: ``H = A_P`` at every centre.
+
+    ``deltas`` then bounds ``4 sup nu^T A_P nu`` over each cube, ``nu =
+    sin(theta/2) w`` for the rotation ``R*^T R_c``: ``4 sin^2(theta/2) sum_i
+    ||Pi_w p_i||^2`` at its worst in the cube, what a bound that only knows
+    the rotated cloud needs (the fragment fit's outer bound).
+    """
+    A_P = turning_matrix(P)
+    return AnisotropicBound(source=A_P, target=np.zeros((3, 3)), largest=float(np.linalg.eigvalsh(A_P)[-1]),
+                            subdivisions=subdivisions)
+
+
 @njit(cache=True)
 def _quaternion_nb(x0, x1, x2):
     """The unit quaternion ``(w, v)`` of ``exp([x])``."""
@@ -305,13 +320,14 @@ def _quaternion_nb(x0, x1, x2):
 
 
 @njit(cache=True)
-def _anisotropic_deltas_nb(centres, rotations, h, source, target, largest, s, out):
+def _anisotropic_deltas_nb(centres, rotations, half_edges, source, target, largest, s, out):
     H = np.empty((3, 3))
     nu = np.empty(3)
-    theta = min(np.sqrt(3.0) * h, np.pi)
-    reach = np.sin(0.5 * theta)
-    remainder = 1.5 * (0.5 * largest * reach) * (h / s) ** 2
     for i in range(centres.shape[0]):
+        h = half_edges[i]
+        theta = min(np.sqrt(3.0) * h, np.pi)
+        reach = np.sin(0.5 * theta)
+        remainder = 1.5 * (0.5 * largest * reach) * (h / s) ** 2
         R = rotations[i]
         for a in range(3):
             for b in range(3):

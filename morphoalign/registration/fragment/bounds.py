@@ -49,7 +49,9 @@ are the theorem at ``delta_2 = 0`` and ``delta_1 = 0``:
 
 * outer (rotations, :func:`rotation_delta`): with ``u = 0``,
   ``min_t F(R_c, t) <= F(R_c, t*) <= F* + Delta_R(h)``,
-  ``Delta_R(h) = 2 (1 - cos theta(h)) (A + sqrt(A f))``;
+  ``Delta_R(h) = 2 (1 - cos theta(h)) (A + sqrt(A f))``; each cube takes the
+  smaller of it and its own :func:`anisotropic_rotation_delta` (the axis and
+  the angle of ``R*^T R_c`` bounded together over the cube);
 * inner (translations under the fixed centre rotation ``R_c`` of an outer cube
   of half-edge ``h``, :func:`translation_delta`): for the inner cube whose
   centre ``x`` is within ``sqrt(3) h_t`` of ``t*``,
@@ -89,7 +91,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from morphoalign.registration.bijective.bounds import cube_angle
+from morphoalign.registration.bijective.bounds import AnisotropicBound, cube_angle
 
 
 def rotation_constant(P: np.ndarray) -> float:
@@ -114,6 +116,24 @@ def rotation_delta(half_edge, constant: float, upper):
     theta = cube_angle(half_edge)
     f = np.maximum(np.asarray(upper, dtype=np.float64), 0.0)
     return 4.0 * np.sin(0.5 * theta) ** 2 * (constant + np.sqrt(constant * f))
+
+
+def anisotropic_rotation_delta(turning: AnisotropicBound, centres: np.ndarray, rotations: np.ndarray, half_edge,
+                               upper) -> np.ndarray:
+    """``Delta_R(c, h) = 4 psi + 4 sin(theta(h) / 2) sqrt(psi f)``: the outer bound per cube (``O(1)`` each).
+
+    ``psi`` bounds ``sup nu^T A_P nu`` over the cube (``turning``,
+    :func:`~morphoalign.registration.bijective.bounds.make_turning_bound`,
+    ``nu = sin(theta/2) w``).  ``sum_S* ||Pi_w p_i||^2 <= w^T A_P w`` (the
+    inliers are some of the fragment's points), so with ``|nu| <= sin(theta(h)/2)``,
+    ``2 (1 - cos theta) B_w <= 4 nu^T A_P nu + 4 |nu| sqrt(nu^T A_P nu) sqrt(f)``:
+    the isotropic bound's two terms, each at its own worst over the cube rather
+    than at the worst axis and the worst angle separately.
+    """
+    psi = 0.25 * turning.deltas(centres, rotations, half_edge)
+    reach = np.sin(0.5 * cube_angle(half_edge))
+    f = np.maximum(np.asarray(upper, dtype=np.float64), 0.0)
+    return 4.0 * psi + 4.0 * reach * np.sqrt(psi * f)
 
 
 def translation_delta(reach, inliers: int, rotation_half_edge=0.0, outlier_sum: float = 0.0):

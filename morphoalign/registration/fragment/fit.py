@@ -22,7 +22,10 @@ search is another call of the same engine.  The bounds are those of
 largest of ``F(R_c, x) - k rho^2 - cross``, the Lipschitz bound over the box
 and the joint (Go-ICP) bound over the rotation cube times the box plus
 ``Delta_R(h)``; an outer cube gets the inner search's lower bound minus
-``Delta_R(h)``.  With ``ub`` the incumbent and ``tol`` the tolerance:
+``Delta_R(h)``.  ``Delta_R`` is each cube's own: the smaller of ``Delta_R(h)``
+and the cube's anisotropic bound
+(:func:`~morphoalign.registration.fragment.bounds.anisotropic_rotation_delta`);
+everything below holds cube by cube.  With ``ub`` the incumbent and ``tol`` the tolerance:
 
 * an inner search stops once its bracket is within ``max(tol / 2, Delta_R / 4)``
   or its lower bound exceeds ``ub + Delta_R - tol`` (the rotation cube is then
@@ -115,9 +118,10 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from morphoalign.registration.bijective.bounds import cube_angle
+from morphoalign.registration.bijective.bounds import AnisotropicBound, cube_angle, make_turning_bound
 from morphoalign.registration.bijective.evaluate import _pool
 from morphoalign.registration.fragment.bounds import (
+    anisotropic_rotation_delta,
     outlier_norm_sum,
     rotation_constant,
     rotation_delta,
@@ -156,6 +160,9 @@ CELL_REACH = 3.0
 MAX_LOOKUPS = 4_000_000_000
 #: Start each rotation cube's inner search from its parent's leaves (see the module docstring).
 INHERIT_LEAVES = True
+#: Give each rotation cube the smaller of ``Delta_R(h)`` and its anisotropic bound (off: ``Delta_R(h)`` alone,
+#: for measurement; benchmarks/bench_fragment_real.py).
+ANISOTROPIC = True
 
 
 # ---------------------------------------------------------------------------
@@ -334,6 +341,8 @@ class _Context:
     index: ModelIndex
     inliers: int
     rotation_constant: float
+    #: ``A_P`` of the centred fragment, for each cube's own outer bound.
+    turning: AnisotropicBound
     outlier_sum: float
     box_centre: np.ndarray
     box_half: np.ndarray
@@ -495,6 +504,8 @@ class RotationSearch:
         tol = float(tolerance[0])
         h = boxes.half_widths[:, 0]
         delta = rotation_delta(h, c.rotation_constant, ub)
+        if ANISOTROPIC:
+            delta = np.minimum(delta, anisotropic_rotation_delta(c.turning, boxes.centres, rotations, h, ub))
         self._forget_leaves(parent_state)
         leaf_ids = np.full(m, -1, dtype=np.int64)
         if "leaves" in parent_state:
@@ -867,6 +878,7 @@ def fit_context(P: np.ndarray, index: ModelIndex, inliers: int, *, workers: int 
     bounds' constants and the translation box (:func:`~morphoalign.registration.fragment.bounds.translation_box`)."""
     box_centre, box_half = translation_box(index.points, P, inliers)
     return _Context(P=P, index=index, inliers=inliers, rotation_constant=rotation_constant(P),
+                    turning=make_turning_bound(P),
                     outlier_sum=outlier_norm_sum(P, inliers), box_centre=box_centre, box_half=box_half,
                     use_grid=index.grid is not None, norms=np.linalg.norm(P, axis=1), workers=int(workers))
 

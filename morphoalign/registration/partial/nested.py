@@ -14,6 +14,14 @@ Bounds (:class:`~morphoalign.registration.partial.bounds.PartialBound`, proved t
   coupling to the translation: the joint bound of the six-dimensional search,
   ``F(R_c, t_c) - 4 sin^2(theta/2) B - k (2 sin(theta/2) m + delta)^2``, is never
   larger than ``F(R_c, t_c) - k delta^2 - Delta_R``, the bound used here.
+  Each cube takes the smaller of ``Delta_R`` and its own anisotropic bound
+  (:class:`~morphoalign.registration.bijective.bounds.AnisotropicBound` of the
+  clouds centred at their centroids): ``G(R_c) - F* <= 2 (1 - cos theta) B_w``
+  with ``B_w = sum_M <Pi_w x~_i, Pi_w R*^T y~_j>`` over the centred matched
+  points, and ``sum_M ||Pi_w x~_i||^2 <= sum_M ||Pi_w (x_i - xbar)||^2 <=
+  w^T A_X w`` (the matched subset's own mean minimises the sum; the other
+  rows add non-negative terms), the same for ``Y``, so the bijective proof
+  goes through with the whole clouds' turning matrices.
 * Inner, for the fixed rotation ``R_c``: a translation box of centre ``t_c``
   and half-diagonal ``delta`` holding a minimiser ``t_R`` of ``F(R_c, .)`` has
   ``F(R_c, t_c) - k delta^2 <= G(R_c)`` (``F(R_c, .) <= E(R_c, ., M_R)``, a
@@ -73,7 +81,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from morphoalign.assignment import SCREENED, SOLVED, TIMED
-from morphoalign.registration.bijective.bounds import cube_angle
+from morphoalign.registration.bijective.bounds import cube_angle, make_anisotropic_bound
 from morphoalign.registration.geometry import ALTERNATIVES, distinct_poses
 from morphoalign.registration.partial.bounds import largest_squares, make_partial_bound, translation_box
 from morphoalign.registration.partial.evaluate import evaluate_boxes
@@ -90,6 +98,9 @@ INNER_CHUNK = 2048
 #: A solved inner box's matching is fitted (an incumbent offered) when its cost is at most this times the
 #: outer incumbent: the fit costs about half a solve, and the boxes far above the incumbent never offer a better one.
 FIT_BELOW = 2.0
+#: Give each rotation cube the smaller of ``Delta_R`` and its anisotropic bound (off: ``Delta_R`` alone, for
+#: measurement; benchmarks/bench_partial_nested.py).
+ANISOTROPIC = True
 #: Candidate poses kept for the result's alternatives, and the band of energies (times the incumbent) they come from.
 POSES = 4096
 POSE_BAND = 1.5
@@ -106,6 +117,9 @@ class _Context:
         self.Y = np.ascontiguousarray(Y, dtype=np.float64)
         self.k = int(k)
         self.bound = make_partial_bound(self.X, self.Y, self.k)
+        # B_w of any k matched, centred points is at most the turning sums of the whole clouds about
+        # their centroids, so the bijective anisotropic bound holds for G over a cube as well.
+        self.anisotropic = make_anisotropic_bound(self.X - self.X.mean(axis=0), self.Y - self.Y.mean(axis=0))
         self.sqrt_sk = float(np.sqrt(largest_squares(self.X, self.k))) * (1.0 + 16 * _U)
         self.sqrt_k = float(np.sqrt(self.k)) * (1.0 + 16 * _U)
         self.t_lower, self.t_upper = translation_box(self.X, self.Y, self.k)
@@ -251,6 +265,8 @@ class RotationCubes:
         c.upper = ub
         h = boxes.half_widths[:, 0]
         delta = c.bound.with_incumbent(ub).rotation(cube_angle(h))
+        if ANISOTROPIC:
+            delta = np.minimum(delta, c.anisotropic.deltas(boxes.centres, rotations, h))
         level = ub + delta - tol
         self._forget(parent_state)
         state = self._state(m)
