@@ -14,9 +14,9 @@ Bounds (:class:`~morphoalign.registration.partial.bounds.PartialBound`, proved t
   coupling to the translation: the joint bound of the six-dimensional search,
   ``F(R_c, t_c) - 4 sin^2(theta/2) B - k (2 sin(theta/2) m + delta)^2``, is never
   larger than ``F(R_c, t_c) - k delta^2 - Delta_R``, the bound used here.
-  Each cube takes the smaller of ``Delta_R`` and its own anisotropic bound
+  A cube's lower bound takes the smaller of ``Delta_R`` and its own anisotropic bound
   (:class:`~morphoalign.registration.bijective.bounds.AnisotropicBound` of the
-  clouds centred at their centroids): ``G(R_c) - F* <= 2 (1 - cos theta) B_w``
+  clouds centred at their centroids; the inner searches' levels keep ``Delta_R``): ``G(R_c) - F* <= 2 (1 - cos theta) B_w``
   with ``B_w = sum_M <Pi_w x~_i, Pi_w R*^T y~_j>`` over the centred matched
   points, and ``sum_M ||Pi_w x~_i||^2 <= sum_M ||Pi_w (x_i - xbar)||^2 <=
   w^T A_X w`` (the matched subset's own mean minimises the sum; the other
@@ -265,8 +265,11 @@ class RotationCubes:
         c.upper = ub
         h = boxes.half_widths[:, 0]
         delta = c.bound.with_incumbent(ub).rotation(cube_angle(h))
-        if ANISOTROPIC:
-            delta = np.minimum(delta, c.anisotropic.deltas(boxes.centres, rotations, h))
+        # The cube's own (anisotropic) bound serves its lower bound only.  Used for the inner searches'
+        # level and precision as well, it made the exact matches of the damaged collection 3.6x slower
+        # (fewer cubes skipped, inner searches run to a finer level near the optimum; a real damaged
+        # pair 1.28x faster): bench_partial_nested.py, results/partial_nested.txt.
+        own = np.minimum(delta, c.anisotropic.deltas(boxes.centres, rotations, h)) if ANISOTROPIC else delta
         level = ub + delta - tol
         self._forget(parent_state)
         state = self._state(m)
@@ -315,7 +318,7 @@ class RotationCubes:
                             start=start, **warm)
             evaluations += result.evaluations
             # F >= 0: a bound below zero says nothing more than zero does.
-            lower[rows] = np.maximum(result.lower - delta[rows], 0.0)
+            lower[rows] = np.maximum(result.lower - own[rows], 0.0)
             state["bound"][rows] = lower[rows]
             if "centre" in result.best_state:
                 state["inner"][rows] = result.best_state["centre"]
