@@ -14,9 +14,10 @@ Bounds (:class:`~morphoalign.registration.partial.bounds.PartialBound`, proved t
   coupling to the translation: the joint bound of the six-dimensional search,
   ``F(R_c, t_c) - 4 sin^2(theta/2) B - k (2 sin(theta/2) m + delta)^2``, is never
   larger than ``F(R_c, t_c) - k delta^2 - Delta_R``, the bound used here.
-  A cube's lower bound takes the smaller of ``Delta_R`` and its own anisotropic bound
-  (:class:`~morphoalign.registration.bijective.bounds.AnisotropicBound` of the
-  clouds centred at their centroids; the inner searches' levels keep ``Delta_R``): ``G(R_c) - F* <= 2 (1 - cos theta) B_w``
+  A cube's lower bound takes the smaller of ``Delta_R`` and its own
+  anisotropic bound (:class:`~morphoalign.registration.bijective.bounds.AnisotropicBound`
+  of the clouds centred at their centroids; the inner searches' levels keep
+  ``Delta_R``): ``G(R_c) - F* <= 2 (1 - cos theta) B_w``
   with ``B_w = sum_M <Pi_w x~_i, Pi_w R*^T y~_j>`` over the centred matched
   points, and ``sum_M ||Pi_w x~_i||^2 <= sum_M ||Pi_w (x_i - xbar)||^2 <=
   w^T A_X w`` (the matched subset's own mean minimises the sum; the other
@@ -98,8 +99,8 @@ INNER_CHUNK = 2048
 #: A solved inner box's matching is fitted (an incumbent offered) when its cost is at most this times the
 #: outer incumbent: the fit costs about half a solve, and the boxes far above the incumbent never offer a better one.
 FIT_BELOW = 2.0
-#: Give each rotation cube the smaller of ``Delta_R`` and its anisotropic bound (off: ``Delta_R`` alone, for
-#: measurement; benchmarks/bench_partial_nested.py).
+#: Bound each rotation cube from below with the smaller of ``Delta_R`` and its anisotropic bound (off:
+#: ``Delta_R`` alone, for measurement; benchmarks/bench_partial_nested.py).
 ANISOTROPIC = True
 #: Candidate poses kept for the result's alternatives, and the band of energies (times the incumbent) they come from.
 POSES = 4096
