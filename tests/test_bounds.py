@@ -1,5 +1,7 @@
 """Sampling tests: no bound of morphoalign.registration.bijective.bounds is ever violated."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from registration_oracles import (
@@ -263,18 +265,25 @@ def test_anisotropic_bound_holds_over_the_whole_cube_by_sampling(subdivisions):
     rng = np.random.default_rng(41)
     P, Q = _clouds(rng, 50)
     bound = make_anisotropic_bound(P, Q, subdivisions=subdivisions)
+    grid_only = replace(bound, largest=0.0)  # no remainder: 4 times the grid's maximum
+    above_grid = 0
     for h in (np.pi, np.pi / 2, np.pi / 8, np.pi / 32):
         centres = rng.uniform(-np.pi, np.pi, size=(100, 3))
         sign = rng.choice([1.0, -1.0], size=100)
         R_c = sign[:, None, None] * rotations_from_exponential(centres)
         deltas = bound.deltas(centres, R_c, h)
-        for c, R, delta in zip(centres, R_c, deltas):
+        grid_maxima = grid_only.deltas(centres, R_c, h)
+        for c, R, delta, grid_max in zip(centres, R_c, deltas, grid_maxima):
             H = bound.source + R.T @ bound.target @ R
             points = c + rng.uniform(-h, h, size=(1000, 3))
             points[:8] = c + h * np.array(np.meshgrid([-1, 1], [-1, 1], [-1, 1])).reshape(3, -1).T
             # vector part of the quaternion of exp(-[x]) exp([c]), sign-free in the quadratic form
             nu = (Rotation.from_rotvec(points).inv() * Rotation.from_rotvec(c)).as_quat()[:, :3]
-            assert np.max(4.0 * np.einsum("ij,jk,ik->i", nu, H, nu)) <= delta * (1 + 1e-9)
+            sampled = np.max(4.0 * np.einsum("ij,jk,ik->i", nu, H, nu))
+            assert sampled <= delta * (1 + 1e-9)
+            above_grid += sampled > grid_max * (1 + 1e-9)
+    if subdivisions == 1:
+        assert above_grid > 0  # the grid alone would not bound the supremum
 
 
 def test_anisotropic_bound_semiconvexity_constant_by_sampling():

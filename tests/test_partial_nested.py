@@ -6,11 +6,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from partial_oracles import F, G, all_matchings, brute_force_partial, centred, expm, shared_part_problem
+from scipy.spatial.transform import Rotation
 
+from morphoalign.registration.bijective.qbnb import rotations_from_exponential
 from morphoalign.registration.partial import nested
 from morphoalign.registration.partial.bounds import largest_squares
 from morphoalign.registration.partial.search import align_partial, partial_search
 from morphoalign.registration.partial.seed import seed_partial
+from morphoalign.registration.procrustes import procrustes_rotation
 from morphoalign.registration.result import PairAlignment
 
 tiny_problem = shared_part_problem
@@ -172,11 +175,6 @@ def test_a_deadline_at_any_point_of_the_nested_search_leaves_a_valid_answer(limi
 def test_the_outer_anisotropic_bound_by_sampling(kind):
     # For a matching M and its optimal motion (R*, t*), every cube (c, h) holding r* has
     # E(R_c, ybar_M - R_c xbar_M, M) - E(R*, t*, M) <= Delta(c, h): the outer bound's chain for G(R_c).
-    from scipy.spatial.transform import Rotation
-
-    from morphoalign.registration.bijective.qbnb import rotations_from_exponential
-    from morphoalign.registration.procrustes import procrustes_rotation
-
     rng = np.random.default_rng(50 + sorted(CLOUDS).index(kind))
     X, Y = CLOUDS[kind](rng)
     X, Y = centred(X), centred(Y)
