@@ -25,7 +25,7 @@ from morphoalign.registration.result import PairAlignment  # noqa: E402
 from morphoalign.report import build as build_module  # noqa: E402
 from morphoalign.report import build_report  # noqa: E402
 from morphoalign.report.backend import RenderBackend, probe_offscreen  # noqa: E402
-from morphoalign.report.figures import gallery_layout  # noqa: E402
+from morphoalign.report.figures import draw_pair, gallery_layout  # noqa: E402
 from morphoalign.report.geometry import (  # noqa: E402
     classical_mds,
     cluster_order,
@@ -755,3 +755,22 @@ def test_gallery_pages_of_a_116_specimen_study_stay_at_page_size():
     assert layout.tile_height >= 150
     whole = gallery_layout(116, [0.6, 0.5, 0.6], 0.5, style)
     assert whole.width_px * whole.height_px > 3 * layout.width_px * layout.height_px
+
+
+def test_pair_figure_title_stays_inside_the_figure_with_long_names():
+    """The verdict of a pair with long specimen names (an uncertified, mirrored pair) is drawn inside the
+    figure, not cut off at its edges."""
+    rng = np.random.default_rng(9)
+    cloud = rng.normal(size=(30, 3)) * [0.3, 0.2, 0.1]
+    alignment = PairAlignment(rotation=-np.eye(3), translation=np.zeros(3), permutation=np.arange(30), energy=0.0206,
+                              lower_bound=0.0, gap=0.0206, certified=False, is_reflection=True, evaluations=9,
+                              evaluations_per_depth=[9], seconds=10.0, method="qbnb", bound="tight",
+                              stop_reason="time limit")
+    names = ("H10_sas_broken_upper_left_molar", "J07_sas_noisy_scan_of_lower_right_molar")
+    views = standard_views(principal_frame(cloud))[:2]
+    fig = draw_pair(cloud, cloud, names, alignment, views, 0.5, FigureStyle(dpi=100, size=(12.0, 9.0)))
+    fig.canvas.draw()
+    title = fig._suptitle
+    box = title.get_window_extent(fig.canvas.get_renderer())
+    assert "NOT certified" in title.get_text() and names[0] in title.get_text()
+    assert box.x0 >= 0 and box.x1 <= fig.bbox.x1 and box.y1 <= fig.bbox.y1

@@ -537,11 +537,17 @@ def draw_pair(
         bar.set_label("residual $\\|R p_i - q_{\\pi(i)}\\|$ (unit centroid size)")
         status = "certified" if alignment.certified else "NOT certified"
         mirror = ", reflection" if alignment.is_reflection else ""
-        fig.suptitle(f"{a} \u2192 {b}: E = {alignment.energy:.4g}, distance = {alignment.distance:.4g}, "
-                     f"gap = {alignment.gap:.2g} ({status}{mirror})")
+        fig.suptitle(_pair_title(a, b, f"E = {alignment.energy:.4g}, distance = {alignment.distance:.4g}, "
+                                       f"gap = {alignment.gap:.2g} ({status}{mirror})"))
         fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=9,
                    markerscale=2.5, frameon=False)
         return fig
+
+
+def _pair_title(a: str, b: str, details: str) -> str:
+    """A pair figure's title: the pair on one line, its numbers on the next (long specimen names do not
+    push the verdict out of the figure)."""
+    return f"{a} \u2192 {b}\n{details}"
 
 
 def pair_figure(moved, matched, names, alignment, views, half_extent, style, path) -> None:
@@ -589,8 +595,8 @@ def draw_unmatched(
             ax.scatter(q[free_b, 0], q[free_b, 1], s=30, marker="D", color=OKABE_ITO["vermillion"],
                        edgecolors="black", linewidths=0.6, zorder=4, label=f"{b} unmatched ({int(free_b.sum())})")
             _view_axes(ax, view, half_extent)
-        fig.suptitle(f"{a} \u2192 {b}: {alignment.matches} of {len(permutation)} points matched, "
-                     f"distance = {alignment.distance:.4g}")
+        fig.suptitle(_pair_title(a, b, f"{alignment.matches} of {len(permutation)} points matched, "
+                                       f"distance = {alignment.distance:.4g}"))
         fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=2, fontsize=9,
                    markerscale=1.5, frameon=False)
         return fig
@@ -965,10 +971,8 @@ def convergence_pair_figure(
                                             if final else "") if part)
         ax_e.set_title("evaluations per round" + (f" ({extra})" if extra else ""))
         status = "certified" if alignment.certified else "NOT certified"
-        fig.suptitle(
-            f"{a} \u2192 {b}: E = {alignment.energy:.5g}, lower bound = {alignment.lower_bound:.5g}, "
-            f"{alignment.evaluations} evaluations ({status})"
-        )
+        fig.suptitle(_pair_title(a, b, f"E = {alignment.energy:.5g}, lower bound = {alignment.lower_bound:.5g}, "
+                                       f"{alignment.evaluations} evaluations ({status})"))
         save_figure(fig, path)
 
 
