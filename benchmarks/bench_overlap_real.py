@@ -8,11 +8,14 @@ specimen (its transform applied to its intact mesh) is compared with the frame
 the intact study gives it (``--points 200``, bijective), after the one common
 orthogonal transform between two studies' frames is taken out.
 
-Writes ``results/overlap_real.txt``.
+Usage: ``python benchmarks/bench_overlap_real.py [COUNT [POINTS [LIMIT]]] [--keep DIR]``; with ``--keep`` the
+studies are written under DIR and kept, and a second run on the same DIR resumes them (every pair stored: only the
+synchronisation and the exports run again). Writes ``results/overlap_real.txt``.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -80,16 +83,20 @@ def main() -> None:
     if not DATA.is_dir():
         print("needs ../shared/data/pnas40")
         return
-    count = int(sys.argv[1]) if len(sys.argv) > 1 else 7
-    points = sys.argv[2] if len(sys.argv) > 2 else "30"
-    limit = sys.argv[3] if len(sys.argv) > 3 else "10"
+    parser = argparse.ArgumentParser()
+    parser.add_argument("count", nargs="?", type=int, default=7)
+    parser.add_argument("points", nargs="?", default="30")
+    parser.add_argument("limit", nargs="?", default="10")
+    parser.add_argument("--keep", type=Path, default=None, help="write the studies here and keep them (resumable)")
+    args = parser.parse_args()
+    count, points, limit = args.count, args.points, args.limit
     rng = np.random.default_rng(7)
     files = sorted(DATA.glob("*.off"))[:count]
     lines = []
-    with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
+    with tempfile.TemporaryDirectory() as scratch:
+        tmp = Path(scratch) if args.keep is None else args.keep
         intact, damaged = tmp / "intact", tmp / "damaged"
-        intact.mkdir(), damaged.mkdir()
+        intact.mkdir(parents=True, exist_ok=True), damaged.mkdir(exist_ok=True)
         motion = {}
         for i, f in enumerate(files):
             mesh = trimesh.load(f, process=False)

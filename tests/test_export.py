@@ -81,6 +81,8 @@ def test_transforms_map_original_coordinates_into_the_common_frame(finished):
     doc = read_transforms_json(out / "transforms.json")
     assert doc["reference"] == result.sync.reference and doc["sync"] == "spectral"
     assert "x_common = R @ (x - centroid) / scale" in doc["convention"]
+    # bijective pairs list no other poses, so no pair lends the frames another one
+    assert doc["other_poses"] == [] and result.sync.other_poses == {}
     assert np.allclose(doc["specimens"][result.sync.reference]["rotation"], np.eye(3))
     for i in result.specimens:
         entry = doc["specimens"][i]

@@ -7,15 +7,24 @@ import pytest
 from collection_fixtures import random_orthogonal
 from scipy.spatial.transform import Rotation
 
-from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
+from morphoalign.collection.landmarks import (
+    graph_at_poses,
+    landmarks_in_common_frame,
+    matching_at_pose,
+    tree_correspondences,
+)
 from morphoalign.collection.sync import (
     MIN_CONNECTIVITY,
+    MIN_RELIABILITY,
+    NEAR_EQUAL_POSE,
     OUTLIER_FLOOR_DEGREES,
     SynchronisationWarning,
     algebraic_connectivity,
     alignment_graph,
     consistency_residuals,
     edge_permutation,
+    edge_poses,
+    edge_reliability,
     edge_residuals,
     edge_rotation,
     edge_weights,
@@ -27,7 +36,7 @@ from morphoalign.collection.sync import (
     synchronise,
 )
 from morphoalign.errors import MorphoalignError
-from morphoalign.registration.result import PairAlignment
+from morphoalign.registration.result import OtherPose, PairAlignment
 
 
 def _alignment(rotation: np.ndarray, permutation: np.ndarray, energy: float) -> PairAlignment:
@@ -301,3 +310,96 @@ def test_minimum_spanning_tree_matches_brute_force():
     for p in pairs.values():
         p.energy = 0.0
     assert minimum_spanning_tree(alignment_graph(ids, pairs)).number_of_edges() == 5
+
+
+def _flip(rotation: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """``rotation`` composed with a half turn about ``axis`` of the source's frame: the other pose of a
+    shape symmetric under that half turn."""
+    return rotation @ Rotation.from_rotvec(np.pi * axis / np.linalg.norm(axis)).as_matrix()
+
+
+def _ambiguous_specimen(with_alternatives: bool):
+    """Seven specimens; four of x03's six pairs return a half-turned pose as their best, the true one 3% worse."""
+    ids, world, _, pairs = synthetic_pairs(7, seed=21, mirrored={4})
+    rng = np.random.default_rng(3)
+    wrong = [("x00", "x03"), ("x01", "x03"), ("x02", "x03"), ("x03", "x04")]
+    for key in wrong:
+        p = pairs[key]
+        true = p.rotation
+        p.rotation = _flip(true, rng.normal(size=3))
+        if with_alternatives:
+            p.alternatives = [OtherPose(rotation=true, translation=np.zeros(3), energy=1.03 * p.energy, angle=180.0)]
+    return ids, world, pairs, wrong
+
+
+def test_edge_reliability():
+    base = {"energy": 2.0, "certified": True, "lower_bound": 2.0, "alternatives": []}
+    pose = (np.eye(3), np.zeros(3))
+    assert edge_reliability(base) == 1.0
+    assert edge_reliability({**base, "certified": False, "lower_bound": 1.0}) == pytest.approx(0.5)
+    assert edge_reliability({**base, "certified": False, "lower_bound": 0.0}) == MIN_RELIABILITY
+    # an other pose 5% above the best: half of the margin at which it stops counting against the pair
+    near = 2.0 * (1.0 + NEAR_EQUAL_POSE / 2)
+    assert edge_reliability({**base, "alternatives": [(*pose, near)]}) == pytest.approx(0.5)
+    assert edge_reliability({**base, "alternatives": [(*pose, 2.0)]}) == MIN_RELIABILITY
+    assert edge_reliability({**base, "alternatives": [(*pose, 2.0 * (1 + 2 * NEAR_EQUAL_POSE))]}) == 1.0
+    both = {**base, "certified": False, "lower_bound": 1.0, "alternatives": [(*pose, near)]}
+    assert edge_reliability(both) == pytest.approx(0.25)
+
+
+def test_near_equal_poses_are_chosen_by_the_collection():
+    """A specimen whose pairs mostly return the wrong one of two near-equal poses: the frames take the other
+    pose, which agrees with its unambiguous pairs, and say so."""
+    ids, world, pairs, wrong = _ambiguous_specimen(with_alternatives=True)
+    graph = alignment_graph(ids, pairs)
+    for a, b in wrong:
+        forward, backward = edge_poses(graph, a, b), edge_poses(graph, b, a)
+        assert len(forward) == 2 and np.array_equal(backward[1][0], forward[1][0].T)
+    with pytest.warns(SynchronisationWarning, match="near-equal other pose"):
+        result = synchronise(graph, "x00", "spectral")
+    assert max(_frame_errors(result.transforms, world, "x00").values()) < 1e-9
+    assert result.other_poses == {key: 1 for key in wrong}
+    assert max(result.edge_residuals.values()) < 1e-6  # the residuals are those of the poses used
+    assert result.outliers == [] and len(result.warnings) == 1
+
+
+def test_without_the_other_poses_the_majority_of_wrong_pairs_wins():
+    """The control of the test above: the same pairs without their other poses place x03 half-turned."""
+    ids, world, pairs, _ = _ambiguous_specimen(with_alternatives=False)
+    with pytest.warns(SynchronisationWarning, match="x03"):
+        result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    assert _frame_errors(result.transforms, world, "x00")["x03"] > 1.0
+    assert result.other_poses == {}
+
+
+def test_far_other_poses_are_not_candidates():
+    ids, world, pairs, wrong = _ambiguous_specimen(with_alternatives=True)
+    for key in wrong:
+        other = pairs[key].alternatives[0]
+        other.energy = (1.0 + 2 * NEAR_EQUAL_POSE) * pairs[key].energy
+    graph = alignment_graph(ids, pairs)
+    assert all(len(edge_poses(graph, a, b)) == 1 for a, b in wrong)
+    with pytest.warns(SynchronisationWarning, match="x03"):
+        assert synchronise(graph, "x00", "spectral").other_poses == {}
+
+
+def test_landmarks_cross_a_pair_at_the_pose_the_frames_gave_it():
+    """A pair whose best pose is wrong and whose matching belongs to it: at the other pose the frames chose, the
+    matching is recomputed there (the true one), so landmarks composed across the pair are the same points."""
+    rng = np.random.default_rng(4)
+    base = rng.normal(size=(12, 3))
+    truth = random_orthogonal(rng)
+    order = rng.permutation(12)
+    clouds = {"a": base, "b": (base @ truth.T + [0.5, 0.0, 0.0])[order]}
+    true_permutation = np.argsort(order)  # a's point i is b's point true_permutation[i]
+    found = matching_at_pose(clouds["a"], clouds["b"], truth, np.array([0.5, 0.0, 0.0]), 10)
+    matched = found >= 0
+    assert matched.sum() == 10 and np.array_equal(found[matched], true_permutation[matched])
+    wrong = PairAlignment(
+        rotation=_flip(truth, rng.normal(size=3)), translation=np.zeros(3), permutation=rng.permutation(12),
+        energy=1.0, lower_bound=1.0, gap=0.0, certified=True, is_reflection=False, evaluations=1,
+        evaluations_per_depth=[1], seconds=0.0, method="qbnb", bound="none",
+        alternatives=[OtherPose(rotation=truth, translation=np.array([0.5, 0.0, 0.0]), energy=1.01, angle=180.0)])
+    posed = graph_at_poses(alignment_graph(["a", "b"], {("a", "b"): wrong}), {("a", "b"): 1}, clouds)
+    assert np.array_equal(edge_rotation(posed, "a", "b"), truth)
+    assert np.array_equal(edge_permutation(posed, "a", "b"), true_permutation)

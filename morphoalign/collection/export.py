@@ -181,7 +181,9 @@ TRANSFORM_CONVENTION = (
     "means mirrored relative to the reference). aligned/*.ply and the landmark files hold "
     "R @ (x - centroid), the common frame at original size. residual_degrees: median angle by which the "
     "specimen's certified pairwise alignments disagree with these transforms; above "
-    "outlier_threshold_degrees the specimen is an outlier."
+    "outlier_threshold_degrees the specimen is an outlier. other_poses: the pairs whose near-equal other pose "
+    "(pose k of the pair's other poses in pairs.csv's order, from 1) the transforms agree with instead of the "
+    "pair's best."
 )
 #: Added to :data:`TRANSFORM_CONVENTION` in a plane study, whose transforms also carry their matrix.
 PLANE_TRANSFORM_CONVENTION = (
@@ -348,6 +350,7 @@ def transforms_document(result: CollectionResult, landmark_frame: str = "common"
         "outlier_threshold_degrees": float(sync.threshold),
         "landmark_frame": landmark_frame_description(result, landmark_frame),
         "warnings": list(sync.warnings),
+        "other_poses": [{"pair": [a, b], "pose": k} for (a, b), k in sync.other_poses.items()],
         "specimens": specimens,
     }
 

@@ -25,12 +25,14 @@ from typing import Mapping
 import networkx as nx
 import numpy as np
 
+from morphoalign.assignment.partial import partial_assignment
 from morphoalign.collection.sync import (
     edge_permutation,
     edge_rotation,
     edge_translation,
     minimum_spanning_tree,
     tree_parents,
+    with_poses,
 )
 from morphoalign.errors import AdvisedError
 
@@ -74,6 +76,37 @@ def complete_matching(permutation, source, target, rotation, translation) -> np.
         moved = np.asarray(source, dtype=float)[unmatched] @ np.asarray(rotation, dtype=float).T + translation
         permutation[unmatched] = cKDTree(np.asarray(target, dtype=float)).query(moved)[1]
     return permutation
+
+
+def matching_at_pose(source, target, rotation, translation, matches: int) -> np.ndarray:
+    """The cheapest ``matches`` one-to-one pairs of ``R source + t`` and ``target`` (squared distances).
+
+    Returns ``permutation`` (n,) with ``permutation[i]`` the matched row of
+    ``target``, ``-1`` for the unmatched rows: the partial matching of a pose
+    found without one.  ``O(k n m)`` at most (:func:`partial_assignment`).
+    """
+    moved = np.asarray(source, dtype=float) @ np.asarray(rotation, dtype=float).T + np.asarray(translation, dtype=float)
+    cost = np.sum((moved[:, None, :] - np.asarray(target, dtype=float)[None, :, :]) ** 2, axis=2)
+    found = partial_assignment(cost, matches)
+    return np.asarray(found.row_to_col, dtype=np.int64)
+
+
+def graph_at_poses(graph: nx.Graph, poses: Mapping[tuple[str, str], int], clouds: Mapping[str, np.ndarray]) -> nx.Graph:
+    """``graph`` with each edge of ``poses`` (``SyncResult.other_poses``) at the pose the frames gave it.
+
+    Its rotation and translation are those of the pose (:func:`~morphoalign.collection.sync.with_poses`), and its
+    matching is recomputed there with the pair's number of matches (:func:`matching_at_pose`), so that landmarks
+    composed across it agree with the frames.
+    """
+    posed = with_poses(graph, poses)
+    for a, b in poses:
+        data = posed.edges[a, b]
+        source = data["source"]
+        other = b if source == a else a
+        matches = int(np.count_nonzero(np.asarray(data["permutation"]) >= 0))
+        data["permutation"] = matching_at_pose(clouds[source], clouds[other], data["rotation"], data["translation"],
+                                               matches)
+    return posed
 
 
 def tree_correspondences(graph: nx.Graph, reference: str, dense: nx.Graph | None = None,

@@ -92,6 +92,12 @@ class SyncResult:
         Translation after ``transforms[i]`` (normalised units), for pairs that
         match only some of their points; None when the frames have none
         (bijective pairs of centred clouds).
+    other_poses : dict of (str, str) -> int
+        Pairs ``(a, b)``, ``a < b``, whose near-equal other pose the frames
+        took instead of the pair's best: the pose's place in
+        ``PairAlignment.alternatives``, from 1 (see
+        :func:`morphoalign.collection.sync.edge_poses`).  Their
+        ``edge_residuals`` are those of the pose used.
     """
 
     method: str
@@ -105,6 +111,7 @@ class SyncResult:
     connectivity: float = float("nan")
     warnings: list[str] = field(default_factory=list)
     translations: dict[str, np.ndarray] | None = None
+    other_poses: dict[tuple[str, str], int] = field(default_factory=dict)
 
     def translation(self, specimen: str) -> np.ndarray | None:
         """``translations[specimen]``, or None when the frames have no translations."""

@@ -27,7 +27,7 @@ from morphoalign.collection.export import (
     write_exports,
 )
 from morphoalign.collection.inputs import INPUT_KINDS, is_point_file, load_study, sample_clouds
-from morphoalign.collection.landmarks import landmarks_in_common_frame, tree_correspondences
+from morphoalign.collection.landmarks import graph_at_poses, landmarks_in_common_frame, tree_correspondences
 from morphoalign.collection.pairs import all_pairs, needs_solving, pair_matrices, pending_pairs, restate
 from morphoalign.collection.request import StudyRequest, is_partial_study
 from morphoalign.collection.result import CollectionResult
@@ -498,7 +498,9 @@ def read_results(out: str | Path, *, reference: str | None = None, sync: str | N
         correspondences = tree_correspondences(graph, chosen, dense)
     else:
         landmark_clouds = clouds
-        correspondences = tree_correspondences(prefer_complete(graph, damaged) if damaged else graph, chosen,
+        # Landmarks cross each pair at the pose the frames gave it.
+        posed = graph_at_poses(graph, sync_result.other_poses, clouds) if sync_result.other_poses else graph
+        correspondences = tree_correspondences(prefer_complete(posed, damaged) if damaged else posed, chosen,
                                                clouds=clouds if partial else None, on_surface=partial)
     return CollectionResult(
         specimens=ids,

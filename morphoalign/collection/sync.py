@@ -41,13 +41,19 @@ sin(theta / 2)`` too).
 
 Weights and connectivity
 ------------------------
-The distance weights ``w_ij = 1 / (1 + (d_ij / s)^2)`` favour close pairs,
+The distance weights ``1 / (1 + (d_ij / s)^2)`` favour close pairs,
 whose alignments are the most reliable. The kernel is heavy-tailed and its
 scale ``s`` is at least the longest edge of the minimum spanning tree (the
 distance at which the collection first becomes connected), so every tree edge
-keeps a weight of at least 1/2 and no specimen can lose all its weight, however
+keeps a distance weight of at least 1/2 and no specimen can lose all its weight, however
 unevenly the distances are spread (near-duplicate copies beside one odd
-copy; two well-separated taxa). For consistent data the spectral gap of the
+copy; two well-separated taxa).  Each is multiplied by what the pair's own
+result proves about its pose (:func:`edge_reliability`, in ``[MIN_RELIABILITY,
+1]``): 1 for a certified pose no other pose comes near; less for a pose that
+is not proven (the share of its energy the lower bound reaches) and for one
+whose best other pose is nearly as good (the pair barely prefers it).  Only
+ratios of weights matter, so a study whose pairs are all alike is weighted
+by distance alone. For consistent data the spectral gap of the
 normalised block matrix is the algebraic connectivity ``lambda_2`` of the
 weighted graph (the second-smallest eigenvalue of its normalised Laplacian
 ``I - D^-1/2 W D^-1/2``), which bounds how well the eigenvectors pin the
@@ -55,6 +61,19 @@ relative frames of weakly linked parts down. Below
 :data:`MIN_CONNECTIVITY` the eigenvector start is not trusted: a warning is
 recorded and the refinement starts from the composition along the minimum
 spanning tree instead.
+
+Near-equal poses
+----------------
+A pair of near-symmetric or damaged shapes may have several poses of
+nearly the same energy (:attr:`PairAlignment.alternatives`, listed by the
+partial-overlap search); which of them is the pair's optimum then says little
+about the frames.  The spectral method lets such an edge take whichever of
+its poses within :data:`NEAR_EQUAL_POSE` of its best energy agrees best with
+the frames of the previous solve (:func:`edge_poses`), at each reweighting:
+an edge is one relation among a few, chosen by the rest of the collection.
+The pose each edge was given is reported (``SyncResult.edge_poses``, a
+warning names the edges not given their best), and the residuals and
+translations are those of the poses used.
 
 Translations
 ------------
@@ -113,6 +132,14 @@ MIN_CONNECTIVITY = 0.05
 OUTLIER_FLOOR_DEGREES = 30.0
 
 
+#: An edge's other pose may stand in for its best one in the frames when its energy is at most this fraction above
+#: the best's: the pair itself barely prefers its best (see the module notes on near-equal poses).
+NEAR_EQUAL_POSE = 0.1
+#: The smallest factor :func:`edge_reliability` gives a pair: a pose that is not proven at all, or a best pose
+#: with another as good, still counts a tenth of a certified, unambiguous one (so no specimen loses its edges).
+MIN_RELIABILITY = 0.1
+
+
 class SynchronisationWarning(MorphoalignWarning):
     """The frames may be unreliable: a weakly connected graph, or specimens placed against their edges."""
 
@@ -125,7 +152,9 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
     ``translation`` (d,) applied after it, ``permutation`` (same direction;
     ``-1`` for unmatched points), ``energy``, ``distance``
     (:attr:`PairAlignment.distance`: ``sqrt`` of the energy when every point
-    is matched) and ``certified``. Nodes and edges are inserted in sorted order so that
+    is matched), ``certified``, ``lower_bound`` and ``alternatives`` (the
+    pair's other poses as ``(rotation, translation, energy)`` in the same
+    direction, lowest energy first). Nodes and edges are inserted in sorted order so that
     tree algorithms break ties the same way every time.
     """
     graph = nx.Graph()
@@ -143,6 +172,9 @@ def alignment_graph(specimens: Iterable[str], pairs: Mapping[tuple[str, str], Pa
             energy=energy,
             distance=alignment.distance,
             certified=bool(alignment.certified),
+            lower_bound=max(float(alignment.lower_bound), 0.0),
+            alternatives=[(np.asarray(o.rotation, dtype=float), np.asarray(o.translation, dtype=float),
+                           float(o.energy)) for o in alignment.alternatives],
         )
     return graph
 
@@ -163,6 +195,46 @@ def edge_permutation(graph: nx.Graph, i: str, j: str) -> np.ndarray:
     """``pi_ij``: point ``k`` of ``i`` corresponds to point ``pi_ij[k]`` of ``j``."""
     data = graph.edges[i, j]
     return data["permutation"] if data["source"] == i else inverse_permutation(data["permutation"])
+
+
+def edge_poses(graph: nx.Graph, i: str, j: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The poses edge ``{i, j}`` may lend the frames, as ``(R_ij, t_ij)`` from ``i`` onto ``j``.
+
+    The pair's best pose first, then each of its other poses whose energy is
+    at most :data:`NEAR_EQUAL_POSE` above the best's, lowest energy first.
+    """
+    data = graph.edges[i, j]
+    energy = float(data.get("energy", 0.0))
+    poses = [(data["rotation"], data["translation"])]
+    poses += [(r, t) for r, t, e in data.get("alternatives", ()) if e <= (1.0 + NEAR_EQUAL_POSE) * energy]
+    if data["source"] == i:
+        return poses
+    return [(r.T, -r.T @ t) for r, t in poses]
+
+
+def edge_reliability(data: Mapping) -> float:
+    """What a pair's result proves about its pose, as a weight factor in ``[MIN_RELIABILITY, 1]``.
+
+    The product of two factors, each clipped to ``[MIN_RELIABILITY, 1]``:
+
+    * proof: 1 when ``certified``, else ``lower_bound / energy`` (the share of
+      the energy the certified lower bound reaches; 0 when nothing is proven);
+    * distinctness: ``(E_other / E - 1) / NEAR_EQUAL_POSE`` for the pair's best
+      other pose (:attr:`PairAlignment.alternatives`): 1 once the other pose
+      is :data:`NEAR_EQUAL_POSE` worse, less as it comes nearer.
+
+    ``data`` is an edge's attribute dict (:func:`alignment_graph`).
+    """
+    energy = float(data.get("energy", 0.0))
+    proof = 1.0
+    if not data.get("certified", True):
+        proof = float(data.get("lower_bound", 0.0)) / energy if energy > 0 else 0.0
+    distinct = 1.0
+    others = [e for _, _, e in data.get("alternatives", ())]
+    if others and energy > 0:
+        distinct = (min(others) / energy - 1.0) / NEAR_EQUAL_POSE
+    clip = lambda x: min(max(x, MIN_RELIABILITY), 1.0)  # noqa: E731
+    return clip(proof) * clip(distinct)
 
 
 def minimum_spanning_tree(graph: nx.Graph) -> nx.Graph:
@@ -231,12 +303,14 @@ def synchronise_mst(graph: nx.Graph, reference: str) -> dict[str, np.ndarray]:
 
 
 def edge_weights(graph: nx.Graph) -> dict[tuple[str, str], float]:
-    """``w_ij = 1 / (1 + (d_ij / s)^2)`` for every edge, keyed as ``graph.edges`` lists them.
+    """``w_ij = r_ij / (1 + (d_ij / s)^2)`` for every edge, keyed as ``graph.edges`` lists them.
 
     ``s`` is the larger of the median distance and the longest edge of the
-    minimum spanning tree, so that every tree edge has ``w >= 1/2``: the
-    weighted graph stays connected whatever the spread of distances. All
-    weights are 1 when every distance is 0. Cost ``O(E log E)``.
+    minimum spanning tree, so that every tree edge has a distance factor of at
+    least 1/2: the weighted graph stays connected whatever the spread of
+    distances. ``r_ij`` is :func:`edge_reliability` (1 for a certified pose
+    with no near rival). The distance factors are all 1 when every distance
+    is 0. Cost ``O(E log E)``.
     """
     distances = np.array([d for _, _, d in graph.edges(data="distance")], dtype=float)
     scale = float(np.median(distances)) if distances.size else 0.0
@@ -244,8 +318,9 @@ def edge_weights(graph: nx.Graph) -> dict[tuple[str, str], float]:
         tree = minimum_spanning_tree(graph)
         scale = max(scale, max((d for _, _, d in tree.edges(data="distance")), default=0.0))
     weights = {}
-    for i, j, d in graph.edges(data="distance"):
-        weights[(i, j)] = 1.0 / (1.0 + (d / scale) ** 2) if scale > 0 else 1.0
+    for i, j, data in graph.edges(data=True):
+        d = data["distance"]
+        weights[(i, j)] = edge_reliability(data) * (1.0 / (1.0 + (d / scale) ** 2) if scale > 0 else 1.0)
     return weights
 
 
@@ -390,6 +465,20 @@ class _Solution:
     frames: dict[str, np.ndarray]
     connectivity: float
     warnings: list[str]
+    #: The pose each edge with near-equal poses was given (index into :func:`edge_poses`), keyed ``(i, j)`` as
+    #: ``graph.edges`` lists them; edges with one pose are left out.
+    poses: dict[tuple[str, str], int]
+
+
+def _choose_poses(frames: np.ndarray, index: np.ndarray, candidates: list[np.ndarray], rotations: np.ndarray,
+                  choice: np.ndarray) -> None:
+    """Give each edge with several poses the one that agrees best with ``frames`` (in place; ties: the best pose)."""
+    for e, poses in enumerate(candidates):
+        if len(poses) > 1:
+            k = len(poses)
+            angles = _disagreements(frames, np.repeat(index[e : e + 1], k, axis=0), poses)
+            choice[e] = int(np.argmin(angles))
+            rotations[e] = poses[choice[e]]
 
 
 def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, min_connectivity: float) -> _Solution:
@@ -399,7 +488,9 @@ def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, mi
     pairs = list(distance_weights)
     index = np.array([(position[i], position[j]) for i, j in pairs], dtype=np.int64).reshape(-1, 2)
     d = _dimension(graph)
-    rotations = np.array([edge_rotation(graph, i, j) for i, j in pairs]).reshape(-1, d, d)
+    candidates = [np.array([r for r, _ in edge_poses(graph, i, j)]).reshape(-1, d, d) for i, j in pairs]
+    rotations = np.array([poses[0] for poses in candidates]).reshape(-1, d, d)
+    choice = np.zeros(len(pairs), dtype=np.int64)
     base = np.array([distance_weights[p] for p in pairs])
     messages: list[str] = []
     connectivity = algebraic_connectivity(nodes, pairs, base)
@@ -415,6 +506,8 @@ def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, mi
         frames = np.stack([tree[v] for v in nodes])
     frames = _refine_frames(index, rotations, weights, frames)
     for _ in range(reweightings):
+        # Each edge with near-equal poses lends the one the rest of the collection agrees with.
+        _choose_poses(frames, index, candidates, rotations, choice)
         r = np.radians(_disagreements(frames, index, rotations))
         # Edges that agree to within a degree are never played off against each other.
         sigma = max(2.0 * float(np.median(r)), np.radians(1.0))
@@ -424,7 +517,9 @@ def _spectral_solution(graph: nx.Graph, reference: str, *, reweightings: int, mi
         if algebraic_connectivity(nodes, pairs, weights) >= min_connectivity:
             frames = _spectral_frames(index, rotations, weights, len(nodes))
         frames = _refine_frames(index, rotations, weights, frames)
-    return _Solution(frames=dict(zip(nodes, frames)), connectivity=connectivity, warnings=messages)
+    _choose_poses(frames, index, candidates, rotations, choice)
+    poses = {p: int(c) for p, c, poses in zip(pairs, choice, candidates) if len(poses) > 1}
+    return _Solution(frames=dict(zip(nodes, frames)), connectivity=connectivity, warnings=messages, poses=poses)
 
 
 def synchronise_spectral(
@@ -625,10 +720,17 @@ def synchronise(
     """
     connectivity = float("nan")
     messages: list[str] = []
+    other_poses: dict[tuple[str, str], int] = {}
     if method == "spectral":
         solution = _spectral(graph, reference, 4, min_connectivity)
         transforms = _gauge(solution.frames, reference)
         connectivity, messages = solution.connectivity, list(solution.warnings)
+        other_poses = {(min(i, j), max(i, j)): k for (i, j), k in sorted(solution.poses.items()) if k}
+        if other_poses:
+            graph = with_poses(graph, other_poses)
+            messages.append(f"{len(other_poses)} pair(s) placed at a near-equal other pose (energy within "
+                            f"{100 * NEAR_EQUAL_POSE:.0f}% of the pair's best), the one the rest of the collection "
+                            "agrees with: " + ", ".join(f"{a}-{b}" for a, b in sorted(other_poses)))
     elif method == "mst":
         transforms = synchronise_mst(graph, reference)
     elif method == PROCRUSTES_SYNC and clouds is not None:
@@ -659,7 +761,19 @@ def synchronise(
         threshold=threshold,
         connectivity=connectivity,
         warnings=messages,
+        other_poses=dict(sorted(other_poses.items())),
     )
+
+
+def with_poses(graph: nx.Graph, poses: Mapping[tuple[str, str], int]) -> nx.Graph:
+    """A copy of ``graph`` whose edge ``(a, b)`` carries the rotation and translation of its pose ``poses[(a, b)]``
+    of :func:`edge_poses` (``SyncResult.other_poses``); the other attributes are kept."""
+    posed = graph.copy()
+    for (a, b), k in poses.items():
+        data = posed.edges[a, b]
+        rotation, translation = edge_poses(graph, data["source"], b if data["source"] == a else a)[k]
+        posed.edges[a, b].update(rotation=rotation, translation=translation)
+    return posed
 
 
 def _procrustes_frames(clouds: Mapping[str, np.ndarray], reference: str, reflection: bool) -> dict[str, np.ndarray]:
