@@ -767,7 +767,8 @@ def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflectio
         f = result.fit
         state = "certified" if f.certified else f.verdict
         click.echo(f"  {result.id}: rmse {f.rmse:.4g}, gap {f.gap:.3g}, {state}"
-                   + (", mirrored" if f.is_reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s"))
+                   + (", mirrored" if f.is_reflection else "") + (" (stored)" if result.resumed else f", {f.seconds:.1f} s")
+                   + (", may not be part of the model (see fits.csv)" if f.warning else ""))
 
     summary = fit_fragments(fragment, model, out=out, points=points, trim=trim, rtol=rtol, mse_atol=mse_atol,
                             reflection=not no_reflection, time_limit=time_limit,
@@ -800,6 +801,8 @@ def fit_command(ctx, fragment, model, points, trim, rtol, mse_atol, no_reflectio
         click.echo(f"  certified   {'yes' if f.certified else 'no (' + f.stop_reason + ')'}")
         click.echo(f"  verdict     {f.verdict}")
         click.echo(f"  reflection  {'yes' if f.is_reflection else 'no'}")
+        if f.warning:
+            click.echo(f"  warning     {f.warning}")
         for j, pose in enumerate(f.alternatives, start=1):
             click.echo(f"  other pose {j}: rmse {pose.rmse:.6g} (energy {pose.energy:.6g}), {pose.angle:.0f} degrees "
                        f"from this one" + (", mirrored" if pose.is_reflection else ""))

@@ -104,6 +104,30 @@ def test_folder_of_fragments_gets_a_table_and_resumes(scene):
     assert json.loads((out / "a.json").read_text())["options"]["rtol"] == 0.1
 
 
+def test_a_fragment_that_cannot_lie_on_the_model_is_warned_of(scene):
+    """A blob of points fitted to a thin surface: its best pose is still found, and the output, the table and
+    the document say that it may not be part of the model."""
+    folder, Q, _, _ = scene
+    pieces = folder / "pieces"
+    pieces.mkdir()
+    rng = np.random.default_rng(8)
+    _write_csv(pieces / "blob.csv", rng.normal(size=(10, 3)) * 0.6)
+    _write_csv(pieces / "piece.csv", _fragment(rng, Q, n=10)[0])
+    out = folder / "out"
+    single = CliRunner().invoke(cli, ["fit", str(pieces / "blob.csv"), str(folder / "model.txt"), "--points", "10",
+                                      "--rtol", "0.05", "--time-limit", "5"])
+    assert single.exit_code == 0, single.output
+    assert "warning     the fragment lies" in single.output and "another specimen" in single.output
+    folder_run = CliRunner().invoke(cli, ["fit", str(pieces), str(folder / "model.txt"), "--points", "10", "--rtol",
+                                          "0.05", "--time-limit", "5", "--out", str(out)])
+    assert folder_run.exit_code == 0, folder_run.output
+    assert "blob: " in folder_run.output and "may not be part of the model" in folder_run.output.split("blob: ")[1].splitlines()[0]
+    with open(out / FIT_TABLE, newline="") as fh:
+        rows = {r["fragment"]: r for r in csv.DictReader(fh)}
+    assert "another specimen" in rows["blob"]["warning"] and rows["piece"]["warning"] == ""
+    assert json.loads((out / "blob.json").read_text())["warning"] == rows["blob"]["warning"]
+
+
 def _one_line_error(result, *fragments, code=1):
     assert result.exit_code == code, result.output
     assert isinstance(result.exception, SystemExit)  # no traceback

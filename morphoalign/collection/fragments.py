@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -50,6 +50,7 @@ from morphoalign.registration.fragment.fit import (
     fit_fragment,
     inlier_count,
 )
+from morphoalign.registration.fragment.quality import foreign_warning
 from morphoalign.registration.geometry import ALTERNATIVES
 from morphoalign.registration.search import check_search_options
 from morphoalign.sampling import DENSE_SURFACE_POINTS, check_sample_size, dense_surface_sample, sample_surface
@@ -171,7 +172,9 @@ class FitRecord:
 
     ``verdict`` is :attr:`FragmentFit.verdict`; ``altJ_energy``, ``altJ_rmse``
     and ``altJ_angle`` (degrees to the returned rotation) describe the ``J``-th
-    of :attr:`FragmentFit.alternatives`, empty where there are fewer.
+    of :attr:`FragmentFit.alternatives`, empty where there are fewer;
+    ``warning`` is :attr:`FragmentFit.warning` (empty unless the fragment may
+    not be part of the model).
     """
 
     fragment: str
@@ -197,6 +200,7 @@ class FitRecord:
     alt3_energy: float | None = None
     alt3_rmse: float | None = None
     alt3_angle: float | None = None
+    warning: str = ""
 
 
 assert ALTERNATIVES == 3, "FitRecord has columns for three alternatives"
@@ -234,7 +238,8 @@ class FragmentResult:
         return FitRecord(fragment=self.id, energy=f.energy, rmse=f.rmse, lower_bound=f.lower_bound, gap=f.gap,
                          certified=f.certified, reflection=f.is_reflection, inliers=len(f.inliers),
                          outer_evaluations=f.outer_evaluations, evaluations=f.evaluations, seconds=f.seconds,
-                         stop_reason=f.stop_reason, verdict=f.verdict, alternatives=len(f.alternatives), **others)
+                         stop_reason=f.stop_reason, verdict=f.verdict, alternatives=len(f.alternatives), **others,
+                         warning=f.warning)
 
 
 def fit_document(fragment: Shape, model: Shape, model_points: int, fit: FragmentFit, options: dict) -> dict:
@@ -252,6 +257,7 @@ def fit_document(fragment: Shape, model: Shape, model_points: int, fit: Fragment
         "gap": fit.gap,
         "certified": fit.certified,
         "verdict": fit.verdict,
+        "warning": fit.warning,
         "reflection": fit.is_reflection,
         "alternatives": [{"energy": a.energy, "rmse": a.rmse, "angle": a.angle, "reflection": a.is_reflection}
                          for a in fit.alternatives],
@@ -404,7 +410,9 @@ def fit_fragments(source, model, *, out=None, points: int = FIT_POINTS, trim: fl
         stored = None if out is None else _stored(out / FRAGMENT_FILES["document"].format(id=shape.id), shape,
                                                   model_shape, options)
         if stored is not None:
-            fit = stored
+            # a document without the words (an earlier version's, or a fit that needed none) gets them from the
+            # residual: one look at the model, no fit
+            fit = stored if stored.warning else replace(stored, warning=foreign_warning(stored.rmse, Q))
         else:
             if index is None:
                 started = time.perf_counter()

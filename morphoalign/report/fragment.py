@@ -35,7 +35,8 @@ def fragment_figure(model, model_points: np.ndarray, placed: np.ndarray, fit, pa
         The model cloud the fragment was fitted to (drawn without rendering).
     placed : ndarray, shape (n, 3)
     fit : FragmentFit
-        Its energy, RMSE and certificate go in the title.
+        Its energy, RMSE and certificate go in the title, and a second line
+        when the fit warns that the fragment may not be part of the model.
     path : path-like
     backend : RenderBackend, optional
         Default: :func:`probe_offscreen` (a child process, once per process).
@@ -84,7 +85,9 @@ def fragment_figure(model, model_points: np.ndarray, placed: np.ndarray, fit, pa
             "no bound yet, best found" if fit.lower_bound <= 0 else f"not proven, gap {fit.gap:.3g}")
         mirrored = ", mirrored" if fit.is_reflection else ""
         drawn = "surface" if images is not None else "points"
-        fig.suptitle(f"fragment over the model ({drawn}): RMSE {fit.rmse:.4g} model units, {state}{mirrored}")
+        doubt = "\nmay not be part of this model: farther from it than a piece of it would lie" if fit.warning else ""
+        fig.suptitle(f"fragment over the model ({drawn}): RMSE {fit.rmse:.4g} model units, {state}{mirrored}{doubt}",
+                     color=FLAG_COLOUR if fit.warning else None)
         buffer = io.BytesIO()
         save_figure(fig, buffer)
     atomic_write_bytes(path, buffer.getvalue())  # whole or not at all

@@ -136,6 +136,7 @@ from morphoalign.registration.fragment.closest import (
     nearest_nb,
 )
 from morphoalign.registration.fragment.icp import icp, trimmed_energy
+from morphoalign.registration.fragment.quality import foreign_warning
 from morphoalign.registration.fragment.seed import seed
 from morphoalign.registration.geometry import distinct_poses
 from morphoalign.registration.result import SolverResult, certify, deprecated_alias, verdict
@@ -722,6 +723,10 @@ class FragmentFit:
     evaluations_per_round : list of int
         Translation boxes evaluated at each outer depth:
         ``seed_evaluations + sum(evaluations_per_round) + final_evaluations == evaluations``.
+    warning : str
+        ``""``, or the words for a residual a piece of the model would not leave
+        (:func:`~morphoalign.registration.fragment.quality.foreign_warning`): the
+        fragment may belong to another specimen, however well its pose is proven.
     """
 
     rotation: np.ndarray
@@ -747,6 +752,7 @@ class FragmentFit:
     seed_evaluations: int = 0
     final_evaluations: int = 0
     evaluations_per_round: list[int] = field(default_factory=list)
+    warning: str = ""
 
     reflection = deprecated_alias("reflection", "is_reflection")
     inner_evaluations = deprecated_alias("inner_evaluations", "evaluations")
@@ -795,6 +801,7 @@ class FragmentFit:
             "seed_evaluations": int(self.seed_evaluations),
             "final_evaluations": int(self.final_evaluations),
             "evaluations_per_round": [int(x) for x in self.evaluations_per_round],
+            "warning": self.warning,
         }
 
     def to_json(self, **kwargs: Any) -> str:
@@ -1006,8 +1013,9 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                                  is_reflection=bool(np.linalg.det(Ra) < 0))
                     for ea, Ra, ta, angle in distinct_poses((energy, R, t), context.poses)]
     translation = t - R @ centroid
-    return FragmentFit(rotation=R, translation=translation, energy=float(energy),
-                       rmse=float(np.sqrt(max(energy, 0.0) / k)), inliers=np.sort(order[rows]).astype(np.int64),
+    rmse = float(np.sqrt(max(energy, 0.0) / k))
+    return FragmentFit(rotation=R, translation=translation, energy=float(energy), rmse=rmse,
+                       inliers=np.sort(order[rows]).astype(np.int64),
                        lower_bound=found.lower_bound, gap=found.gap, certified=found.certified,
                        is_reflection=bool(np.linalg.det(R) < 0), outer_evaluations=outer.outer_evaluations,
                        evaluations=context.inner_evaluations, exact_evaluations=context.exact_evaluations,
@@ -1017,4 +1025,5 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                        verdict=verdict(energy, found.lower_bound, found.tolerance, found.stop_reason),
                        alternatives=alternatives, seed_evaluations=found.seed_evaluations,
                        final_evaluations=found.final_evaluations,
-                       evaluations_per_round=list(found.evaluations_per_round))
+                       evaluations_per_round=list(found.evaluations_per_round),
+                       warning=foreign_warning(rmse, Q))
