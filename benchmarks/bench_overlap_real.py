@@ -6,7 +6,10 @@ moved by a known rigid motion and written as PLY.  The study is aligned from
 the command line at ``--overlap`` F and at ``--overlap 1``; the frame of each
 specimen (its transform applied to its intact mesh) is compared with the frame
 the intact study gives it (``--points 200``, bijective), after the one common
-orthogonal transform between two studies' frames is taken out.
+orthogonal transform between two studies' frames is taken out.  The ``--overlap``
+study's stored pairs are synchronised a second time in the same run with
+distance weights alone and every pair's best pose (the synchronisation before
+pair reliabilities and near-equal other poses), side by side.
 
 Usage: ``python benchmarks/bench_overlap_real.py [COUNT [POINTS [LIMIT]]] [--keep DIR]``; with ``--keep`` the
 studies are written under DIR and kept, and a second run on the same DIR resumes them (every pair stored: only the
@@ -70,6 +73,24 @@ def frame_errors(study: dict[str, np.ndarray], truth: dict[str, np.ndarray], mot
     return out
 
 
+def distance_weights_only(out: Path) -> dict[str, np.ndarray]:
+    """The frames of a finished study re-synchronised with distance weights alone and every pair's best pose."""
+    import warnings
+
+    import morphoalign.collection.sync as sync
+    from morphoalign.collection.run import read_results
+
+    reliability, near = sync.edge_reliability, sync.NEAR_EQUAL_POSE
+    sync.edge_reliability, sync.NEAR_EQUAL_POSE = (lambda data: 1.0), -1.0
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            result = read_results(out)
+    finally:
+        sync.edge_reliability, sync.NEAR_EQUAL_POSE = reliability, near
+    return {k: np.asarray(result.sync.transforms[k]) for k in result.specimens}
+
+
 def pairs_summary(out: Path) -> str:
     import csv
     rows = list(csv.DictReader(open(out / "pairs.csv")))
@@ -122,6 +143,14 @@ def main() -> None:
             lines.append(f"damaged study, --overlap {F}, {points} points, --time-limit {limit}: {t:.1f} s; "
                          f"{pairs_summary(out)}; reference {ref}")
             lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}" for i, (k, v) in enumerate(err.items())))
+            if F != "1":
+                doc = json.loads((out / "transforms.json").read_text())
+                lines.append(f"   pairs placed at a near-equal other pose: {len(doc['other_poses'])}; "
+                             f"warnings: {'; '.join(doc['warnings']) or 'none'}")
+                err = frame_errors(distance_weights_only(out), truth, motion)
+                lines.append("   the same pairs, distance weights and best poses only:")
+                lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}"
+                                              for i, (k, v) in enumerate(err.items())))
     title = "Real damaged molars in a study (benchmarks/bench_overlap_real.py)"
     write_results(Path(__file__).parent / "results" / "overlap_real.txt", [title, "", describe(), ""] + lines)
 
