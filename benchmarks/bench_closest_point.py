@@ -8,6 +8,7 @@ Protocols (issue 10; the paper is Dym & Kovalsky 2019, Section 4):
   300^3 distance transform.
 * ``noise`` (Figure 3(b) on this data): 100 view points with Gaussian noise of
   standard deviation sigma (the data's normalised units), MSE threshold 1e-3.
+* ``paper``: the paper's bunny row, 500 view points at sigma = 0.1, MSE threshold 1e-3.
 * ``tolerance`` (Figure 3(a)): 50 view points, sigma = 0.05, MSE tolerance
   1e-1 to 1e-3, qBnB with exact closest points (no grid).
 * ``teeth``: fragments (30 and 70 % of the surface) of teeth15 molars, 100
@@ -219,6 +220,11 @@ def main() -> None:
             data = _noisy(view[rng.permutation(len(view))[:100]], sigma, rng)
             compare(f"noise sigma={sigma} #{i}", model, data, mse=1e-3, index=index, index_seconds=index_seconds,
                     **common)
+    if not args.quick:
+        # The paper's bunny row: 500 view points at noise 0.1 (qBnB under 7 minutes there, Go-ICP over 6 hours).
+        rng = np.random.default_rng(300)
+        data = _noisy(view[rng.permutation(len(view))[:500]], 0.1, rng)
+        compare("paper n=500 sigma=0.1", model, data, mse=1e-3, index=index, index_seconds=index_seconds, **common)
     rng = np.random.default_rng(200)
     data = _noisy(view[rng.permutation(len(view))[:50]], 0.05, rng)
     for tol in ((1e-1, 1e-3) if args.quick else (1e-1, 1e-2, 1e-3)):

@@ -123,11 +123,12 @@ def test_fragment_fit_adds_up_and_speaks_the_pair_vocabulary():
     assert keys[:13] == ["rotation", "translation", "energy", "rmse", "inliers", "lower_bound", "gap", "certified",
                          "reflection", "outer_evaluations", "inner_evaluations", "exact_evaluations",
                          "evaluations_per_depth"]
-    assert keys[-3:] == ["seed_evaluations", "final_evaluations", "evaluations_per_round"]
+    assert keys[-4:] == ["seed_evaluations", "final_evaluations", "evaluations_per_round", "warning"]
     again = FragmentFit.from_dict(d)
     assert again.evaluations == fit.evaluations and again.is_reflection == fit.is_reflection
-    old = {k: v for k, v in d.items() if k not in keys[-3:]}
-    assert FragmentFit.from_dict(old).evaluations == fit.evaluations
+    assert again.warning == fit.warning
+    old = {k: v for k, v in d.items() if k not in keys[-4:]}
+    assert FragmentFit.from_dict(old).evaluations == fit.evaluations and FragmentFit.from_dict(old).warning == ""
 
 
 def test_certify_is_the_one_certificate():

@@ -205,7 +205,9 @@ def edge_poses(graph: nx.Graph, i: str, j: str) -> list[tuple[np.ndarray, np.nda
     """
     data = graph.edges[i, j]
     energy = float(data.get("energy", 0.0))
-    poses = [(data["rotation"], data["translation"])]
+    # a graph of rotations alone (no translations) is synchronised as one of centred clouds
+    rotation = np.asarray(data["rotation"])
+    poses = [(rotation, np.asarray(data.get("translation", np.zeros(len(rotation)))))]
     poses += [(r, t) for r, t, e in data.get("alternatives", ()) if e <= (1.0 + NEAR_EQUAL_POSE) * energy]
     if data["source"] == i:
         return poses
