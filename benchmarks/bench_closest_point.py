@@ -158,7 +158,7 @@ def compare(name, model, data, *, mse, trim=0.0, goicp_python, cap, grid_size=12
     row = {"problem": name, "n": n, "m": len(model), "mse_tol": mse, "trim": trim,
            "qbnb_seconds": fit.seconds + index_seconds, "qbnb_index_seconds": fit.index_seconds + index_seconds,
            "qbnb_search_seconds": fit.seconds - fit.index_seconds,
-           "qbnb_evaluations": fit.inner_evaluations, "qbnb_outer": fit.outer_evaluations,
+           "qbnb_evaluations": fit.evaluations, "qbnb_outer": fit.outer_evaluations,
            "qbnb_exact_evaluations": fit.exact_evaluations, "qbnb_energy": ours, "qbnb_lower": fit.lower_bound,
            "qbnb_certified": fit.certified, "qbnb_stop": fit.stop_reason,
            "qbnb_verdict": verdict(ours, tol, fit.lower_bound, ours)}

@@ -9,7 +9,11 @@ bound isotropic (``nested.ANISOTROPIC`` off: ``Delta_R = 4 sin^2(theta/2) B`` al
    of the surface cut away by a plane (as ``bench_overlap_real.py`` makes
    them), moved, 30-point surface samples at unit centroid size, overlap 0.7,
    reflections allowed, 60 s per run.  The truth is the certified bijective
-   alignment of the two intact meshes at 200 points.
+   alignment of the two intact meshes at 200 points.  Each pair's row ends
+   with the energy of the truth's basin on the 30-point samples (the lowest
+   of local refinements from the true rotation and 21 translations): where it
+   is above the energy the search found, the sample's optimum is another pose,
+   and no better incumbent would bring the search to the truth.
 
 Writes ``results/partial_nested.txt``.  Run ``.venv/bin/python benchmarks/bench_partial_nested.py
 [--variants six-dimensional nested-isotropic nested]`` (the columns, in that order; all three by default).
@@ -35,6 +39,7 @@ from morphoalign.io import load_mesh  # noqa: E402
 from morphoalign.registration.pair import align_pair  # noqa: E402
 from morphoalign.registration.partial import nested as nesting  # noqa: E402
 from morphoalign.registration.partial import search as partial  # noqa: E402
+from morphoalign.registration.partial.seed import refine_partial  # noqa: E402
 from morphoalign.sampling import normalise, sample_specimen, sample_surface  # noqa: E402
 from morphoalign.synthetic.damage import protocol_pair  # noqa: E402
 
@@ -110,8 +115,11 @@ def real(lines, variants):
             angle = (f"{np.degrees(Rotation.from_matrix(D).magnitude()):6.1f} deg" if np.linalg.det(D) > 0
                      else "mirrored")
             cells.append(row(result, seconds, f" {angle}"))
+        starts = [np.zeros(3)] + [np.random.default_rng(a * 10 + b).normal(size=3) * 0.3 for _ in range(20)]
+        basin = min(refine_partial(clouds[a], clouds[b], 21, truth, t).energy for t in starts)
+        cells.append(f"truth's basin E {basin:.4g} against found {result.energy:.4g}")
         name = f"{files[a].stem[:3]}{'*' if a in CUT else ''} - {files[b].stem[:3]}{'*' if b in CUT else ''}"
-        lines.append(f"   {name:<12} " + " ".join(f"{v} {c:<40}" for v, c in zip(variants, cells)))
+        lines.append(f"   {name:<12} " + " ".join(f"{v} {c:<40}" for v, c in zip(list(variants) + [""], cells)))
         print(lines[-1], flush=True)
 
 
