@@ -30,6 +30,9 @@ def test_the_warning_needs_a_residual_above_every_allowance():
     assert foreign_warning(0.9 * share, dense) == ""
     words = foreign_warning(3.0 * share, dense)
     assert "may be part of another specimen" in words and f"{100 * 3.0 * share / size:.2g}%" in words
+    # what the certificate proves is said: no closer pose, or a closer pose not ruled out
+    assert "(proven)" in foreign_warning(3.0 * share, dense, proven=2.0 * share)
+    assert "not ruled out" in foreign_warning(3.0 * share, dense, proven=0.5 * share)
     # a sparse model leaves half its spacing
     sparse = dense[:40]
     assert model_spacing(sparse) / 2 > 3.0 * share

@@ -412,7 +412,8 @@ def fit_fragments(source, model, *, out=None, points: int = FIT_POINTS, trim: fl
         if stored is not None:
             # a document without the words (an earlier version's, or a fit that needed none) gets them from the
             # residual: one look at the model, no fit
-            fit = stored if stored.warning else replace(stored, warning=foreign_warning(stored.rmse, Q))
+            proven = float(np.sqrt(max(stored.lower_bound, 0.0) / max(len(stored.inliers), 1)))
+            fit = stored if stored.warning else replace(stored, warning=foreign_warning(stored.rmse, Q, proven=proven))
         else:
             if index is None:
                 started = time.perf_counter()

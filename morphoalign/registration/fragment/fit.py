@@ -1026,4 +1026,4 @@ def fit_fragment(fragment, model, *, rtol: float = 1e-4, atol: float = 0.0, trim
                        alternatives=alternatives, seed_evaluations=found.seed_evaluations,
                        final_evaluations=found.final_evaluations,
                        evaluations_per_round=list(found.evaluations_per_round),
-                       warning=foreign_warning(rmse, Q))
+                       warning=foreign_warning(rmse, Q, proven=float(np.sqrt(max(found.lower_bound, 0.0) / k))))

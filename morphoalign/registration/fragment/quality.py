@@ -48,12 +48,25 @@ def foreign_threshold(model) -> float:
     return float(np.hypot(FOREIGN_SHARE * float(np.max(np.ptp(Q, axis=0))), model_spacing(Q) / 2.0))
 
 
-def foreign_warning(rmse: float, model) -> str:
-    """The words for a fit whose residual ``rmse`` (model units) a piece of ``model`` would not leave, or ``""``."""
+def foreign_warning(rmse: float, model, *, proven: float | None = None) -> str:
+    """The words for a fit whose residual ``rmse`` (model units) a piece of ``model`` would not leave, or ``""``.
+
+    ``proven`` is the RMS distance the fit's certified lower bound proves
+    for every pose (``sqrt(lower_bound / k)``): when it too exceeds the
+    threshold, no pose brings the fragment that close, and the words say so;
+    when it does not, they say that a closer pose is not ruled out (a fit
+    stopped by its budget may not have found the pose).
+    """
     size = float(np.max(np.ptp(np.asarray(model, dtype=np.float64), axis=0)))
     threshold = foreign_threshold(model)
     if size <= 0 or not rmse > threshold:
         return ""
+    if proven is not None and proven > threshold:
+        known = f"and no pose brings it closer than {100 * proven / size:.2g}% (proven)"
+    elif proven is not None:
+        known = "at the best pose found; a closer pose is not ruled out"
+    else:
+        known = "at this pose"
     return (f"the fragment lies {100 * rmse / size:.2g}% of the model's size from it (RMS), more than a piece of "
-            f"this model would ({100 * threshold / size:.2g}%): it may be part of another specimen, worn or "
-            "deformed beyond the model, or scanned with noise above about 1% of its size")
+            f"this model would ({100 * threshold / size:.2g}%), {known}: it may be part of another specimen, worn "
+            "or deformed beyond the model, or scanned with noise above about 1% of its size")
