@@ -71,7 +71,7 @@ about the frames.  The spectral method lets such an edge take whichever of
 its poses within :data:`NEAR_EQUAL_POSE` of its best energy agrees best with
 the frames of the previous solve (:func:`edge_poses`), at each reweighting:
 an edge is one relation among a few, chosen by the rest of the collection.
-The pose each edge was given is reported (``SyncResult.edge_poses``, a
+The pose each edge was given is reported (``SyncResult.other_poses``, a
 warning names the edges not given their best), and the residuals and
 translations are those of the poses used.
 
