@@ -11,7 +11,8 @@ study's stored pairs are synchronised a second time in the same run with
 distance weights alone and every pair's best pose (the synchronisation before
 pair reliabilities and near-equal other poses), side by side.
 
-Usage: ``python benchmarks/bench_overlap_real.py [COUNT [POINTS [LIMIT]]] [--keep DIR]``; with ``--keep`` the
+Usage: ``python benchmarks/bench_overlap_real.py [COUNT [POINTS [LIMIT]]] [--seeds S ...] [--keep DIR]``: one
+study per seed (its cuts and motions), with a tally of the frames over all seeds at the end; with ``--keep`` the
 studies are written under DIR and kept, and a second run on the same DIR resumes them (every pair stored: only the
 synchronisation and the exports run again). Writes ``results/overlap_real.txt``.
 """
@@ -100,6 +101,59 @@ def pairs_summary(out: Path) -> str:
     return f"{cert}/{len(rows)} certified, per pair median {med:.2f} s, max {max(secs) if secs else float('nan'):.2f} s"
 
 
+def summary_counts(errors: list[float]) -> str:
+    """How many frames are within 10 degrees, 10-30, further, and of the wrong handedness."""
+    values = np.array(errors, dtype=float)
+    wrong = int(np.isnan(values).sum())
+    ok = values[~np.isnan(values)]
+    return (f"{int((ok <= 10).sum())} within 10 degrees, {int(((ok > 10) & (ok <= 30)).sum())} at 10-30, "
+            f"{int((ok > 30).sum())} beyond 30, {wrong} of the wrong handedness (of {len(values)})")
+
+
+def study(seed: int, count: int, points: str, limit: str, tmp: Path, lines: list[str], tally: dict) -> None:
+    """One damaged study (cuts and motions from ``seed``) at ``--overlap 1`` and 0.7, against the intact one."""
+    rng = np.random.default_rng(seed)
+    files = sorted(DATA.glob("*.off"))[:count]
+    intact, damaged = tmp / "intact", tmp / "damaged"
+    intact.mkdir(parents=True, exist_ok=True), damaged.mkdir(exist_ok=True)
+    motion = {}
+    for i, f in enumerate(files):
+        mesh = trimesh.load(f, process=False)
+        mesh.export(intact / (f.stem + ".ply"))
+        part = cut(mesh, CUT[i], rng) if i in CUT else mesh.copy()
+        R = Rotation.random(random_state=rng).as_matrix()
+        part.apply_transform(np.block([[R, rng.normal(size=(3, 1)) * 5], [np.zeros((1, 3)), np.ones((1, 1))]]))
+        part.export(damaged / (f.stem + ".ply"))
+        motion[f.stem] = R
+    identity = {k: np.eye(3) for k in motion}
+    lines.append(f"seed {seed}:")
+    t = align(intact, tmp / "truth", "--points", "200")
+    truth = rotations(tmp / "truth")
+    lines.append(f"intact study, 200 points: {t:.1f} s; {pairs_summary(tmp / 'truth')}")
+    t = align(intact, tmp / "intact30", "--points", points)
+    err = frame_errors(rotations(tmp / "intact30"), truth, identity)
+    lines.append(f"intact study, {points} points: {t:.1f} s; {pairs_summary(tmp / 'intact30')}")
+    lines.append("   " + "  ".join(f"{k[:3]} {v:.2f}" for k, v in err.items()))
+    for F in ("1", "0.7"):
+        out = tmp / f"damaged{F}"
+        t = align(damaged, out, "--points", points, "--overlap", F, "--time-limit", limit)
+        err = frame_errors(rotations(out), truth, motion)
+        tally.setdefault(f"--overlap {F}", []).extend(err.values())
+        ref = json.loads((out / "transforms.json").read_text())["reference"]
+        lines.append(f"damaged study, --overlap {F}, {points} points, --time-limit {limit}: {t:.1f} s; "
+                     f"{pairs_summary(out)}; reference {ref}")
+        lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}" for i, (k, v) in enumerate(err.items())))
+        if F != "1":
+            doc = json.loads((out / "transforms.json").read_text())
+            lines.append(f"   pairs placed at a near-equal other pose: {len(doc['other_poses'])}; "
+                         f"warnings: {'; '.join(doc['warnings']) or 'none'}")
+            err = frame_errors(distance_weights_only(out), truth, motion)
+            tally.setdefault(f"--overlap {F}, distance weights and best poses only", []).extend(err.values())
+            lines.append("   the same pairs, distance weights and best poses only:")
+            lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}"
+                                          for i, (k, v) in enumerate(err.items())))
+
+
 def main() -> None:
     if not DATA.is_dir():
         print("needs ../shared/data/pnas40")
@@ -108,49 +162,19 @@ def main() -> None:
     parser.add_argument("count", nargs="?", type=int, default=7)
     parser.add_argument("points", nargs="?", default="30")
     parser.add_argument("limit", nargs="?", default="10")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[7], help="one study per seed (cuts and motions)")
     parser.add_argument("--keep", type=Path, default=None, help="write the studies here and keep them (resumable)")
     args = parser.parse_args()
-    count, points, limit = args.count, args.points, args.limit
-    rng = np.random.default_rng(7)
-    files = sorted(DATA.glob("*.off"))[:count]
-    lines = []
-    with tempfile.TemporaryDirectory() as scratch:
-        tmp = Path(scratch) if args.keep is None else args.keep
-        intact, damaged = tmp / "intact", tmp / "damaged"
-        intact.mkdir(parents=True, exist_ok=True), damaged.mkdir(exist_ok=True)
-        motion = {}
-        for i, f in enumerate(files):
-            mesh = trimesh.load(f, process=False)
-            mesh.export(intact / (f.stem + ".ply"))
-            part = cut(mesh, CUT[i], rng) if i in CUT else mesh.copy()
-            R = Rotation.random(random_state=rng).as_matrix()
-            part.apply_transform(np.block([[R, rng.normal(size=(3, 1)) * 5], [np.zeros((1, 3)), np.ones((1, 1))]]))
-            part.export(damaged / (f.stem + ".ply"))
-            motion[f.stem] = R
-        identity = {k: np.eye(3) for k in motion}
-        t = align(intact, tmp / "truth", "--points", "200")
-        truth = rotations(tmp / "truth")
-        lines.append(f"intact study, 200 points: {t:.1f} s; {pairs_summary(tmp / 'truth')}")
-        t = align(intact, tmp / "intact30", "--points", points)
-        err = frame_errors(rotations(tmp / "intact30"), truth, identity)
-        lines.append(f"intact study, {points} points: {t:.1f} s; {pairs_summary(tmp / 'intact30')}")
-        lines.append("   " + "  ".join(f"{k[:3]} {v:.2f}" for k, v in err.items()))
-        for F in ("1", "0.7"):
-            out = tmp / f"damaged{F}"
-            t = align(damaged, out, "--points", points, "--overlap", F, "--time-limit", limit)
-            err = frame_errors(rotations(out), truth, motion)
-            ref = json.loads((out / "transforms.json").read_text())["reference"]
-            lines.append(f"damaged study, --overlap {F}, {points} points, --time-limit {limit}: {t:.1f} s; "
-                         f"{pairs_summary(out)}; reference {ref}")
-            lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}" for i, (k, v) in enumerate(err.items())))
-            if F != "1":
-                doc = json.loads((out / "transforms.json").read_text())
-                lines.append(f"   pairs placed at a near-equal other pose: {len(doc['other_poses'])}; "
-                             f"warnings: {'; '.join(doc['warnings']) or 'none'}")
-                err = frame_errors(distance_weights_only(out), truth, motion)
-                lines.append("   the same pairs, distance weights and best poses only:")
-                lines.append("   " + "  ".join(f"{k[:3]}{'*' if i in CUT else ''} {v:.2f}"
-                                              for i, (k, v) in enumerate(err.items())))
+    lines: list[str] = []
+    tally: dict[str, list[float]] = {}
+    for seed in args.seeds:
+        first = len(lines)
+        with tempfile.TemporaryDirectory() as scratch:
+            tmp = Path(scratch) if args.keep is None else args.keep / f"seed{seed}"
+            study(seed, args.count, args.points, args.limit, tmp, lines, tally)
+        print("\n".join(lines[first:]), flush=True)
+    lines += ["", "frames of the damaged studies, all seeds, against the intact study's (200 points):"]
+    lines += [f"   {name}: {summary_counts(values)}" for name, values in tally.items()]
     title = "Real damaged molars in a study (benchmarks/bench_overlap_real.py)"
     write_results(Path(__file__).parent / "results" / "overlap_real.txt", [title, "", describe(), ""] + lines)
 
