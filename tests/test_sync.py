@@ -372,6 +372,22 @@ def test_without_the_other_poses_the_majority_of_wrong_pairs_wins():
     assert result.other_poses == {}
 
 
+def test_an_outlier_whose_pairs_are_all_unproven_is_said_to_be_so():
+    """The flag reads differently when none of the specimen's pairs is certified: the pairs may be the wrong ones."""
+    ids, world, pairs, _ = _ambiguous_specimen(with_alternatives=False)
+    for (a, b), p in pairs.items():
+        if "x03" in (a, b):
+            p.certified, p.lower_bound, p.gap = False, 0.0, p.energy
+    with pytest.warns(SynchronisationWarning, match="x03"):
+        result = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    assert result.outliers == ["x03"]
+    assert "x03 (180 degrees; none of its pairs is proven" in result.warnings[-1]
+    ids, world, pairs, _ = _ambiguous_specimen(with_alternatives=False)
+    with pytest.warns(SynchronisationWarning, match="x03"):
+        certified = synchronise(alignment_graph(ids, pairs), "x00", "spectral")
+    assert "none of its pairs" not in certified.warnings[-1]
+
+
 def test_far_other_poses_are_not_candidates():
     ids, world, pairs, wrong = _ambiguous_specimen(with_alternatives=True)
     for key in wrong:

@@ -745,9 +745,13 @@ def synchronise(
     threshold = outlier_threshold(residuals)
     outliers = flag_outliers(residuals)
     if outliers:
+        # A specimen none of whose pairs is proven may be placed right against wrong pairs: the words say so.
+        unproven = {i for i in outliers if not any(graph.edges[i, u].get("certified", True) for u in graph.neighbors(i))}
         messages.append(
             "placed against their own pairwise alignments (median disagreement above "
-            f"{threshold:.3g} degrees): " + ", ".join(f"{i} ({residuals[i]:.3g} degrees)" for i in outliers)
+            f"{threshold:.3g} degrees): " + ", ".join(
+                f"{i} ({residuals[i]:.3g} degrees" + ("; none of its pairs is proven, so they may be wrong rather "
+                                                       "than its frame)" if i in unproven else ")") for i in outliers)
         )
     for message in messages:
         warnings.warn(f"synchronisation: {message}", SynchronisationWarning, stacklevel=2)
